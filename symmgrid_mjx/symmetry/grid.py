@@ -23,7 +23,8 @@ def grid_offsets(K: int, width: float) -> np.ndarray:
     _check_k(K)
     _check_width(width, math.inf)
     b = np.arange(1, K + 1, dtype=np.float64)
-    return -width / 2.0 + (2.0 * b - 1.0) * width / (2.0 * K)
+    # Same value as -W/2 + (2b - 1) W / (2K), written so the centre offset (odd K) is exactly 0.
+    return (2.0 * b - 1.0 - K) * width / (2.0 * K)
 
 
 def grid_translations(K: int, width: float) -> np.ndarray:

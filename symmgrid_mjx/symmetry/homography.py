@@ -107,7 +107,10 @@ class Calibration:
 def calibrate_homography(
     world_xy: np.ndarray, pixels: np.ndarray, ransac_threshold: float = 3.0
 ) -> Calibration:
-    """Fit M (plane xy -> pixel) with cv2.findHomography RANSAC; >= 4 non-collinear pairs."""
+    """Fit M (plane xy -> pixel) with cv2.findHomography RANSAC, then least squares on its inliers.
+
+    Needs >= 4 non-collinear pairs; `ransac_threshold` is the inlier reprojection limit in pixels.
+    """
     world_xy = np.asarray(world_xy, np.float64)
     pixels = np.asarray(pixels, np.float64)
     if world_xy.ndim != 2 or world_xy.shape[1] != 2 or world_xy.shape != pixels.shape:
@@ -117,8 +120,11 @@ def calibrate_homography(
     m, mask = cv2.findHomography(world_xy, pixels, cv2.RANSAC, float(ransac_threshold))
     if m is None:
         raise ValueError("cv2.findHomography found no homography; allowed: >= 4 non-collinear points")
-    m = normalize_homography(m)
     inl = mask.ravel().astype(bool)
+    if inl.sum() >= 4:  # least-squares refit (DLT + Levenberg-Marquardt) on the RANSAC inliers
+        m_ls, _ = cv2.findHomography(world_xy[inl], pixels[inl], 0)
+        m = m if m_ls is None else m_ls
+    m = normalize_homography(m)
     err = np.linalg.norm(project(m, world_xy[inl]) - pixels[inl], axis=1)
     return Calibration(m, inl, int(inl.sum()), float(np.sqrt(np.mean(err**2))), float(err.max()))
 
