@@ -1,0 +1,351 @@
+"""The FR3 env: brax-style pure single-world `reset`/`step`, and `BatchedEnv` for N worlds.
+
+Owns: `EnvConfig` (frozen, validated), the shared arm/controller/camera/gripper machinery every task
+uses, and the observation exactly as SERL's policy sees it (`state` (19,) + uint8 images). A task
+(`envs/tasks/`) adds its scene, reward, privileged info and object resets.
+
+Jitted: `Env.reset`, `Env.step` (pure, single world; physics through `mjx.step`, cameras through
+`mjx.render`, which must run under `vmap` with exactly `num_worlds` worlds: the render context is
+built for that many) and `BatchedEnv.reset`/`BatchedEnv.step` (vmapped, auto-reset). Model ids are
+cached as NumPy in the constructor.
+
+Auto-reset is delayed by one step: the step that ends an episode returns its true final observation;
+the next `BatchedEnv.step` resets that world instead of stepping it (one render per step, never
+two) and marks the transition it returns with `info["reset_step"] = 1`; learners must skip those.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from brax.envs.base import Env as BraxEnv
+from brax.envs.base import State
+from mujoco import mjx
+
+from symmgrid_mjx import serl
+from symmgrid_mjx.envs import controller as ctl
+from symmgrid_mjx.envs import fr3
+
+IMPLS = ("warp", "jax")
+# Info entries carried from step to step; the others are recomputed by `_observe`.
+_PHYSICS_INFO = ("reset_pose", "controller", "steps", "gripper_cmd", "reset_step", "truncation")
+CONTROLLERS = {"compliance": ctl.COMPLIANCE, "precision": ctl.PRECISION, "default": ctl.ImpedanceParams()}
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvConfig:
+    """Simulation settings. `cameras=None` renders the task's SERL cameras; `()` is state only."""
+
+    task: str = "peg_insert"
+    image_size: int = 128
+    cameras: tuple[str, ...] | None = None
+    impl: str = "warp"
+    physics_dt: float = 0.005
+    substeps: int = 20
+    controller: str = "compliance"
+    max_contacts_per_world: int = 24
+    max_constraints_per_world: int = 128
+    randomize_reset: bool = True
+
+    def __post_init__(self) -> None:
+        if self.task not in serl.TASK_PARAMS:
+            raise ValueError(f"unknown task {self.task!r}; allowed: {', '.join(sorted(serl.TASK_PARAMS))}")
+        if not isinstance(self.image_size, int) or not 8 <= self.image_size <= 1024:
+            raise ValueError(f"image_size={self.image_size!r} is invalid; allowed: an integer in [8, 1024]")
+        if self.impl not in IMPLS:
+            raise ValueError(f"impl={self.impl!r} is invalid; allowed: {', '.join(IMPLS)}")
+        if not (isinstance(self.physics_dt, float) and 0.0 < self.physics_dt <= 0.02):
+            raise ValueError(f"physics_dt={self.physics_dt!r} is invalid; allowed: a float in (0, 0.02] s")
+        if not isinstance(self.substeps, int) or self.substeps < 1:
+            raise ValueError(f"substeps={self.substeps!r} is invalid; allowed: a positive integer")
+        if abs(self.physics_dt * self.substeps - 1.0 / serl.CONTROL_HZ) > 1e-9:
+            raise ValueError(
+                f"physics_dt * substeps = {self.physics_dt * self.substeps:g} s; allowed: exactly the "
+                f"{1 / serl.CONTROL_HZ:g} s policy period (10 Hz)"
+            )
+        if self.controller not in CONTROLLERS:
+            raise ValueError(f"controller={self.controller!r} is invalid; allowed: {', '.join(CONTROLLERS)}")
+        allowed = ("wrist_1", "wrist_2", "front")
+        for c in self.cameras or ():
+            if c not in allowed:
+                raise ValueError(f"camera {c!r} is invalid; allowed: {', '.join(allowed)}")
+        if self.impl == "jax" and self.cameras != ():
+            raise ValueError("impl='jax' cannot render cameras (mjx.render is Warp only); allowed: cameras=()")
+
+    @property
+    def params(self) -> serl.TaskParams:
+        return serl.TASK_PARAMS[self.task]
+
+    @property
+    def camera_names(self) -> tuple[str, ...]:
+        return self.params.cameras if self.cameras is None else tuple(self.cameras)
+
+
+class Task:
+    """What a task adds to the shared FR3 env. Subclasses override the hooks; all are pure."""
+
+    scene: str = ""
+    tool: str | None = None
+
+    def __init__(self, m: mujoco.MjModel, params: serl.TaskParams) -> None:
+        self.params = params
+
+    def reset_objects(self, rng: jax.Array, qpos: jnp.ndarray) -> jnp.ndarray:
+        return qpos
+
+    def finger_opening(self) -> float:
+        """Per-finger opening (m) at reset."""
+        return fr3.FINGER_MAX
+
+    def reward(self, d: mjx.Data, tcp_pose7: jnp.ndarray, info: dict[str, Any]) -> dict[str, jnp.ndarray]:
+        """Reward terms; `success` in {0, 1} is required, the reward is the sum of the terms."""
+        raise NotImplementedError
+
+    def privileged(self, d: mjx.Data) -> dict[str, jnp.ndarray]:
+        return {}
+
+
+class Env(BraxEnv):
+    """A single FR3 world with SERL's observation/action interface (see module docstring)."""
+
+    def __init__(self, config: EnvConfig, task_cls: type[Task], num_worlds: int = 1) -> None:
+        if not isinstance(num_worlds, int) or num_worlds < 1:
+            raise ValueError(f"num_worlds={num_worlds!r} is invalid; allowed: a positive integer")
+        self.config = config
+        self.params = config.params
+        self.num_worlds = num_worlds
+        m = fr3.compile_scene(task_cls.scene, task_cls.tool)
+        m.opt.timestep = config.physics_dt
+        self.mj_model = m
+        self.task = task_cls(m, self.params)
+        self.ids = fr3.ModelIds.from_model(m)
+        self.impedance = CONTROLLERS[config.controller]
+        self.mx = mjx.put_model(m, impl=config.impl)
+        kw: dict[str, Any] = {}
+        if config.impl == "warp":
+            kw = dict(
+                naconmax=num_worlds * config.max_contacts_per_world,
+                njmax=config.max_constraints_per_world,
+            )
+        self._data0 = mjx.make_data(m, impl=config.impl, **kw)
+        self.cameras = config.camera_names
+        self._cam_ids = [m.camera(c).id for c in self.cameras]
+        self._rc = None
+        if self.cameras:
+            res = config.image_size
+            self._rc = mjx.create_render_context(
+                m,
+                nworld=num_worlds,
+                cam_res=(res, res),
+                render_rgb=True,
+                render_depth=False,
+                cam_active=list(self.cameras),
+                use_shadows=False,
+            )
+            from mujoco.mjx.warp import render_context as _wrc
+
+            wrc = _wrc.get(self._rc.pytree())
+            # The context packs the active cameras in model order.
+            order = sorted(self._cam_ids)
+            adr = wrc.rgb_adr.numpy()
+            self._rgb_adr = [int(adr[order.index(c)]) for c in self._cam_ids]
+        # Nominal reset joint configuration (host, once): IK seed and nullspace target.
+        p = self.params
+        self._reset_pose7 = np.asarray(serl.pose6_to_pose7(jnp.asarray(p.reset_pose, jnp.float32)))
+        rot = np.asarray(serl.quat_xyzw_to_mat(self._reset_pose7[3:]))
+        q = fr3.ik(jnp.asarray(self._reset_pose7[:3]), jnp.asarray(rot), iters=300)
+        self.q_reset = np.asarray(q, np.float32)
+        self._g = float(np.linalg.norm(m.opt.gravity))
+
+    # ---------------------------------------------------------------- brax Env properties
+    @property
+    def observation_size(self) -> dict[str, tuple[int, ...]]:
+        out = {"state": (serl.STATE_DIM,)}
+        for c in self.cameras:
+            out[c] = (self.config.image_size, self.config.image_size, 3)
+        return out
+
+    @property
+    def action_size(self) -> int:
+        return self.params.action_dim
+
+    @property
+    def backend(self) -> str:
+        return f"mjx-{self.config.impl}"
+
+    @property
+    def dt(self) -> float:
+        return self.config.physics_dt * self.config.substeps
+
+    # ---------------------------------------------------------------- physics pieces
+    def _arm(self, d: mjx.Data) -> tuple[jnp.ndarray, jnp.ndarray]:
+        return d.qpos[self.ids.arm_qpos], d.qvel[self.ids.arm_dof]
+
+    def tcp_pose7(self, d: mjx.Data) -> jnp.ndarray:
+        """TCP pose [xyz, xyzw] in the base frame, from the simulated site."""
+        rot = d.site_xmat[self.ids.tcp_site].reshape(3, 3)
+        return jnp.concatenate([d.site_xpos[self.ids.tcp_site], serl.mat_to_quat_xyzw(rot)])
+
+    def _sample_reset_pose6(self, rng: jax.Array) -> jnp.ndarray:
+        p = self.params
+        pose = jnp.asarray(p.reset_pose, jnp.float32)
+        if not self.config.randomize_reset:
+            return pose
+        k1, k2, k3 = jax.random.split(rng, 3)
+        dxy = jax.random.uniform(k1, (2,), minval=-p.random_xy, maxval=p.random_xy)
+        drz = jax.random.uniform(k2, (), minval=-p.random_rz, maxval=p.random_rz)
+        if len(p.reset_y_offsets) > 1:  # relocation: forward or backward tray
+            offs = jnp.asarray(p.reset_y_offsets)
+            dy = offs[jax.random.randint(k3, (), 0, len(offs))] - offs[0]
+            dxy = dxy.at[1].add(dy)
+        return pose.at[:2].add(dxy).at[5].add(drz)
+
+    def _physics_reset(self, rng: jax.Array) -> tuple[mjx.Data, dict[str, Any]]:
+        k_pose, k_obj = jax.random.split(rng)
+        pose6 = self._sample_reset_pose6(k_pose)
+        pose7 = serl.pose6_to_pose7(pose6)
+        q = fr3.ik(pose7[:3], serl.quat_xyzw_to_mat(pose7[3:]), jnp.asarray(self.q_reset), iters=40)
+        qpos = jnp.asarray(self.mj_model.qpos0, jnp.float32).at[self.ids.arm_qpos].set(q)
+        qpos = qpos.at[self.ids.finger_qpos].set(self.task.finger_opening())
+        qpos = self.task.reset_objects(k_obj, qpos)
+        ctrl = jnp.zeros(self.mj_model.nu, jnp.float32).at[self.ids.gripper_actuator].set(
+            self.task.finger_opening()
+        )
+        d = self._data0.replace(qpos=qpos, qvel=jnp.zeros_like(self._data0.qvel), ctrl=ctrl)
+        d = mjx.forward(self.mx, d)
+        # Hold still under bias compensation, so the reset wrench reads ~0 as on the robot.
+        d = mjx.forward(self.mx, d.replace(ctrl=ctrl.at[:7].set(d.qfrc_bias[self.ids.arm_dof])))
+        tcp = self.tcp_pose7(d)
+        info = {
+            "reset_pose": tcp,  # RelativeFrame origin: the pose measured at reset
+            "controller": ctl.init_state(tcp[:3], tcp[3:]),
+            "steps": jnp.zeros((), jnp.int32),
+            "gripper_cmd": jnp.ones((), jnp.float32) * self.task.finger_opening(),
+            "reset_step": jnp.ones((), jnp.float32),
+            "truncation": jnp.zeros((), jnp.float32),
+        }
+        return d, info
+
+    def _physics_step(self, d: mjx.Data, info: dict[str, Any], action: jnp.ndarray):
+        p = self.params
+        action = jnp.clip(jnp.nan_to_num(action), -1.0, 1.0)
+        tcp = self.tcp_pose7(d)
+        target = serl.commanded_pose(action, tcp, p)
+        grip = serl.gripper_command(action, p)
+        opening = jnp.where(grip < 0, 0.0, jnp.where(grip > 0, fr3.FINGER_MAX, info["gripper_cmd"]))
+        q_ns = jnp.asarray(self.q_reset)
+        dt = self.config.physics_dt
+        gi = self.ids.gripper_actuator
+
+        def substep(carry, _):
+            d, cs = carry
+            q, dq = self._arm(d)
+            tau, cs = ctl.control(
+                self.impedance, cs, target[:3], target[3:], q, dq, d.qfrc_bias[self.ids.arm_dof], dt, q_ns
+            )
+            ctrl = d.ctrl.at[:7].set(tau).at[gi].set(opening)
+            d = mjx.step(self.mx, d.replace(ctrl=ctrl))
+            return (d, cs), None
+
+        (d, cs), _ = jax.lax.scan(substep, (d, info["controller"]), None, length=self.config.substeps)
+        info = {k: info[k] for k in _PHYSICS_INFO}
+        info.update(controller=cs, gripper_cmd=opening, steps=info["steps"] + 1)
+        info["reset_step"] = jnp.zeros((), jnp.float32)
+        return d, info
+
+    def _wrench(self, d: mjx.Data) -> tuple[jnp.ndarray, jnp.ndarray]:
+        """External wrench on the hand in the base frame (gravity of the hand subtree removed)."""
+        i = self.ids
+        rot = d.site_xmat[i.flange_site].reshape(3, 3)
+        f_s = d.sensordata[i.force_adr : i.force_adr + 3]
+        t_s = d.sensordata[i.torque_adr : i.torque_adr + 3]
+        mg = jnp.array([0.0, 0.0, -i.hand_subtree_mass * self._g])
+        com = rot @ jnp.asarray(i.hand_subtree_com_local, jnp.float32)
+        force = -(rot @ f_s) - mg
+        torque = -(rot @ t_s) - jnp.cross(com, mg)
+        return force, torque
+
+    def _tcp_vel(self, d: mjx.Data) -> jnp.ndarray:
+        q, dq = self._arm(d)
+        return fr3.tcp_jacobian(q) @ dq
+
+    def _render(self, d: mjx.Data) -> tuple[mjx.Data, dict[str, jnp.ndarray]]:
+        if not self.cameras:
+            return d, {}
+        rc = self._rc.pytree()
+        d = mjx.refit_bvh(self.mx, d, rc)
+        rgb, _, d = mjx.render(self.mx, d, rc)
+        res = self.config.image_size
+        images = {}
+        for name, adr in zip(self.cameras, self._rgb_adr, strict=True):
+            packed = jax.lax.dynamic_slice_in_dim(rgb, adr, res * res, axis=rgb.ndim - 1)
+            chans = [(packed >> s) & 0xFF for s in (16, 8, 0)]  # packed ABGR -> R, G, B
+            images[name] = jnp.stack(chans, -1).astype(jnp.uint8).reshape(res, res, 3)
+        return d, images
+
+    def _observe(self, d: mjx.Data, info: dict[str, Any]) -> tuple[mjx.Data, dict, jnp.ndarray, jnp.ndarray, dict]:
+        p = self.params
+        tcp = self.tcp_pose7(d)
+        force, torque = self._wrench(d)
+        opening = d.qpos[self.ids.finger_qpos].sum() / (2 * fr3.FINGER_MAX)
+        state = serl.flat_state(tcp, self._tcp_vel(d), force, torque, opening, info["reset_pose"])
+        d, images = self._render(d)
+        obs = {"state": state, **images}
+        terms = self.task.reward(d, tcp, info)
+        success = terms["success"]
+        reward = sum(terms.values())
+        fresh = info["reset_step"] > 0
+        truncated = (info["steps"] >= p.max_episode_steps) & (success < 1)
+        done = jnp.where(fresh, 0.0, jnp.maximum(success, truncated.astype(jnp.float32)))
+        reward = jnp.where(fresh, 0.0, reward)
+        info = dict(info, truncation=jnp.where(fresh, 0.0, truncated.astype(jnp.float32)))
+        info["tcp_pose"] = tcp
+        info.update(self.task.privileged(d))
+        metrics = {"success": jnp.where(fresh, 0.0, success)}
+        return d, obs, reward, done, dict(info, metrics=metrics)
+
+    def _state(self, d: mjx.Data, info: dict[str, Any]) -> State:
+        d, obs, reward, done, info = self._observe(d, info)
+        metrics = info.pop("metrics")
+        return State(pipeline_state=d, obs=obs, reward=reward, done=done, metrics=metrics, info=info)
+
+    # ---------------------------------------------------------------- brax Env API
+    def reset(self, rng: jax.Array) -> State:
+        d, info = self._physics_reset(rng)
+        return self._state(d, info)
+
+    def step(self, state: State, action: jax.Array) -> State:
+        d, info = self._physics_step(state.pipeline_state, state.info, action)
+        return self._state(d, info)
+
+    def step_or_reset(self, state: State, action: jax.Array, rng: jax.Array) -> State:
+        """Steps the world, or resets it if its previous step ended an episode (one render)."""
+        d1, i1 = self._physics_step(state.pipeline_state, state.info, action)
+        d0, i0 = self._physics_reset(rng)
+        redo = state.done > 0
+        d = d1.where(redo, d0)  # mjx's merge: contact buffers are shared across worlds under Warp
+        info = jax.tree.map(lambda a, b: jnp.where(redo, a, b), i0, i1)
+        return self._state(d, info)
+
+
+class BatchedEnv:
+    """N worlds in lockstep with delayed auto-reset; `reset`/`step` are jitted, donated, pure."""
+
+    def __init__(self, env: Env) -> None:
+        self.env = env
+        self.num_worlds = env.num_worlds
+        self.reset = jax.jit(self._reset)
+        self.step = jax.jit(self._step, donate_argnums=(0,))
+
+    def _reset(self, rng: jax.Array) -> State:
+        return jax.vmap(self.env.reset)(jax.random.split(rng, self.num_worlds))
+
+    def _step(self, state: State, action: jax.Array, rng: jax.Array) -> State:
+        keys = jax.random.split(rng, self.num_worlds)
+        return jax.vmap(self.env.step_or_reset)(state, action, keys)
+
