@@ -1,0 +1,353 @@
+"""Networks of the RLPD learner: per-camera pixel encoders, the proprio branch, the ensemble critic
+heads and the tanh-Gaussian actor, plus a save/load pair for encoder weights.
+
+Owns `NetworkConfig` (static, hashable) and the flax.linen module definitions, and small functional
+wrappers around them (`encode`, `critic_heads`, `actor_dist`, `sample_tanh_gaussian`). Nothing here is
+jitted by itself; `rlpd.py` and `policy.py` jit the functions that call these.
+
+Parameter layout (plain nested dicts, what checkpoints store):
+  encoder: {"params": {"image_<key>": {"trunk": ..., "spatial": ..., "bottleneck": ..., "norm": ...},
+                       "proprio": ..., "proprio_norm": ...}}
+  critic heads: the params of one `CriticHead` with a leading ensemble axis E on every leaf (vmapped).
+  actor: {"params": ...} of one `ActorHead`.
+Images arrive as uint8 and are scaled to [0, 1] inside the encoder.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import serialization, struct
+
+Params = Any  # a nested dict of arrays
+
+ENCODERS = ("conv", "resnet10")
+COMPUTE_DTYPES = ("float32", "bfloat16")
+_IMAGENET_MEAN = (0.485, 0.456, 0.406)
+_IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+@dataclasses.dataclass(frozen=True)
+class NetworkConfig:
+    """Static description of the policy/critic networks (hashable; a jit static argument)."""
+
+    image_keys: tuple[str, ...] = ("wrist_1", "wrist_2")
+    action_dim: int = 6
+    encoder: str = "conv"  # "conv" (compact, trained from scratch) | "resnet10"
+    conv_features: tuple[int, ...] = (32, 32, 32, 32)
+    conv_strides: tuple[int, ...] = (2, 2, 2, 2)
+    resnet_width: int = 64
+    freeze_trunk: bool = False  # stop gradients below the spatial embeddings (SERL freezes its ResNet)
+    num_spatial_blocks: int = 8
+    bottleneck_dim: int = 256
+    use_proprio: bool = True
+    proprio_latent_dim: int = 64
+    hidden_dims: tuple[int, ...] = (256, 256)
+    std_min: float = 1e-5
+    std_max: float = 5.0
+    compute_dtype: str = "float32"  # convs and matmuls; params and LayerNorms stay fp32
+
+    @property
+    def dtype(self) -> jnp.dtype:
+        return jnp.bfloat16 if self.compute_dtype == "bfloat16" else jnp.float32
+
+    def to_dict(self) -> dict[str, Any]:
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> NetworkConfig:
+        names = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items() if k in names})
+
+
+# ----------------------------------------------------------------------------------------------
+# Modules.
+
+
+def _mlp_init() -> Any:
+    return nn.initializers.xavier_uniform()  # SERL's default_init
+
+
+class SpatialLearnedEmbeddings(nn.Module):
+    """SERL's pooling: per channel, `num_features` learned spatial weightings summed over H, W."""
+
+    num_features: int = 8
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        b, h, w, c = x.shape
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (h, w, c, self.num_features))
+        out = jnp.einsum("bhwc,hwcf->bcf", x.astype(self.dtype), kernel.astype(self.dtype))
+        return out.reshape(b, c * self.num_features)
+
+
+class ConvTrunk(nn.Module):
+    """Compact from-scratch encoder: 3x3 convs (stride 2 by default) with ReLU."""
+
+    features: tuple[int, ...]
+    strides: tuple[int, ...]
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        for i, (f, s) in enumerate(zip(self.features, self.strides, strict=True)):
+            x = nn.Conv(f, (3, 3), (s, s), padding="SAME", dtype=self.dtype, name=f"conv{i}")(x)
+            x = nn.relu(x)
+        return x
+
+
+class ResNetBlock(nn.Module):
+    features: int
+    strides: int = 1
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        conv = lambda f, k, s, name: nn.Conv(  # noqa: E731
+            f, (k, k), (s, s), padding="SAME", use_bias=False, dtype=self.dtype, name=name
+        )
+        norm = lambda name: nn.GroupNorm(num_groups=4, epsilon=1e-5, dtype=self.dtype, name=name)  # noqa: E731
+        y = nn.relu(norm("norm1")(conv(self.features, 3, self.strides, "conv1")(x)))
+        y = norm("norm2")(conv(self.features, 3, 1, "conv2")(y))
+        if x.shape != y.shape:
+            x = norm("proj_norm")(conv(self.features, 1, self.strides, "proj")(x))
+        return nn.relu(x + y)
+
+
+class ResNet10Trunk(nn.Module):
+    """ResNet-10 (one basic block per stage, GroupNorm as in SERL), ImageNet-normalised input."""
+
+    width: int = 64
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        x = (x - jnp.asarray(_IMAGENET_MEAN, x.dtype)) / jnp.asarray(_IMAGENET_STD, x.dtype)
+        x = nn.Conv(self.width, (7, 7), (2, 2), padding=[(3, 3), (3, 3)], use_bias=False,
+                    dtype=self.dtype, name="conv_init")(x)
+        x = nn.relu(nn.GroupNorm(num_groups=4, epsilon=1e-5, dtype=self.dtype, name="norm_init")(x))
+        x = nn.max_pool(x, (3, 3), (2, 2), padding="SAME")
+        for i in range(4):
+            x = ResNetBlock(self.width * 2**i, 1 if i == 0 else 2, self.dtype, name=f"block{i}")(x)
+        return x
+
+
+class PixelEncoder(nn.Module):
+    """One camera: uint8 (B, H, W, 3) -> trunk -> spatial embeddings -> Dense -> LayerNorm -> tanh."""
+
+    cfg: NetworkConfig
+
+    @nn.compact
+    def __call__(self, images: jax.Array) -> jax.Array:
+        cfg, dt = self.cfg, self.cfg.dtype
+        x = images.astype(dt) / jnp.asarray(255.0, dt)
+        if cfg.encoder == "conv":
+            x = ConvTrunk(cfg.conv_features, cfg.conv_strides, dt, name="trunk")(x)
+        else:
+            x = ResNet10Trunk(cfg.resnet_width, dt, name="trunk")(x)
+        if cfg.freeze_trunk:
+            x = jax.lax.stop_gradient(x)
+        x = SpatialLearnedEmbeddings(cfg.num_spatial_blocks, dt, name="spatial")(x)
+        x = nn.Dense(cfg.bottleneck_dim, dtype=dt, name="bottleneck")(x)
+        x = nn.LayerNorm(name="norm")(x.astype(jnp.float32))
+        return jnp.tanh(x)
+
+
+class ObservationEncoder(nn.Module):
+    """All cameras (one encoder each) plus the proprio branch, concatenated."""
+
+    cfg: NetworkConfig
+
+    @nn.compact
+    def __call__(self, observations: Mapping[str, jax.Array]) -> jax.Array:
+        cfg = self.cfg
+        feats = [PixelEncoder(cfg, name=f"image_{k}")(observations[k]) for k in cfg.image_keys]
+        if cfg.use_proprio:
+            s = nn.Dense(cfg.proprio_latent_dim, kernel_init=_mlp_init(), name="proprio")(
+                observations["state"].astype(jnp.float32)
+            )
+            feats.append(jnp.tanh(nn.LayerNorm(name="proprio_norm")(s)))
+        return jnp.concatenate(feats, axis=-1)
+
+
+class MLP(nn.Module):
+    """Dense -> LayerNorm -> tanh for every hidden layer (SERL's MLP with activate_final)."""
+
+    hidden_dims: tuple[int, ...]
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        for i, h in enumerate(self.hidden_dims):
+            x = nn.Dense(h, kernel_init=_mlp_init(), dtype=self.dtype, name=f"dense{i}")(x)
+            x = jnp.tanh(nn.LayerNorm(name=f"norm{i}")(x.astype(jnp.float32)))
+        return x
+
+
+class CriticHead(nn.Module):
+    """One Q head: [embedding, action] -> MLP -> scalar. Ensembled with jax.vmap over stacked params."""
+
+    cfg: NetworkConfig
+
+    @nn.compact
+    def __call__(self, embedding: jax.Array, actions: jax.Array) -> jax.Array:
+        x = jnp.concatenate([embedding, actions.astype(embedding.dtype)], axis=-1)
+        x = MLP(self.cfg.hidden_dims, self.cfg.dtype, name="mlp")(x)
+        return nn.Dense(1, kernel_init=_mlp_init(), name="out")(x)[..., 0]
+
+
+class ActorHead(nn.Module):
+    """Embedding -> MLP -> (mean, std) of the pre-tanh Gaussian (SERL's "exp" std, clipped)."""
+
+    cfg: NetworkConfig
+
+    @nn.compact
+    def __call__(self, embedding: jax.Array) -> tuple[jax.Array, jax.Array]:
+        cfg = self.cfg
+        x = MLP(cfg.hidden_dims, cfg.dtype, name="mlp")(embedding)
+        mean = nn.Dense(cfg.action_dim, kernel_init=_mlp_init(), name="mean")(x)
+        log_std = nn.Dense(cfg.action_dim, kernel_init=_mlp_init(), name="log_std")(x)
+        std = jnp.clip(jnp.exp(log_std), cfg.std_min, cfg.std_max)
+        return mean, std
+
+
+# ----------------------------------------------------------------------------------------------
+# Functional wrappers.
+
+
+class PolicyParams(struct.PyTreeNode):
+    """Everything the deterministic/stochastic policy needs: encoder + actor params, static config."""
+
+    encoder: Params
+    actor: Params
+    config: NetworkConfig = struct.field(pytree_node=False)
+
+
+def encode(cfg: NetworkConfig, encoder_params: Params, observations: Mapping[str, jax.Array]) -> jax.Array:
+    return ObservationEncoder(cfg).apply(encoder_params, observations)
+
+
+def critic_heads(
+    cfg: NetworkConfig, head_params: Params, embedding: jax.Array, actions: jax.Array
+) -> jax.Array:
+    """Q values (E, B) of every head in `head_params` (leading axis E); one shared embedding."""
+    return jax.vmap(CriticHead(cfg).apply, in_axes=(0, None, None))(head_params, embedding, actions)
+
+
+def actor_dist(cfg: NetworkConfig, actor_params: Params, embedding: jax.Array) -> tuple[jax.Array, jax.Array]:
+    return ActorHead(cfg).apply(actor_params, embedding)
+
+
+def sample_tanh_gaussian(
+    mean: jax.Array, std: jax.Array, rng: jax.Array
+) -> tuple[jax.Array, jax.Array]:
+    """a = tanh(mean + std * eps) and its log-probability (tanh change of variables, stable form)."""
+    u = mean + std * jax.random.normal(rng, mean.shape, mean.dtype)
+    logp_u = -0.5 * ((u - mean) / std) ** 2 - jnp.log(std) - 0.5 * math.log(2 * math.pi)
+    log_det = 2.0 * (math.log(2.0) - u - jax.nn.softplus(-2.0 * u))  # log(1 - tanh(u)^2)
+    return jnp.tanh(u), jnp.sum(logp_u - log_det, axis=-1)
+
+
+def init_params(
+    cfg: NetworkConfig, rng: jax.Array, observations: Mapping[str, jax.Array], num_critics: int
+) -> dict[str, Params]:
+    """Fresh params: {"encoder", "heads" (stacked over num_critics), "actor"}."""
+    k_enc, k_heads, k_actor = jax.random.split(rng, 3)
+    enc = ObservationEncoder(cfg).init(k_enc, observations)
+    emb = encode(cfg, enc, observations)
+    actions = jnp.zeros(emb.shape[:1] + (cfg.action_dim,), jnp.float32)
+    heads = jax.vmap(CriticHead(cfg).init, in_axes=(0, None, None))(
+        jax.random.split(k_heads, num_critics), emb, actions
+    )
+    actor = ActorHead(cfg).init(k_actor, emb)
+    return {"encoder": enc, "heads": heads, "actor": actor}
+
+
+# ----------------------------------------------------------------------------------------------
+# Encoder weights on disk (for the ResNet-10 variant; any flax params tree works).
+
+
+def _flatten(tree: Mapping[str, Any], prefix: str = "") -> dict[str, np.ndarray]:
+    out: dict[str, np.ndarray] = {}
+    for k, v in tree.items():
+        key = f"{prefix}/{k}" if prefix else str(k)
+        if isinstance(v, Mapping):
+            out.update(_flatten(v, key))
+        else:
+            out[key] = np.asarray(v)
+    return out
+
+
+def _unflatten(flat: Mapping[str, np.ndarray]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, v in flat.items():
+        node = out
+        *parents, leaf = key.split("/")
+        for p in parents:
+            node = node.setdefault(p, {})
+        node[leaf] = np.asarray(v)
+    return out
+
+
+def save_params(path: str | os.PathLike, params: Mapping[str, Any]) -> None:
+    """Save a params tree as .npz ("a/b/c" keys) or .msgpack (flax serialization), by extension."""
+    path = os.fspath(path)
+    tree = jax.tree.map(np.asarray, dict(params))
+    if path.endswith(".npz"):
+        with open(path, "wb") as f:
+            np.savez(f, **_flatten(tree))
+    elif path.endswith(".msgpack"):
+        with open(path, "wb") as f:
+            f.write(serialization.msgpack_serialize(tree))
+    else:
+        raise ValueError(f"weights file {path!r}: extension must be .npz or .msgpack")
+
+
+def load_params(path: str | os.PathLike) -> dict[str, Any]:
+    """Inverse of `save_params`; returns a nested dict of numpy arrays."""
+    path = os.fspath(path)
+    if path.endswith(".npz"):
+        with np.load(path) as z:
+            return _unflatten({k: z[k] for k in z.files})
+    if path.endswith(".msgpack"):
+        with open(path, "rb") as f:
+            return serialization.msgpack_restore(f.read())
+    raise ValueError(f"weights file {path!r}: extension must be .npz or .msgpack")
+
+
+def load_trunk_weights(
+    encoder_params: Params, path: str | os.PathLike, image_keys: Sequence[str] | None = None
+) -> Params:
+    """Replace the trunk params of each camera's encoder with a trunk tree loaded from `path`.
+
+    The file holds one trunk's params (e.g. a ResNet-10 `ResNet10Trunk` params dict, optionally under a
+    top-level "params" key). Shapes must match; a mismatch raises ValueError naming the leaf.
+    """
+    loaded = load_params(path)
+    loaded = loaded.get("params", loaded)
+    enc = jax.tree.map(lambda x: x, encoder_params)  # shallow copy of the dict structure
+    keys = image_keys if image_keys is not None else [
+        k[len("image_"):] for k in enc["params"] if k.startswith("image_")
+    ]
+    for k in keys:
+        cur = enc["params"][f"image_{k}"]["trunk"]
+        cur_flat, new_flat = _flatten(cur), _flatten(loaded)
+        if set(cur_flat) != set(new_flat):
+            diff = sorted(set(cur_flat) ^ set(new_flat))[:3]
+            raise ValueError(f"trunk weights in {os.fspath(path)!r} do not match the encoder: keys {diff}")
+        for name, v in cur_flat.items():
+            if v.shape != new_flat[name].shape:
+                raise ValueError(f"trunk weight {name}: shape {new_flat[name].shape} != expected {v.shape}")
+        enc["params"][f"image_{k}"]["trunk"] = jax.tree.map(
+            lambda a, b: jnp.asarray(b, jnp.asarray(a).dtype), cur, _unflatten(new_flat)
+        )
+    return enc

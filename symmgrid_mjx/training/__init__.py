@@ -1,0 +1,1 @@
+"""Training: the jitted loop, checkpoints and metrics."""
