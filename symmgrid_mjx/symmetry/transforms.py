@@ -182,6 +182,7 @@ def translate_state(
     layout: TransitionLayout, state: jnp.ndarray, d_rel: jnp.ndarray, d_base: jnp.ndarray
 ) -> jnp.ndarray:
     """Add the displacement (in each position's own frame) to every declared position."""
+    state = jnp.asarray(state)
     for p in (layout.tcp,) + layout.extra_positions:
         d = d_rel if p.frame == "relative" else d_base
         for axis, i in enumerate((p.x, p.y, p.z)):
@@ -242,6 +243,7 @@ def draw_copies(
     valid = 1. "mask": k uniform, valid = in-box. "resample": k uniform over that transition's in-box
     copies; k = -1 (the untranslated original, valid = 0) where none is.
     """
+    state, next_state, reset_pose = jnp.asarray(state), jnp.asarray(next_state), jnp.asarray(reset_pose)
     batch = state.shape[:-1]
     n = config.num_copies
     if config.out_of_box == "keep":
@@ -275,12 +277,14 @@ def apply_copy(
     """Copy k of (obs, next_obs): positions translated, exocentric images warped, same k for both.
 
     Leading axes of every leaf must match k's shape; k = -1 means the untranslated original. Keys not
-    declared in the layout pass through unchanged. K = 1 returns the inputs unchanged (a plain buffer).
+    declared in the layout pass through unchanged; declared image keys may be absent. K = 1 returns
+    the inputs unchanged (a plain buffer).
     """
     obs, next_obs = dict(obs), dict(next_obs)
     if config.K == 1:
         return obs, next_obs
     tab = _tables(config, layout)
+    k, reset_pose = jnp.asarray(k), jnp.asarray(reset_pose)
     kk = jnp.clip(k, 0, config.num_copies - 1)
     orig = (k < 0)[..., None]
     t = jnp.where(orig, 0.0, jnp.asarray(tab["t"])[kk])
@@ -289,12 +293,15 @@ def apply_copy(
     obs[sk] = translate_state(layout, obs[sk], d_rel, d_base)
     next_obs[sk] = translate_state(layout, next_obs[sk], d_rel, d_base)
     for key in layout.exo_keys:
+        if key not in obs:  # a state-only call (e.g. tests, box checks)
+            continue
         if config.frame == "base":
             table = jnp.asarray(tab["hinv/" + key])
             hinv = jnp.where(orig[..., None], jnp.eye(3, dtype=jnp.float32), table[kk])
         else:
             hinv = inverse_shift_homographies(layout.homography(key), d_base[..., :2])
-        both = jnp.stack([obs[key], next_obs[key]], 0)  # one warp call for obs and next_obs
+        # one warp call for obs and next_obs
+        both = jnp.stack([jnp.asarray(obs[key]), jnp.asarray(next_obs[key])], 0)
         warped = warp_images(both, jnp.broadcast_to(hinv, (2,) + hinv.shape))
         obs[key], next_obs[key] = warped[0], warped[1]
     return obs, next_obs

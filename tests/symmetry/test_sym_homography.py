@@ -159,7 +159,8 @@ def test_warp_matches_cv2_warpperspective_and_remap_within_2_levels():
     for i in range(24):
         imgs.append(_smooth(rng, h, w) if i % 2 else rng.integers(0, 256, (h, w, 3), dtype=np.uint8))
         hs.append(_random_h(rng, w, h))
-    ours = np.asarray(jax.jit(warp_images)(jnp.asarray(np.stack(imgs)), jnp.asarray(np.stack(hs), jnp.float32)))
+    hs32 = jnp.asarray(np.stack(hs), jnp.float32)
+    ours = np.asarray(jax.jit(warp_images)(jnp.asarray(np.stack(imgs)), hs32))
     vv, uu = np.mgrid[0:h, 0:w].astype(np.float64)
     worst = 0
     for img, hm, o in zip(imgs, hs, ours, strict=True):
