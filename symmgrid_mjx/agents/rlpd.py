@@ -261,7 +261,7 @@ def _critic_step(agent: RLPDAgent, batch: Batch, key: jax.Array) -> tuple[RLPDAg
     critic = optax.apply_updates(agent.critic, updates)
     target_critic = optax.incremental_update(critic, agent.target_critic, cfg.tau)
     info = {"critic_loss": loss, "q": qs.mean(), "target_q": tinfo["target_q"],
-            "critic_grad_norm": optax.global_norm(grads)}
+            "critic_grad_norm": optax.tree.norm(grads)}
     agent = agent.replace(critic=critic, target_critic=target_critic, critic_opt=opt, step=agent.step + 1)
     return agent, info
 
