@@ -128,9 +128,25 @@ def restore_checkpoint(path: str | os.PathLike, target: Any) -> tuple[Any, dict[
     `path`: a ckpt_* dir or a run dir (latest checkpoint). Static fields (e.g. the AgentConfig) come from
     `target`, so build it with the run's resolved config."""
     ck = resolve_checkpoint(path)
-    restore_args = ocp.checkpoint_utils.construct_restore_args(target)
+    restore_args = jax.tree.map(_restore_args, target)
     state = _checkpointer().restore(ck / "state", item=target, restore_args=restore_args)
+    state = jax.tree.map(_like, target, state)
     return state, read_meta(ck)
+
+
+def _restore_args(x: Any) -> ocp.RestoreArgs:
+    if isinstance(x, jax.Array):
+        return ocp.ArrayRestoreArgs(sharding=x.sharding, global_shape=x.shape, dtype=x.dtype)
+    if isinstance(x, np.ndarray | np.generic):
+        return ocp.RestoreArgs(restore_type=np.ndarray, dtype=x.dtype)
+    return ocp.RestoreArgs(restore_type=type(x))  # Python scalars, str
+
+
+def _like(target: Any, value: Any) -> Any:
+    """Give restored leaves the target leaf's kind (a NumPy scalar stays a NumPy scalar)."""
+    if isinstance(target, np.generic):
+        return target.dtype.type(np.asarray(value))
+    return value
 
 
 def restore_policy(
