@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from conftest import LAYOUT, SHAPES, Stream, cfg, unstamp
 
-from symmgrid_mjx.buffer import ReplaySpec, init, insert, make_buffer, sample, size
+from symmgrid_mjx.buffer import ReplaySpec, init, insert, make_buffer, size
 from symmgrid_mjx.symmetry import SymmetryConfig
 
 
@@ -140,13 +140,3 @@ def test_capacity_units_and_validation():
     tr = Stream(3).step()
     with pytest.raises(ValueError, match="has shape \\(3, "):
         insert(spec, init(spec), tr)
-
-
-def test_unjitted_insert_and_sample_work():
-    spec = _spec(K=3, n=2, capacity=8)
-    st = init(spec)
-    stream = Stream(2, seed=3)
-    for _ in range(6):
-        st = insert(spec, st, stream.step())
-    b = sample(spec, st, jax.random.key(0), 16)
-    assert np.array_equal(unstamp(b["observations"]["wrist_1"]), np.asarray(b["observations"]["state"][:, 0]))

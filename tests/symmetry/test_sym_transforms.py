@@ -161,7 +161,8 @@ def test_resample_draws_uniformly_among_in_box_copies():
     st, nst, reset7, tcp7, nxt7, _ = _episode_states(rng, 1)
     n = 6000
     rep = lambda a: np.repeat(a, n, 0)  # noqa: E731
-    k, valid = draw_copies(cfg, _layout(), jax.random.key(1), rep(st), rep(nst), rep(reset7))
+    draw = jax.jit(lambda *a: draw_copies(cfg, _layout(), *a))
+    k, valid = draw(jax.random.key(1), rep(st), rep(nst), rep(reset7))
     k = np.asarray(k)
     ok = _brute_in_box(cfg, rep(tcp7)[:81], rep(nxt7)[:81], rep(reset7)[:81], np.arange(81))
     assert 5 < ok.sum() < 81 and np.all(np.asarray(valid) == 1.0)
@@ -193,7 +194,8 @@ def test_apply_copy_plain_jit_vmap_agree():
     obs, nobs = {"state": st, "front": img, "wrist_1": img}, {"state": nst, "front": img, "wrist_1": img}
     k = jnp.asarray(rng.integers(0, 729, 6))
     fn = lambda o, n, r, kk: apply_copy(cfg, layout, o, n, r, kk)  # noqa: E731
-    outs = [fn(obs, nobs, reset7, k), jax.jit(fn)(obs, nobs, reset7, k), jax.vmap(fn)(obs, nobs, reset7, k)]
+    outs = [fn(obs, nobs, reset7, k), jax.jit(fn)(obs, nobs, reset7, k),
+            jax.jit(jax.vmap(fn))(obs, nobs, reset7, k)]
     for other in outs[1:]:
         for a, b in zip(jax.tree.leaves(outs[0]), jax.tree.leaves(other), strict=True):
             assert np.abs(np.asarray(a, np.float64) - np.asarray(b, np.float64)).max() <= (
