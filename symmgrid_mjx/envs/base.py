@@ -4,10 +4,11 @@ Owns: `EnvConfig` (frozen, validated), the shared arm/controller/camera/gripper 
 uses, and the observation exactly as SERL's policy sees it (`state` (19,) + uint8 images). A task
 (`envs/tasks/`) adds its scene, reward, privileged info and object resets.
 
-Jitted: `Env.reset`, `Env.step` (pure, single world; physics through `mjx.step`, cameras through
-`mjx.render`, which must run under `vmap` with exactly `num_worlds` worlds: the render context is
-built for that many) and `BatchedEnv.reset`/`BatchedEnv.step` (vmapped, auto-reset). Model ids are
-cached as NumPy in the constructor.
+Pure and jittable: `Env.reset`, `Env.step` (single world, physics through `mjx.step`, `state` obs);
+`Env.render_batch` renders every world's cameras in one `mjx.render` call (the render context is
+built for exactly `num_worlds` worlds). `BatchedEnv.reset`/`BatchedEnv.step` are jitted: vmapped
+physics, then the batched render, in one XLA program. Model ids are cached as NumPy in the
+constructor. brax's own wrappers work on `Env` (state observations); pixels come via `BatchedEnv`.
 
 Auto-reset is delayed by one step: the step that ends an episode returns its true final observation;
 the next `BatchedEnv.step` resets that world instead of stepping it (one render per step, never
@@ -150,10 +151,8 @@ class Env(BraxEnv):
             from mujoco.mjx.warp import render_context as _wrc
 
             wrc = _wrc.get(self._rc.pytree())
-            # The context packs the active cameras in model order.
-            order = sorted(self._cam_ids)
-            adr = wrc.rgb_adr.numpy()
-            self._rgb_adr = [int(adr[order.index(c)]) for c in self._cam_ids]
+            # The context packs the active cameras in `cam_active` order (checked against mujoco.Renderer).
+            self._rgb_adr = [int(a) for a in wrc.rgb_adr.numpy()[: len(self.cameras)]]
         # Nominal reset joint configuration (host, once): IK seed and nullspace target.
         p = self.params
         self._reset_pose7 = np.asarray(serl.pose6_to_pose7(jnp.asarray(p.reset_pose, jnp.float32)))
@@ -209,7 +208,7 @@ class Env(BraxEnv):
         k_pose, k_obj = jax.random.split(rng)
         pose6 = self._sample_reset_pose6(k_pose)
         pose7 = serl.pose6_to_pose7(pose6)
-        q = fr3.ik(pose7[:3], serl.quat_xyzw_to_mat(pose7[3:]), jnp.asarray(self.q_reset), iters=40)
+        q = fr3.ik(pose7[:3], serl.quat_xyzw_to_mat(pose7[3:]), jnp.asarray(self.q_reset), iters=15)
         qpos = jnp.asarray(self.mj_model.qpos0, jnp.float32).at[self.ids.arm_qpos].set(q)
         qpos = qpos.at[self.ids.finger_qpos].set(self.task.finger_opening())
         qpos = self.task.reset_objects(k_obj, qpos)
@@ -274,7 +273,11 @@ class Env(BraxEnv):
         q, dq = self._arm(d)
         return fr3.tcp_jacobian(q) @ dq
 
-    def _render(self, d: mjx.Data) -> tuple[mjx.Data, dict[str, jnp.ndarray]]:
+    def render_batch(self, d: mjx.Data) -> tuple[mjx.Data, dict[str, jnp.ndarray]]:
+        """All worlds' cameras in one `mjx.render` call: {camera: (N, H, W, 3) uint8}.
+
+        `d` carries a leading world axis of exactly `num_worlds` (the render context's size).
+        """
         if not self.cameras:
             return d, {}
         rc = self._rc.pytree()
@@ -285,7 +288,7 @@ class Env(BraxEnv):
         for name, adr in zip(self.cameras, self._rgb_adr, strict=True):
             packed = jax.lax.dynamic_slice_in_dim(rgb, adr, res * res, axis=rgb.ndim - 1)
             chans = [(packed >> s) & 0xFF for s in (16, 8, 0)]  # packed ABGR -> R, G, B
-            images[name] = jnp.stack(chans, -1).astype(jnp.uint8).reshape(res, res, 3)
+            images[name] = jnp.stack(chans, -1).astype(jnp.uint8).reshape(rgb.shape[:-1] + (res, res, 3))
         return d, images
 
     def _observe(self, d: mjx.Data, info: dict[str, Any]) -> tuple[mjx.Data, dict, jnp.ndarray, jnp.ndarray, dict]:
@@ -294,8 +297,7 @@ class Env(BraxEnv):
         force, torque = self._wrench(d)
         opening = d.qpos[self.ids.finger_qpos].sum() / (2 * fr3.FINGER_MAX)
         state = serl.flat_state(tcp, self._tcp_vel(d), force, torque, opening, info["reset_pose"])
-        d, images = self._render(d)
-        obs = {"state": state, **images}
+        obs = {"state": state}
         terms = self.task.reward(d, tcp, info)
         success = terms["success"]
         reward = sum(terms.values())
@@ -339,13 +341,22 @@ class BatchedEnv:
     def __init__(self, env: Env) -> None:
         self.env = env
         self.num_worlds = env.num_worlds
+        self.trace_count = 0
         self.reset = jax.jit(self._reset)
         self.step = jax.jit(self._step, donate_argnums=(0,))
 
+    def _with_images(self, state: State) -> State:
+        d, images = self.env.render_batch(state.pipeline_state)
+        return state.replace(pipeline_state=d, obs={**state.obs, **images})
+
     def _reset(self, rng: jax.Array) -> State:
-        return jax.vmap(self.env.reset)(jax.random.split(rng, self.num_worlds))
+        self.trace_count += 1
+        state = jax.vmap(self.env.reset)(jax.random.split(rng, self.num_worlds))
+        return self._with_images(state)
 
     def _step(self, state: State, action: jax.Array, rng: jax.Array) -> State:
+        self.trace_count += 1  # Python side effect: runs once per trace, so tests can count them
         keys = jax.random.split(rng, self.num_worlds)
-        return jax.vmap(self.env.step_or_reset)(state, action, keys)
+        state = state.replace(obs={"state": state.obs["state"]})
+        return self._with_images(jax.vmap(self.env.step_or_reset)(state, action, keys))
 

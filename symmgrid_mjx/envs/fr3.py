@@ -160,7 +160,7 @@ def rot_error(r: jnp.ndarray, r_des: jnp.ndarray) -> jnp.ndarray:
 
 
 def ik(
-    pos: jnp.ndarray, rot: jnp.ndarray, q0: jnp.ndarray | None = None, iters: int = 60, damping: float = 1e-3
+    pos: jnp.ndarray, rot: jnp.ndarray, q0: jnp.ndarray | None = None, iters: int = 60, damping: float = 1e-5
 ) -> jnp.ndarray:
     """Damped least squares IK for the TCP, with a pull towards `q0` in the nullspace; jittable."""
     q0 = jnp.asarray(Q_HOME, jnp.float32) if q0 is None else q0
@@ -172,8 +172,8 @@ def ik(
         j = tcp_jacobian(q)
         jjt = j @ j.T + damping * jnp.eye(6)
         jpinv = j.T @ jnp.linalg.solve(jjt, jnp.eye(6))
-        dq = jpinv @ err + 0.1 * (jnp.eye(7) - jpinv @ j) @ (q0 - q)
-        return jnp.clip(q + dq, lo, hi), None
+        dq = jpinv @ err + 0.05 * (jnp.eye(7) - jpinv @ j) @ (q0 - q)
+        return jnp.clip(q + jnp.clip(dq, -0.5, 0.5), lo, hi), None
 
     q, _ = jax.lax.scan(body, q0, None, length=iters)
     return q

@@ -34,7 +34,7 @@ def get_task(name: str) -> TaskRecord:
     recs = _records()
     if name not in recs:
         known = ", ".join(sorted(recs))
-        hint = " (cable_route and object_relocation are specified but not simulated yet)" if (
+        hint = " (specified in serl.py but not simulated yet)" if (
             name in serl.TASK_PARAMS) else ""
         raise ValueError(f"unknown or unsimulated task {name!r}{hint}; allowed: {known}")
     return recs[name]

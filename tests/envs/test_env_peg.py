@@ -162,7 +162,7 @@ def test_bad_configs_give_one_line_errors(kwargs, match):
 
 
 def test_unsimulated_task_and_bad_world_count():
-    with pytest.raises(ValueError, match="not simulated yet; allowed: peg_insert"):
+    with pytest.raises(ValueError, match=r"not simulated yet\); allowed: peg_insert"):
         get_task("cable_route")
     with pytest.raises(ValueError, match="num_worlds=0 is invalid"):
         make_env(EnvConfig(cameras=()), num_worlds=0)
