@@ -14,6 +14,10 @@ the true final frame stays and the reset obs goes to f + 2. A transition stores 
 index f of its obs frame; next_obs is always frame f + 1. It is valid while frame f is among the last
 F written; the lane's oldest valid transition is tracked at insert, so no stale frame is ever sampled,
 however short the episodes (they then shorten the lane's usable length instead; see `size`).
+
+An optional `valid` field (N,) marks transitions never to be sampled, e.g. the reset step of an env
+with delayed auto-reset (`envs.BatchedEnv`): they keep the frame stream intact but are skipped by
+`sample`, which draws 2x candidates and keeps the first valid ones (uniform over valid transitions).
 """
 
 from __future__ import annotations
@@ -97,7 +101,7 @@ class ReplaySpec:
         """Storage bytes per real transition (frames included); does not depend on K."""
         per_lane = self.frame_capacity * sum(
             math.prod(s) * np.dtype(d).itemsize for _, s, d in self.image_shapes)
-        per_slot = 4 * (2 * self.state_dim + self.action_dim + 2 + 7) + 1 + 4  # + dones + frame index
+        per_slot = 4 * (2 * self.state_dim + self.action_dim + 2 + 7) + 2 + 4  # + dones, valid, frame index
         return per_slot + per_lane / self.lane_capacity
 
 
@@ -112,6 +116,7 @@ class ReplayState(NamedTuple):
     dones: jnp.ndarray
     reset_pose: jnp.ndarray
     obs_frame: jnp.ndarray  # absolute frame index of the obs frame; next_obs is obs_frame + 1
+    valid: jnp.ndarray  # (N, L) bool: samplable
     frames: dict[str, jnp.ndarray]
     t: jnp.ndarray  # () transitions inserted per lane
     frame_next: jnp.ndarray  # (N,) absolute index of the next obs frame to write
@@ -125,6 +130,7 @@ def init(spec: ReplaySpec) -> ReplayState:
     return ReplayState(
         state=z(spec.state_dim), next_state=z(spec.state_dim), actions=z(spec.action_dim),
         rewards=z(), masks=z(), dones=z(dt=jnp.bool_), reset_pose=z(7), obs_frame=z(dt=jnp.int32),
+        valid=z(dt=jnp.bool_),
         frames={k: jnp.zeros((n, f) + s, d) for k, s, d in spec.image_shapes},
         t=jnp.zeros((), jnp.int32), frame_next=jnp.zeros((n,), jnp.int32), oldest=jnp.zeros((n,), jnp.int32),
     )
@@ -181,7 +187,8 @@ def insert(spec: ReplaySpec, state: ReplayState, transition: Mapping[str, Any]) 
         state=put(state.state, obs[sk]), next_state=put(state.next_state, nxt[sk]),
         actions=put(state.actions, transition["actions"]), rewards=put(state.rewards, transition["rewards"]),
         masks=put(state.masks, transition["masks"]), dones=put(state.dones, dones),
-        reset_pose=put(state.reset_pose, transition["reset_pose"]), obs_frame=obs_frame, frames=frames,
+        reset_pose=put(state.reset_pose, transition["reset_pose"]), obs_frame=obs_frame,
+        valid=put(state.valid, transition.get("valid", jnp.ones((n,), jnp.bool_))), frames=frames,
         t=t, frame_next=f0 + 1 + dones.astype(jnp.int32), oldest=oldest,
     )
 
@@ -217,10 +224,14 @@ _insert_sequence_jit = jax.jit(insert_sequence, static_argnums=0, donate_argnums
 def _gather(spec: ReplaySpec, state: ReplayState, key: jax.Array, batch_size: int) -> tuple[Batch, ...]:
     lane_n = state.t - state.oldest  # valid transitions per lane (a contiguous newest suffix)
     cum = jnp.cumsum(lane_n)
-    u = jax.random.randint(key, (batch_size,), 0, jnp.maximum(cum[-1], 1))
+    n_cand = 2 * batch_size  # candidates; the first `batch_size` samplable ones are kept
+    u = jax.random.randint(key, (n_cand,), 0, jnp.maximum(cum[-1], 1))
     w = jnp.searchsorted(cum, u, side="right").astype(jnp.int32)
-    j = state.t - 1 - (u - (cum[w] - lane_n[w]))  # absolute transition index, uniform over valid ones
+    j = state.t - 1 - (u - (cum[w] - lane_n[w]))  # absolute transition index, uniform over stored ones
     slot = j % spec.lane_capacity
+    ok = state.valid[w, slot]
+    keep = jnp.argsort(~ok, stable=True)[:batch_size]  # i.i.d. candidates: first valid ones stay uniform
+    w, slot, ok = w[keep], slot[keep], ok[keep]
     f0 = state.obs_frame[w, slot]
     sk, fc = spec.layout.state_key, spec.frame_capacity
     obs = {sk: state.state[w, slot], **{k: state.frames[k][w, f0 % fc] for k, _, _ in spec.image_shapes}}
@@ -228,7 +239,7 @@ def _gather(spec: ReplaySpec, state: ReplayState, key: jax.Array, batch_size: in
            **{k: state.frames[k][w, (f0 + 1) % fc] for k, _, _ in spec.image_shapes}}
     rest = {"actions": state.actions[w, slot], "rewards": state.rewards[w, slot],
             "masks": state.masks[w, slot]}
-    return obs, nxt, rest, state.reset_pose[w, slot]
+    return obs, nxt, rest, state.reset_pose[w, slot], ok
 
 
 def sample(spec: ReplaySpec, state: ReplayState, key: jax.Array, batch_size: int) -> Batch:
@@ -236,9 +247,10 @@ def sample(spec: ReplaySpec, state: ReplayState, key: jax.Array, batch_size: int
     masks, next_observations, copy_index, copy_valid}. batch_size is static. The buffer must be
     non-empty. copy_valid is 1.0 unless the config's out_of_box is "mask"/"resample" (see draw_copies)."""
     k_idx, k_copy = jax.random.split(key)
-    obs, nxt, rest, reset_pose = _gather(spec, state, k_idx, batch_size)
+    obs, nxt, rest, reset_pose, ok = _gather(spec, state, k_idx, batch_size)
     sk = spec.layout.state_key
     k, valid = draw_copies(spec.symmetry, spec.layout, k_copy, obs[sk], nxt[sk], reset_pose)
+    valid = valid * ok.astype(valid.dtype)  # 0 only if < batch_size of 2x candidates were samplable
     obs, nxt = apply_copy(spec.symmetry, spec.layout, obs, nxt, reset_pose, k)
     return {"observations": obs, **rest, "next_observations": nxt, "copy_index": k, "copy_valid": valid}
 

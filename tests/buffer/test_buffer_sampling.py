@@ -226,3 +226,24 @@ def test_sample_mixed_half_and_half():
         sample_mixed(spec_on, on, spec_demo, demo, jax.random.key(0), 256, 0.0)
     with pytest.raises(ValueError, match="num_worlds=1"):
         insert_episodes(spec_on, on, eps)
+
+
+def test_invalid_transitions_are_never_sampled_and_the_rest_stay_uniform():
+    """Delayed auto-reset inserts a reset-step transition that must never be drawn (`valid`=0)."""
+    spec = ReplaySpec.create(LAYOUT, cfg(1), 4, 64, SHAPES, 6)
+    fns = make_buffer(spec)
+    st = fns.init()
+    stream = Stream(4, seed=3, max_len=6)
+    rng = np.random.default_rng(0)
+    invalid_ids = set()
+    for _ in range(40):
+        tr = stream.step()
+        valid = rng.random(4) > 0.3
+        invalid_ids |= set(tr["observations"]["state"][~valid, 0].astype(int).tolist())
+        st = fns.insert(st, {**tr, "valid": valid})
+    ids = np.concatenate([np.asarray(fns.sample(st, jax.random.key(i), 128)["observations"]["state"][:, 0])
+                          for i in range(30)]).astype(int)
+    assert not set(ids.tolist()) & invalid_ids
+    counts = np.bincount(ids)
+    counts = counts[counts > 0]
+    assert stats.chisquare(counts).pvalue > 1e-3
