@@ -1,0 +1,177 @@
+"""Env-steps/s of the batched peg-insertion sim: physics only, and physics + 2 cameras.
+
+One env-step = one 10 Hz policy step with all its physics substeps (20 x 5 ms), the impedance
+controller on every substep, the SERL observation, and (with cameras) wrist_1 + wrist_2 rendered by
+`mjx.render`. Actions are random in [-1, 1] so the arm moves. Compile time is reported apart.
+
+Baseline in the same run: the same scene stepped with plain CPU MuJoCo (`mujoco.mj_step`), one world
+in a Python loop, with a NumPy joint-space PD + bias controller (cheaper than ours, so it flatters
+the baseline), without and with `mujoco.Renderer` for the two cameras.
+
+    python benchmarks/env_throughput.py --worlds 16,64 --res 64,128 --device-tag cpu
+Writes benchmarks/results/env_throughput_<device-tag>.json (atomically).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import platform
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+RESULTS = Path(__file__).resolve().parent / "results"
+
+
+def _device_name() -> str:
+    d = jax.devices()[0]
+    return d.device_kind if d.platform != "cpu" else f"cpu ({os.cpu_count()} cores, {platform.processor() or 'x86'})"
+
+
+def bench_mjx(nworld: int, cameras: tuple[str, ...], res: int, steps: int) -> dict:
+    from symmgrid_mjx.envs import BatchedEnv, EnvConfig, make_env
+
+    t0 = time.perf_counter()
+    env = make_env(EnvConfig(task="peg_insert", image_size=res or 128, cameras=cameras), num_worlds=nworld)
+    be = BatchedEnv(env)
+    key = jax.random.PRNGKey(0)
+    s = be.reset(key)
+    acts = jax.random.uniform(key, (8, nworld, env.action_size), minval=-1.0, maxval=1.0)
+    s = be.step(s, acts[0], key)
+    jax.block_until_ready(s.obs["state"])
+    compile_s = time.perf_counter() - t0
+    for i in range(3):  # warm-up
+        s = be.step(s, acts[i % 8], key)
+    jax.block_until_ready(s.obs["state"])
+    t0 = time.perf_counter()
+    for i in range(steps):
+        s = be.step(s, acts[i % 8], jax.random.fold_in(key, i))
+    jax.block_until_ready((s.obs, s.reward))
+    dt = time.perf_counter() - t0
+    return {
+        "impl": "mjx-warp",
+        "nworld": nworld,
+        "cameras": len(cameras),
+        "resolution": res if cameras else 0,
+        "env_steps_per_s": nworld * steps / dt,
+        "compile_s": compile_s,
+        "steps_timed": steps,
+    }
+
+
+def bench_cpu_mujoco(render: bool, res: int, steps: int) -> dict:
+    import mujoco
+
+    from symmgrid_mjx.envs import fr3
+
+    m = fr3.compile_scene("peg_insert", "peg_insert_tool")
+    d = mujoco.MjData(m)
+    env_q = None
+    try:
+        from symmgrid_mjx.envs import EnvConfig, make_env
+
+        env_q = make_env(EnvConfig(cameras=()), num_worlds=1).q_reset
+    except Exception:  # noqa: BLE001 - the baseline still runs from home
+        env_q = np.array(fr3.Q_HOME)
+    d.qpos[:7] = env_q
+    d.qpos[7:9] = 0.01
+    mujoco.mj_forward(m, d)
+    renderer = mujoco.Renderer(m, res, res) if render else None
+    rng = np.random.default_rng(0)
+    kp, kd = 200.0, 20.0
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        q_target = env_q + rng.uniform(-0.02, 0.02, 7)
+        for _ in range(20):
+            d.ctrl[:7] = kp * (q_target - d.qpos[:7]) - kd * d.qvel[:7] + d.qfrc_bias[:7]
+            mujoco.mj_step(m, d)
+        if renderer is not None:
+            for cam in ("wrist_1", "wrist_2"):
+                renderer.update_scene(d, camera=cam)
+                renderer.render()
+    dt = time.perf_counter() - t0
+    return {
+        "impl": "mujoco-cpu-1world",
+        "nworld": 1,
+        "cameras": 2 if render else 0,
+        "resolution": res if render else 0,
+        "env_steps_per_s": steps / dt,
+        "compile_s": 0.0,
+        "steps_timed": steps,
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--worlds", default="16,64", help="comma-separated world counts")
+    ap.add_argument("--res", default="64,128", help="comma-separated camera resolutions")
+    ap.add_argument("--steps", type=int, default=10, help="timed env steps per row")
+    ap.add_argument("--baseline-steps", type=int, default=50)
+    ap.add_argument("--skip-physics-only", action="store_true")
+    ap.add_argument("--device-tag", default=None, help="file suffix; default from the JAX device")
+    ap.add_argument("--gl", default=None, help="MUJOCO_GL for the baseline renderer (osmesa/egl)")
+    args = ap.parse_args()
+    if args.gl:
+        os.environ["MUJOCO_GL"] = args.gl
+    os.environ.setdefault("MUJOCO_GL", "egl" if jax.devices()[0].platform == "gpu" else "osmesa")
+    try:
+        import warp as wp
+
+        wp.config.quiet = True
+    except ImportError:
+        pass
+    worlds = [int(w) for w in args.worlds.split(",")]
+    resolutions = [int(r) for r in args.res.split(",")]
+    tag = args.device_tag or jax.devices()[0].platform
+    rows = []
+    out = RESULTS / f"env_throughput_{tag}.json"
+    RESULTS.mkdir(parents=True, exist_ok=True)
+
+    def flush() -> None:
+        doc = {
+            "benchmark": "env_throughput",
+            "device": _device_name(),
+            "date": datetime.date.today().isoformat(),
+            "jax": jax.__version__,
+            "task": "peg_insert",
+            "substeps": 20,
+            "physics_dt": 0.005,
+            "rows": rows,
+        }
+        base = [r for r in rows if r["impl"] == "mujoco-cpu-1world"]
+        for r in rows:
+            ref = [b for b in base if "env_steps_per_s" in b and b["cameras"] == r["cameras"]
+                   and b["resolution"] == r["resolution"]]
+            if ref and r["impl"] != "mujoco-cpu-1world":
+                r["ratio_vs_cpu_mujoco"] = r["env_steps_per_s"] / ref[0]["env_steps_per_s"]
+        tmp = out.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(doc, indent=2))
+        os.replace(tmp, out)
+
+    rows.append(bench_cpu_mujoco(False, 0, args.baseline_steps))
+    for res in resolutions:
+        try:
+            rows.append(bench_cpu_mujoco(True, res, max(5, args.baseline_steps // 5)))
+        except Exception as e:  # noqa: BLE001 - no GL on this host: say so in the JSON
+            rows.append({"impl": "mujoco-cpu-1world", "cameras": 2, "resolution": res, "error": str(e)[:200]})
+    flush()
+    for n in worlds:
+        if not args.skip_physics_only:
+            rows.append(bench_mjx(n, (), 0, args.steps))
+            print(rows[-1], flush=True)
+            flush()
+        for res in resolutions:
+            rows.append(bench_mjx(n, ("wrist_1", "wrist_2"), res, args.steps))
+            print(rows[-1], flush=True)
+            flush()
+    flush()
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()

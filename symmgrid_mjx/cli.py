@@ -1,0 +1,165 @@
+"""Command line: `python -m symmgrid_mjx {train,demos,rollout,fake-robot,deploy} ...`.
+
+Owns argument parsing and the one-line error contract: bad input exits 2 with `error: ...` naming
+the bad value and what is allowed, never a traceback. Each subcommand hands off to one library call.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+
+class CliError(Exception):
+    """A user-facing error: printed as one line, exit code 2."""
+
+
+def _positive_int(name: str):
+    def parse(v: str) -> int:
+        try:
+            i = int(v)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name}={v!r} is invalid; allowed: a positive integer") from None
+        if i < 1:
+            raise argparse.ArgumentTypeError(f"{name}={v!r} is invalid; allowed: a positive integer")
+        return i
+
+    return parse
+
+
+def _quiet_warp() -> None:
+    try:
+        import warp as wp
+
+        wp.config.quiet = True
+    except ImportError:
+        pass
+
+
+def _env_config(args: argparse.Namespace, cameras=None):
+    from symmgrid_mjx.envs import EnvConfig, get_task
+
+    get_task(args.task)  # unknown/unsimulated task: a clear error before any compile
+    return EnvConfig(task=args.task, image_size=args.image_size, cameras=cameras)
+
+
+def cmd_rollout(args: argparse.Namespace) -> None:
+    """Scripted expert in N batched worlds: a PNG contact sheet of every camera and a GIF."""
+    import jax
+    import numpy as np
+
+    from symmgrid_mjx.envs import BatchedEnv, get_task, make_env
+    from symmgrid_mjx.render import media
+
+    _quiet_warp()
+    cfg = _env_config(args)
+    rec = get_task(args.task)
+    env = make_env(cfg, args.worlds)
+    be = BatchedEnv(env)
+    expert = jax.jit(jax.vmap(lambda info, k: rec.expert(info, k, 0.0)))
+    key = jax.random.PRNGKey(args.seed)
+    s = be.reset(key)
+    cams = list(env.cameras)
+    clip, sheet_rows, successes = [], [], np.zeros(args.worlds, bool)
+    from tqdm.auto import tqdm
+
+    for t in tqdm(range(args.steps), desc="rollout"):
+        key, ka, ks = jax.random.split(key, 3)
+        s = be.step(s, expert(s.info, jax.random.split(ka, args.worlds)), ks)
+        obs = jax.device_get(s.obs)
+        successes |= np.asarray(s.metrics["success"]) > 0
+        clip.append(media.tile([{c: obs[c][0] for c in cams}], cams))
+        if t in (0, args.steps // 3, 2 * args.steps // 3, args.steps - 1):  # a row per moment
+            sheet_rows.append({f"{w}/{c}": obs[c][w] for w in range(min(4, args.worlds)) for c in cams})
+    out = Path(args.out)
+    cols = [f"{w}/{c}" for w in range(min(4, args.worlds)) for c in cams]
+    media.write_png(out / "contact_sheet.png", media.tile(sheet_rows, cols))
+    media.write_gif(out / "rollout.gif", clip, fps=10)
+    print(f"{int(successes.sum())}/{args.worlds} worlds succeeded within {args.steps} steps; "
+          f"wrote {out / 'contact_sheet.png'} and {out / 'rollout.gif'}")
+
+
+def cmd_demos(args: argparse.Namespace) -> None:
+    from symmgrid_mjx.envs.demos import collect_demos, save_demos
+
+    _quiet_warp()
+    cfg = _env_config(args)
+    eps, stats = collect_demos(cfg, args.episodes, seed=args.seed, num_worlds=args.worlds)
+    meta = {"task": args.task, "image_size": args.image_size, "seed": args.seed, "expert": "scripted", **stats}
+    path = save_demos(args.out, eps, meta)
+    print(f"wrote {len(eps)} demos ({stats['successes']}/{stats['attempts']} expert successes) to {path}")
+
+
+def cmd_train(args: argparse.Namespace) -> None:
+    from symmgrid_mjx.training import loop
+
+    _quiet_warp()
+    loop.main(args)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m symmgrid_mjx", description="SymmGrid RLPD on MJX FR3 tasks")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    def common(sp: argparse.ArgumentParser, image_size: int = 128) -> None:
+        sp.add_argument("--task", default="peg_insert", help="task name (see envs.registry)")
+        sp.add_argument("--image-size", type=_positive_int("--image-size"), default=image_size)
+        sp.add_argument("--seed", type=int, default=0)
+
+    r = sub.add_parser("rollout", help="scripted expert in N worlds -> contact sheet PNG + GIF")
+    common(r, 64)
+    r.add_argument("--worlds", type=_positive_int("--worlds"), default=8)
+    r.add_argument("--steps", type=_positive_int("--steps"), default=60)
+    r.add_argument("--out", default="runs/rollout")
+    r.set_defaults(fn=cmd_rollout)
+
+    d = sub.add_parser("demos", help="collect scripted demos into a versioned .npz")
+    common(d)
+    d.add_argument("--episodes", type=_positive_int("--episodes"), default=None, help="default: the task's")
+    d.add_argument("--worlds", type=_positive_int("--worlds"), default=8)
+    d.add_argument("--out", default="demos/peg_insert.npz")
+    d.set_defaults(fn=cmd_demos)
+
+    t = sub.add_parser("train", help="train RLPD (+SymmGrid) from pixels in the batched sim")
+    try:
+        from symmgrid_mjx.training.config import add_train_args
+    except ImportError:  # the training loop is not built yet
+        add_train_args = None
+    if add_train_args is not None:
+        add_train_args(t)
+    t.set_defaults(fn=cmd_train)
+
+    fr = sub.add_parser("fake-robot", help="serve SERL's robot HTTP API from a CPU MuJoCo twin", add_help=False)
+    fr.set_defaults(fn=None, hw="fake_robot")
+    dp = sub.add_parser("deploy", help="run a trained policy on a robot (or fake-robot) at 10 Hz", add_help=False)
+    dp.set_defaults(fn=None, hw="deploy")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in ("fake-robot", "deploy"):
+        if argv[0] == "fake-robot":
+            from symmgrid_mjx.hardware.fake_robot import main_fake_robot as hw_main
+        else:
+            from symmgrid_mjx.hardware.deploy import main_deploy as hw_main
+        return int(hw_main(argv[1:]) or 0)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        args.fn(args)
+    except CliError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except (ValueError, FileNotFoundError) as e:
+        if os.environ.get("SYMMGRID_DEBUG"):
+            raise
+        print(f"error: {str(e).splitlines()[0]}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    return 0
