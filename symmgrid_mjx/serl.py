@@ -132,12 +132,17 @@ OBJECT_RELOCATION = TaskParams(
 TASK_PARAMS: Mapping[str, TaskParams] = {
     t.name: t for t in (PEG_INSERT, CABLE_ROUTE, OBJECT_RELOCATION)
 }
+# Not SERL's: a simplified reach on the peg scene (fixed reset, state-only learnable) for smoke tests.
+PEG_REACH = dataclasses.replace(PEG_INSERT, name="peg_reach", random_xy=0.02, random_rz=0.0, num_demos=4,
+                                max_episode_steps=30)
+VARIANT_PARAMS: Mapping[str, TaskParams] = {PEG_REACH.name: PEG_REACH}
 
 
 def get_task_params(name: str) -> TaskParams:
-    if name not in TASK_PARAMS:
-        raise ValueError(f"unknown task {name!r}; allowed: {', '.join(sorted(TASK_PARAMS))}")
-    return TASK_PARAMS[name]
+    known = {**TASK_PARAMS, **VARIANT_PARAMS}
+    if name not in known:
+        raise ValueError(f"unknown task {name!r}; allowed: {', '.join(sorted(known))}")
+    return known[name]
 
 
 # ----------------------------------------------------------------------------------------------

@@ -68,6 +68,9 @@ class AgentConfig:
     critic_actor_ratio: int = 4
     next_obs_encoder: str = "target"  # "target" (SERL) | "online" (DrQ-v2: current encoder, no grad)
     augment_pad: int = 4  # DrQ random shift; 0 disables
+    # Unroll the update scans (lax.scan unroll=True): no while loop. ~3x faster on XLA:CPU, whose
+    # while-loop bodies lose intra-op parallelism; costs compile time. Keep False on GPU unless measured.
+    scan_unroll: bool = False
 
     def __post_init__(self) -> None:
         for name in ("image_keys", "conv_features", "conv_strides", "hidden_dims"):
@@ -339,12 +342,12 @@ def update(agent: RLPDAgent, batches: Batch) -> tuple[RLPDAgent, Info]:
 
     def round_body(a: RLPDAgent, x: tuple[Batch, jax.Array]) -> tuple[RLPDAgent, tuple[Info, Info]]:
         rb, rk = x
-        a, c_info = jax.lax.scan(critic_body, a, (rb, rk[:ratio]))
+        a, c_info = jax.lax.scan(critic_body, a, (rb, rk[:ratio]), unroll=cfg.scan_unroll)
         last = jax.tree.map(lambda v: v[-1], rb)
         a, a_info = _actor_step(a, last, _aug_keys(rk[ratio - 1])[0], rk[ratio])
         return a, (c_info, a_info)
 
-    agent, (c_info, a_info) = jax.lax.scan(round_body, agent, (rounds, keys))
+    agent, (c_info, a_info) = jax.lax.scan(round_body, agent, (rounds, keys), unroll=cfg.scan_unroll)
     info = {k: jnp.mean(v) for k, v in {**c_info, **a_info}.items()}
     return agent, info
 

@@ -54,8 +54,7 @@ class EnvConfig:
     randomize_reset: bool = True
 
     def __post_init__(self) -> None:
-        if self.task not in serl.TASK_PARAMS:
-            raise ValueError(f"unknown task {self.task!r}; allowed: {', '.join(sorted(serl.TASK_PARAMS))}")
+        serl.get_task_params(self.task)  # unknown task: one-line error naming the allowed ones
         if not isinstance(self.image_size, int) or not 8 <= self.image_size <= 1024:
             raise ValueError(f"image_size={self.image_size!r} is invalid; allowed: an integer in [8, 1024]")
         if self.impl not in IMPLS:
@@ -80,7 +79,7 @@ class EnvConfig:
 
     @property
     def params(self) -> serl.TaskParams:
-        return serl.TASK_PARAMS[self.task]
+        return serl.get_task_params(self.task)
 
     @property
     def camera_names(self) -> tuple[str, ...]:

@@ -38,15 +38,17 @@ def collect_demos(
     noise: float = 0.05,
     max_env_steps: int | None = None,
     progress: bool = True,
+    batched: BatchedEnv | None = None,
 ) -> tuple[list[Episode], dict[str, Any]]:
     """Successful expert episodes (observations, actions, rewards, masks, dones, next_observations,
-    reset_pose; leaves with a leading time axis) and collection stats."""
+    reset_pose; leaves with a leading time axis) and collection stats. `batched`: reuse a compiled env
+    (its worlds and config win over `num_worlds`/`config`)."""
     rec = get_task(config.task)
     n_eps = rec.params.num_demos if num_episodes is None else num_episodes
     if not isinstance(n_eps, int) or n_eps < 1:
         raise ValueError(f"num_episodes={num_episodes!r} is invalid; allowed: a positive integer")
-    env = make_env(config, num_worlds)
-    be = BatchedEnv(env)
+    be = batched if batched is not None else BatchedEnv(make_env(config, num_worlds))
+    num_worlds = be.num_worlds
     expert = jax.jit(jax.vmap(lambda info, k: rec.expert(info, k, noise)))
     key = jax.random.PRNGKey(seed)
     key, k0 = jax.random.split(key)

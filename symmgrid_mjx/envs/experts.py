@@ -40,3 +40,19 @@ def peg_insert_expert(info: dict[str, Any], rng: jax.Array, noise: float = 0.0) 
     if noise > 0:
         a = jnp.clip(a + noise * jax.random.normal(rng, a.shape), -1.0, 1.0)
     return a[: task.action_dim]
+
+
+def peg_reach_expert(info: dict[str, Any], rng: jax.Array, noise: float = 0.0) -> jnp.ndarray:
+    """Straight to the reach goal (see tasks.peg_insert.PegReachTask), holding the orientation."""
+    from symmgrid_mjx.envs.tasks.peg_insert import PegReachTask
+
+    task = serl.PEG_REACH
+    tcp = info["tcp_pose"]
+    goal = info["reset_pose"][:3] + jnp.asarray(PegReachTask.GOAL_OFFSET)
+    rot_err = fr3.rot_error(serl.quat_xyzw_to_mat(tcp[3:]), serl.quat_xyzw_to_mat(info["reset_pose"][3:]))
+    a_base = jnp.clip(jnp.concatenate([(goal - tcp[:3]) / task.action_scale[0], rot_err / task.action_scale[1]]),
+                      -1.0, 1.0)
+    a = _to_policy_action(a_base, tcp)
+    if noise > 0:
+        a = jnp.clip(a + noise * jax.random.normal(rng, a.shape), -1.0, 1.0)
+    return a[: task.action_dim]

@@ -142,6 +142,7 @@ class FakeRobot:
         self._render_q: queue.Queue = queue.Queue()
         self._threads = [threading.Thread(target=self._physics_loop, name="physics", daemon=True),
                          threading.Thread(target=self._render_loop, name="render", daemon=True)]
+        self.state()  # compile the readout before serving
 
     # ------------------------------------------------------------------ physics (hold self.lock)
     def _set_joints(self, q: np.ndarray) -> None:

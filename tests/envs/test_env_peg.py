@@ -147,7 +147,7 @@ def test_delayed_auto_reset_marks_the_reset_step(peg_batched):
     "kwargs, match",
     [
         ({"image_size": -1}, r"image_size=-1 is invalid; allowed: an integer in \[8, 1024\]"),
-        ({"task": "peg"}, r"unknown task 'peg'; allowed: cable_route, object_relocation, peg_insert"),
+        ({"task": "peg"}, r"unknown task .peg.; allowed: cable_route, object_relocation, peg_insert, peg_reach"),
         ({"impl": "cuda"}, r"impl='cuda' is invalid; allowed: warp, jax"),
         ({"substeps": 10}, r"physics_dt \* substeps = 0.05 s; allowed: exactly the 0.1 s"),
         ({"cameras": ("side",)}, r"camera 'side' is invalid"),
@@ -162,7 +162,7 @@ def test_bad_configs_give_one_line_errors(kwargs, match):
 
 
 def test_unsimulated_task_and_bad_world_count():
-    with pytest.raises(ValueError, match=r"not simulated yet\); allowed: peg_insert"):
+    with pytest.raises(ValueError, match=r"not simulated yet\); allowed: peg_insert, peg_reach"):
         get_task("cable_route")
     with pytest.raises(ValueError, match="num_worlds=0 is invalid"):
         make_env(EnvConfig(cameras=()), num_worlds=0)

@@ -48,3 +48,19 @@ class PegInsertTask(Task):
             "target_pose": self.target7,
             "peg_depth_to_go": depth,
         }
+
+
+class PegReachTask(PegInsertTask):
+    """Simplified variant (not SERL's): bring the TCP within 1.5 cm of a goal 5.8 cm from the reset.
+
+    The goal is a fixed offset from each episode's reset pose, so it is fixed in the relative frame and
+    the task is learnable from `state` alone; used by the CPU end-to-end test of the learner.
+    """
+
+    GOAL_OFFSET = (0.03, -0.03, -0.04)  # from the reset pose, base frame
+    RADIUS = 0.015
+
+    def reward(self, d: mjx.Data, tcp_pose7: jnp.ndarray, info: dict[str, Any]) -> dict[str, jnp.ndarray]:
+        goal = info["reset_pose"][:3] + jnp.asarray(self.GOAL_OFFSET)
+        ok = jnp.linalg.norm(tcp_pose7[:3] - goal) < self.RADIUS
+        return {"success": ok.astype(jnp.float32)}

@@ -1,0 +1,148 @@
+"""Training configuration: one frozen, validated `TrainConfig`, its CLI flags and device profiles.
+
+`profile="auto"` picks the settings for the device it runs on and says so in the run's log:
+on a GPU SERL's (128^2 images, batch 256, 200k online buffer), on a CPU a small profile that shows
+a first evaluation within minutes on 2 cores (fewer worlds, 32^2 images, batch 64, 10 eval episodes).
+Flags given explicitly always win over the profile.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+from pathlib import Path
+from typing import Any
+
+from symmgrid_mjx import serl
+
+PROFILES: dict[str, dict[str, Any]] = {
+    "gpu": dict(num_worlds=64, image_size=128, batch_size=256, updates_per_iter=16, online_capacity=200_000,
+                eval_episodes=50, eval_every=4096, env_steps=60_000, iters_per_call=8, checkpoint_every=16384),
+    "cpu": dict(num_worlds=8, image_size=32, batch_size=64, updates_per_iter=4, online_capacity=20_000,
+                eval_episodes=10, eval_every=800, env_steps=4_000, iters_per_call=4, checkpoint_every=1600),
+}
+FRAMES = ("relative", "base")
+OUT_OF_BOX = ("keep", "resample")  # the buffer's "mask" needs masked losses, which RLPD lacks
+CAPACITY_UNITS = ("real", "virtual")
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    task: str = "peg_insert"
+    K: int = 27
+    width: float = 0.3
+    frame: str = "relative"
+    out_of_box: str = "keep"
+    seed: int = 0
+    profile: str = "auto"
+    num_worlds: int = 64
+    image_size: int = 128
+    batch_size: int = 256
+    updates_per_iter: int = 16  # critic updates per env step of all worlds (a multiple of critic_actor_ratio)
+    critic_actor_ratio: int = 4
+    online_capacity: int = 200_000
+    capacity_unit: str = "real"
+    demo_capacity: int = 10_000
+    num_demos: int | None = None
+    learning_starts: int = 200
+    env_steps: int = 60_000
+    eval_every: int = 4096
+    eval_episodes: int = 50
+    iters_per_call: int = 8
+    checkpoint_every: int = 16384
+    encoder: str = "conv"
+    compute_dtype: str = "float32"
+    state_only: bool = False
+    run_dir: str = "runs/default"
+    resolved_profile: str = ""  # which profile filled the defaults (informational)
+
+    def __post_init__(self) -> None:
+        def bad(name: str, allowed: str) -> ValueError:
+            return ValueError(f"{name}={getattr(self, name)!r} is invalid; allowed: {allowed}")
+
+        serl.get_task_params(self.task)
+        if not isinstance(self.K, int) or self.K < 1:
+            raise bad("K", "a positive integer (K=1 is the SERL baseline)")
+        if not isinstance(self.width, int | float) or not 0 < self.width <= 1.0:
+            raise bad("width", "a width in (0, 1.0] m")
+        if self.frame not in FRAMES:
+            raise bad("frame", ", ".join(FRAMES))
+        if self.out_of_box not in OUT_OF_BOX:
+            raise bad("out_of_box", ", ".join(OUT_OF_BOX))
+        if self.capacity_unit not in CAPACITY_UNITS:
+            raise bad("capacity_unit", ", ".join(CAPACITY_UNITS))
+        if self.profile not in ("auto", "gpu", "cpu", "none"):
+            raise bad("profile", "auto, gpu, cpu, none")
+        for name in ("num_worlds", "image_size", "batch_size", "updates_per_iter", "critic_actor_ratio",
+                     "online_capacity", "demo_capacity", "env_steps", "eval_every", "eval_episodes",
+                     "iters_per_call", "checkpoint_every"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or v < 1:
+                raise bad(name, "a positive integer")
+        if self.updates_per_iter % self.critic_actor_ratio:
+            raise bad("updates_per_iter", f"a multiple of critic_actor_ratio={self.critic_actor_ratio}")
+        if self.batch_size % 2:
+            raise bad("batch_size", "an even number (half online, half demos)")
+        if not isinstance(self.learning_starts, int) or self.learning_starts < 0:
+            raise bad("learning_starts", "a non-negative integer")
+        if self.num_demos is not None and (not isinstance(self.num_demos, int) or self.num_demos < 1):
+            raise bad("num_demos", "a positive integer")
+
+    @property
+    def params(self) -> serl.TaskParams:
+        return serl.get_task_params(self.task)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
+        names = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: v for k, v in d.items() if k in names})
+
+
+def resolve_profile(overrides: dict[str, Any], platform: str) -> TrainConfig:
+    """Defaults <- profile for `platform` ('gpu'/'cpu') <- explicit overrides."""
+    profile = overrides.get("profile", "auto")
+    name = platform if profile == "auto" else profile
+    base = dict(PROFILES.get(name, {}))
+    base.update(overrides)
+    base["resolved_profile"] = name
+    return TrainConfig(**base)
+
+
+def add_train_args(p: argparse.ArgumentParser) -> None:
+    """Flags for `python -m symmgrid_mjx train`; unset flags fall back to the profile's values."""
+    f = TrainConfig
+    p.add_argument("--task", default=None, help=f"task (default {f.task})")
+    p.add_argument("--K", type=int, default=None, help="grid size per axis (1 = SERL baseline; default 27)")
+    p.add_argument("--width", type=float, default=None, help="symmetry workspace width W in m (default 0.3)")
+    p.add_argument("--frame", choices=FRAMES, default=None, help="frame the translations are applied in")
+    p.add_argument("--out-of-box", choices=OUT_OF_BOX, default=None, help="copies leaving the safety box")
+    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--profile", choices=("auto", "gpu", "cpu", "none"), default=None,
+                   help="defaults for this device (auto: by the JAX backend)")
+    for name in ("num_worlds", "image_size", "batch_size", "updates_per_iter", "online_capacity",
+                 "demo_capacity", "num_demos", "learning_starts", "env_steps", "eval_every", "eval_episodes",
+                 "iters_per_call", "checkpoint_every"):
+        p.add_argument("--" + name.replace("_", "-"), type=int, default=None)
+    p.add_argument("--capacity-unit", choices=CAPACITY_UNITS, default=None,
+                   help="online capacity counted in real transitions or virtual entries (x K^2, as the paper)")
+    p.add_argument("--encoder", choices=("conv", "resnet10"), default=None)
+    p.add_argument("--compute-dtype", choices=("float32", "bfloat16"), default=None)
+    p.add_argument("--state-only", action="store_true", default=None, help="no cameras (smoke tests)")
+    p.add_argument("--run-dir", default=None, help="output folder (default runs/<task>_K<K>_s<seed>)")
+    p.add_argument("--resume", default=None, metavar="RUN_DIR", help="continue a run from its last checkpoint")
+
+
+def overrides_from_args(args: argparse.Namespace) -> dict[str, Any]:
+    keys = [f.name for f in dataclasses.fields(TrainConfig)]
+    return {k: getattr(args, k) for k in keys if getattr(args, k, None) is not None}
+
+
+def load_run_config(run_dir: str | Path) -> TrainConfig:
+    path = Path(run_dir) / "config.json"
+    if not path.is_file():
+        raise ValueError(f"--resume {str(run_dir)!r} is not a run directory (no config.json)")
+    return TrainConfig.from_dict(json.loads(path.read_text()))
