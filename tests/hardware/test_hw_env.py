@@ -1,0 +1,171 @@
+"""RealFrankaEnv on a fake-robot process: obs/action spec, sim/real parity, NaN action, crash mid-episode,
+SERL's image preprocessing and the binary gripper."""
+
+from __future__ import annotations
+
+import time
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hw_testutil import ServerProc, free_port, save_tiny_policy
+
+from symmgrid_mjx import policy as pol
+from symmgrid_mjx import serl
+from symmgrid_mjx.hardware.cameras import CameraError, OpenCVCamera, process_frame
+from symmgrid_mjx.hardware.client import FrankaClient, RobotError
+from symmgrid_mjx.hardware.real_env import NonFiniteActionError, RealFrankaEnv, env_spec_dict
+
+TASK = serl.PEG_INSERT
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    srv = ServerProc("--debug", log_dir=tmp_path_factory.mktemp("srv"))
+    yield srv
+    srv.stop()
+    assert "Traceback" not in srv.stderr_path.read_text()
+
+
+@pytest.fixture(scope="module")
+def env(server):
+    e = RealFrankaEnv(FrankaClient(server.url, timeout=2.0), "peg_insert")
+    yield e
+    e.close()
+
+
+def _batch(x, b: int) -> jnp.ndarray:
+    x = jnp.asarray(x, jnp.float32)
+    return jnp.broadcast_to(x, (b,) + x.shape)
+
+
+def test_observation_and_action_spec_match_the_sim(env: RealFrankaEnv) -> None:
+    obs, info = env.reset(seed=0)
+    assert info["reset_converged"]
+    assert env.observation_space.contains(obs)
+    assert env.action_space.shape == (6,)
+    spec = pol.spec_from_observation(obs, env.action_space.shape[0], "peg_insert")
+    pol.check_spec_compatible(spec, env.spec_dict())
+    assert env.spec_dict() == env_spec_dict("peg_insert")
+    # RelativeFrame: the pose measured at reset is the origin; the reset target was randomised in the box.
+    assert np.abs(obs["state"][serl.STATE_SLICES["tcp_pose"]]).max() < 1e-5
+    tgt = serl.quat_to_euler_xyz(jnp.asarray(info["reset_target_pose"][3:]))
+    assert abs(info["reset_target_pose"][0] - TASK.reset_pose[0]) <= TASK.random_xy
+    assert abs(float(tgt[2]) - TASK.reset_pose[5]) <= TASK.random_rz + 1e-6
+    assert np.linalg.norm(info["reset_pose"][:3] - info["reset_target_pose"][:3]) < 2e-3
+    for _ in range(3):  # pushing against the safety box's top: the command stays in the box
+        obs, r, term, trunc, info = env.step(np.array([0.0, 0.0, -1.0, 0.0, 0.0, 0.0]))
+        assert info["commanded_pose"][2] <= TASK.box_high[2] + 1e-6 and r == 0.0 and not (term or trunc)
+    assert 0.09 <= info["step_s"] < 0.5  # paced to the 10 Hz period
+    with pytest.raises(ValueError, match="action shape"):
+        env.step(np.zeros(7))
+
+
+def test_sim_real_parity_state_command_and_policy(env: RealFrankaEnv, tmp_path) -> None:
+    """The adapter's numbers equal the batched simulation's path (vmapped, jitted serl functions and
+    policy_apply on a batch of worlds) on the same readings and images."""
+    env.reset(seed=1)
+    prev = env.last_state
+    a = np.array([0.4, -0.3, 0.2, 0.5, -0.5, 0.8], np.float32)
+    obs, _, _, _, info = env.step(a)
+    s, b = env.last_state, 4
+    sim_state = jax.jit(jax.vmap(serl.flat_state))(
+        _batch(s.pose, b), _batch(s.vel, b), _batch(s.force, b), _batch(s.torque, b),
+        _batch(s.gripper_pos, b), _batch(env.reset_pose7, b))
+    np.testing.assert_allclose(obs["state"], np.asarray(sim_state[0]), rtol=1e-5, atol=1e-6)
+    assert np.abs(obs["state"]).max() > 1e-4  # a non-trivial state
+    # The commanded pose, as Env._physics_step computes it (clip(nan_to_num(a)) then commanded_pose).
+    sim_cmd = jax.jit(jax.vmap(lambda a, p: serl.commanded_pose(jnp.clip(jnp.nan_to_num(a), -1, 1), p, TASK)))(
+        _batch(a, b), _batch(prev.pose, b))
+    np.testing.assert_allclose(info["commanded_pose"], np.asarray(sim_cmd[0]), atol=1e-6)
+    # The policy: deploy's Policy on one observation vs policy_apply over a batch of worlds.
+    policy = pol.load_policy(save_tiny_policy(tmp_path / "run"))
+    rng = np.random.default_rng(0)
+    others = {k: (rng.integers(0, 256, (b - 1,) + v.shape, dtype=np.uint8) if v.dtype == np.uint8
+                  else rng.normal(size=(b - 1,) + v.shape).astype(np.float32)) for k, v in obs.items()}
+    batch = {k: np.concatenate([obs[k][None], others[k]]) for k in obs}
+    a_sim = np.asarray(pol.policy_apply_jit(policy.params, batch))
+    a_real = policy(obs)
+    assert a_real.shape == (6,) and np.all(np.abs(a_real) <= 1)
+    np.testing.assert_allclose(a_real, a_sim[0], atol=1e-5)
+    assert not np.allclose(a_sim[0], a_sim[1])  # the batch really differs per world
+
+
+def test_images_follow_serl_crop_and_resize(server: ServerProc, env: RealFrankaEnv) -> None:
+    frame = np.random.default_rng(0).integers(0, 256, (480, 640, 3), dtype=np.uint8)
+    want = cv2.resize(frame[:, 80:560], (128, 128))[..., ::-1]
+    np.testing.assert_array_equal(process_frame(frame), want)
+    # A 640x480 frame of a simulated camera, cropped and resized, matches its direct 128x128 render.
+    client = env.client
+    _, png = client.request("getimage", {"camera": "wrist_1", "width": 640, "height": 480})
+    big = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
+    assert big.shape == (480, 640, 3)
+    small = process_frame(client.get_image("wrist_1"))
+    assert np.abs(process_frame(big).astype(int) - small.astype(int)).mean() < 12
+    with pytest.raises(CameraError, match="cannot open"):
+        OpenCVCamera("wrist_1", "/nonexistent/video99")
+
+
+def test_nan_action_is_never_sent(env: RealFrankaEnv) -> None:
+    env.reset(seed=2)
+    env.step(np.zeros(6))
+    before = env.client.status()["requests"]
+    with pytest.raises(NonFiniteActionError, match="non-finite action.*nothing sent; holding"):
+        env.step(np.array([0.1, np.nan, 0, 0, 0, 0]))
+    after = env.client.status()
+    assert after["requests"].get("pose_nonfinite", 0) == 0  # no non-finite /pose ever reached the server
+    assert after["requests"]["pose"] == before["pose"] + 1  # the hold, and only that
+    np.testing.assert_allclose(after["target"][:3], env.last_state.pose[:3], atol=1e-6)
+    with pytest.raises(RuntimeError, match="before reset"):  # the episode ended
+        env.step(np.zeros(6))
+    with pytest.raises(NonFiniteActionError):
+        env.reset(seed=3)
+        env.step(np.array([np.inf, 0, 0, 0, 0, 0]))
+    assert env.nonfinite_actions == 2
+
+
+def test_relocation_binary_gripper_semantics(server: ServerProc) -> None:
+    """7-D task: +-0.5 thresholds, a command only when the state changes, -0.1 per toggle."""
+    client = FrankaClient(server.url, timeout=2.0)
+    e = RealFrankaEnv(client, "object_relocation", reward_fn=lambda s: 0.0, gripper_sleep_s=0.4,
+                      randomize_reset=False)
+    e.reset(seed=0)
+    n0 = client.status()["requests"]
+    _, r_open, _, _, i1 = e.step(np.array([0, 0, 0, 0, 0, 0, 0.9]))
+    _, r_keep, _, _, i2 = e.step(np.array([0, 0, 0, 0, 0, 0, 0.9]))
+    _, r_mid, _, _, _ = e.step(np.array([0, 0, 0, 0, 0, 0, -0.4]))
+    _, r_close, _, _, i4 = e.step(np.array([0, 0, 0, 0, 0, 0, -0.6]))
+    n1 = client.status()["requests"]
+    assert i1["gripper_toggled"] and not i2["gripper_toggled"] and i4["gripper_toggled"]
+    assert (r_open, r_keep, r_mid, r_close) == pytest.approx((-0.1, 0.0, 0.0, -0.1))
+    assert n1.get("open_gripper", 0) - n0.get("open_gripper", 0) == 1
+    assert n1.get("close_gripper", 0) - n0.get("close_gripper", 0) == 1
+    assert client.status()["watchdog"]["trips"] == 0 or not client.status()["watchdog"]["tripped"]
+    client.move_gripper(191)  # back to the peg grasp for the other tests
+    client.joint_reset()
+
+
+def test_server_not_running_at_start() -> None:
+    t0 = time.monotonic()
+    with pytest.raises(RobotError, match=r"/getstate: connection refused .*attempts"):
+        RealFrankaEnv(FrankaClient(f"http://127.0.0.1:{free_port()}/", timeout=0.5), "peg_insert")
+    assert time.monotonic() - t0 < 5
+
+
+def test_server_killed_mid_episode(tmp_path) -> None:
+    srv = ServerProc(log_dir=tmp_path)
+    try:
+        e = RealFrankaEnv(FrankaClient(srv.url, timeout=2.0, retries=1), "peg_insert")
+        e.reset(seed=0)
+        e.step(np.zeros(6))
+        srv.kill()
+        t0 = time.monotonic()
+        with pytest.raises(RobotError, match=r"/pose: connection refused"):
+            e.step(np.zeros(6))
+        with pytest.raises(RobotError, match=r"/getstate: connection refused"):
+            e.hold()
+        assert time.monotonic() - t0 < 3
+    finally:
+        srv.stop()
