@@ -176,6 +176,9 @@ def main_deploy(argv: list[str] | None = None) -> int:
               f"(checkpoint first, robot env second)", file=sys.stderr)
         return 2
 
+    # Compile the policy now: a first-step compile would stall the 10 Hz loop (and trip watchdogs).
+    policy({k: np.zeros(s, d) for k, (s, d) in policy.spec.obs_dict().items()})
+
     stop = {"requested": False}
 
     def _on_sigint(_sig: int, _frame: Any) -> None:

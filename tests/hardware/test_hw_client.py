@@ -34,7 +34,8 @@ def client(server) -> FrankaClient:
 def _raw(port: int, route: str, body: bytes = b"", token: str | None = TOKEN, method: str = "POST",
          headers: dict | None = None) -> tuple[int, bytes]:
     conn = http.client.HTTPConnection("127.0.0.1", port, timeout=5)
-    h = {"Content-Type": "application/json"} | ({"X-Symmgrid-Token": token} if token else {}) | (headers or {})
+    h = {"Content-Type": "application/json"} | ({"X-Symmgrid-Token": token} if token else {})
+    h |= headers or {}
     conn.request(method, "/" + route, body=body, headers=h)
     r = conn.getresponse()
     out = r.status, r.read()
@@ -59,7 +60,8 @@ def test_getstate_shapes_and_kinematics(client: FrankaClient) -> None:
     # pose is the TCP (xyzw), consistent with the analytic FK the controller uses; vel = J dq.
     p, r = fr3.tcp_fk(jnp.asarray(s.q, jnp.float32))
     np.testing.assert_allclose(s.pose[:3], np.asarray(p), atol=2e-4)
-    np.testing.assert_allclose(s.jacobian, np.asarray(fr3.tcp_jacobian(jnp.asarray(s.q, jnp.float32))), atol=1e-4)
+    jac = fr3.tcp_jacobian(jnp.asarray(s.q, jnp.float32))
+    np.testing.assert_allclose(s.jacobian, np.asarray(jac), atol=1e-4)
     np.testing.assert_allclose(s.vel, s.jacobian @ s.dq, atol=1e-5)
     assert abs(np.linalg.norm(s.pose[3:]) - 1) < 1e-6
     assert np.linalg.norm(s.force) < 5.0  # free space, holding still: small external wrench
@@ -191,13 +193,15 @@ def _fuzz_cases(rng: random.Random, n: int) -> list[tuple[str, str, bytes, dict]
         elif kind == 1:
             cases.append((rng.choice(["GET", "PUT", "DELETE", "FOO", "PATCH"]), route, body, {}))
         elif kind == 2:
-            cases.append(("POST", route, body, {"Content-Length": rng.choice(["-1", "abc", "99999999", "1e3"])}))
+            bad_len = rng.choice(["-1", "abc", "99999999", "1e3"])
+            cases.append(("POST", route, body, {"Content-Length": bad_len}))
         elif kind == 3:
             cases.append(("POST", route, body, {"X-Symmgrid-Token": rng.choice(["", "bad", TOKEN[:-1]])}))
         elif kind == 4:
             cases.append(("RAW", "", bytes(rng.getrandbits(8) for _ in range(rng.randint(1, 200))), {}))
         else:
-            cases.append(("POST", "pose", json.dumps({"arr": [rng.uniform(-5, 5) for _ in range(7)]}).encode(), {}))
+            arr = [rng.uniform(-5, 5) for _ in range(7)]
+            cases.append(("POST", "pose", json.dumps({"arr": arr}).encode(), {}))
     return cases
 
 
@@ -207,7 +211,8 @@ def _send_fuzz(port: int, method: str, route: str, body: bytes, headers: dict) -
             s.sendall(body + b"\r\n\r\n")
         else:
             h = {"X-Symmgrid-Token": TOKEN, "Content-Length": str(len(body))} | headers
-            head = f"{method} /{route} HTTP/1.1\r\nHost: x\r\n" + "".join(f"{k}: {v}\r\n" for k, v in h.items())
+            head = f"{method} /{route} HTTP/1.1\r\nHost: x\r\n"
+            head += "".join(f"{k}: {v}\r\n" for k, v in h.items())
             s.sendall(head.encode() + b"\r\n" + body)
         s.shutdown(socket.SHUT_WR)
         data = b""

@@ -77,8 +77,10 @@ def test_sim_real_parity_state_command_and_policy(env: RealFrankaEnv, tmp_path) 
     np.testing.assert_allclose(obs["state"], np.asarray(sim_state[0]), rtol=1e-5, atol=1e-6)
     assert np.abs(obs["state"]).max() > 1e-4  # a non-trivial state
     # The commanded pose, as Env._physics_step computes it (clip(nan_to_num(a)) then commanded_pose).
-    sim_cmd = jax.jit(jax.vmap(lambda a, p: serl.commanded_pose(jnp.clip(jnp.nan_to_num(a), -1, 1), p, TASK)))(
-        _batch(a, b), _batch(prev.pose, b))
+    def sim_command(a, p):
+        return serl.commanded_pose(jnp.clip(jnp.nan_to_num(a), -1, 1), p, TASK)
+
+    sim_cmd = jax.jit(jax.vmap(sim_command))(_batch(a, b), _batch(prev.pose, b))
     np.testing.assert_allclose(info["commanded_pose"], np.asarray(sim_cmd[0]), atol=1e-6)
     # The policy: deploy's Policy on one observation vs policy_apply over a batch of worlds.
     policy = pol.load_policy(save_tiny_policy(tmp_path / "run"))

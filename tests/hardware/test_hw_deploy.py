@@ -1,0 +1,117 @@
+"""`deploy` end to end against a fake-robot process: a short recorded episode, the spec refusal, bad
+arguments, an unreachable robot, and Ctrl-C holding the pose."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from hw_testutil import ServerProc, free_port, save_tiny_policy
+
+from symmgrid_mjx.hardware.client import FrankaClient
+
+DEPLOY = [sys.executable, "-m", "symmgrid_mjx.hardware.deploy"]
+ENV = dict(os.environ, JAX_PLATFORMS="cpu")
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    srv = ServerProc(log_dir=tmp_path_factory.mktemp("srv"))
+    yield srv
+    srv.stop()
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("runs")
+    good = save_tiny_policy(root / "good")
+    small = save_tiny_policy(root / "small_images", image_size=64)
+    return {"good": good, "small": small}
+
+
+def _deploy(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
+    return subprocess.run([*DEPLOY, *args], capture_output=True, text=True, timeout=timeout, env=ENV)
+
+
+def test_deploy_one_short_episode_is_recorded(server: ServerProc, runs, tmp_path) -> None:
+    out = tmp_path / "rec" / "deploy.jsonl"
+    r = _deploy("--checkpoint", str(runs["good"]), "--robot", server.url, "--episodes", "1",
+                "--max-steps", "5", "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    lines = out.read_text().splitlines()
+    assert len(lines) == 1
+    rec = json.loads(lines[0])
+    assert rec["steps"] == 5 and rec["end"] == "limit" and rec["success"] is False
+    assert rec["task"] == "peg_insert"
+    assert 0.09 < rec["mean_step_s"] < 0.5
+    ep = np.load(out.parent / rec["file"])
+    assert ep["obs/state"].shape == (6, 19) and ep["obs/state"].dtype == np.float32
+    assert ep["obs/wrist_1"].shape == (6, 128, 128, 3) and ep["obs/wrist_2"].dtype == np.uint8
+    assert ep["actions"].shape == (5, 6) and np.all(np.abs(ep["actions"]) <= 1)
+    assert ep["rewards"].shape == (5,) and not bool(ep["success"])
+    assert ep["commanded_pose"].shape == (5, 7)
+    assert not any(p.name.startswith(".") for p in out.parent.iterdir())  # no temp files left
+
+
+def test_deploy_refuses_a_mismatched_checkpoint(server: ServerProc, runs, tmp_path) -> None:
+    before = FrankaClient(server.url).status()["requests"]
+    r = _deploy("--checkpoint", str(runs["small"]), "--robot", server.url, "--episodes", "1",
+                "--out", str(tmp_path / "x.jsonl"))
+    assert r.returncode == 2
+    err = r.stderr.strip()
+    assert "\n" not in err and "policy spec mismatch" in err
+    assert "wrist_1 [64, 64, 3]/uint8 != [128, 128, 3]/uint8" in err
+    after = FrankaClient(server.url).status()["requests"]
+    assert after.get("pose", 0) == before.get("pose", 0)  # the robot was never commanded
+    assert not (tmp_path / "x.jsonl").exists()
+
+
+def test_deploy_bad_args_and_unreachable_robot(runs, tmp_path) -> None:
+    r = _deploy("--checkpoint", str(runs["good"]), "--robot", "http://127.0.0.1:1/", "--episodes", "0")
+    assert r.returncode == 2 and r.stderr.strip().count("\n") == 0 and "--episodes 0" in r.stderr
+    r = _deploy("--checkpoint", str(tmp_path / "missing"), "--robot", "http://127.0.0.1:1/",
+                "--episodes", "1")
+    assert r.returncode == 2 and "cannot load checkpoint" in r.stderr
+    r = _deploy("--checkpoint", str(runs["good"]), "--robot", f"http://127.0.0.1:{free_port()}/",
+                "--episodes", "1", "--timeout", "0.3")
+    assert r.returncode == 1
+    assert r.stderr.strip().splitlines()[-1].startswith("deploy: error: robot http://127.0.0.1:")
+    assert "connection refused" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_deploy_ctrl_c_holds_the_pose(server: ServerProc, runs, tmp_path) -> None:
+    client = FrankaClient(server.url)
+    out = tmp_path / "sigint.jsonl"
+    proc = subprocess.Popen([*DEPLOY, "--checkpoint", str(runs["good"]), "--robot", server.url,
+                             "--episodes", "3", "--max-steps", "400", "--out", str(out)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV)
+    try:
+        def count(route: str) -> int:
+            return client.status()["requests"].get(route, 0)
+
+        params0, deadline = count("update_param"), time.monotonic() + 90
+        while time.monotonic() < deadline and count("update_param") < params0 + 2:
+            time.sleep(0.1)  # reset: PRECISION, move, COMPLIANCE
+        poses0 = count("pose")
+        while time.monotonic() < deadline and count("pose") < poses0 + 5:
+            time.sleep(0.1)  # a few episode steps
+        n_grip = {k: client.status()["requests"].get(k, 0) for k in ("open_gripper", "close_gripper")}
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 130, err
+    assert "holding the measured pose" in err and "Traceback" not in err
+    rec = json.loads(out.read_text().splitlines()[-1])
+    assert rec["end"] == "interrupted" and 3 <= rec["steps"] < 400
+    st = client.status()
+    np.testing.assert_allclose(st["target"][:3], client.get_state().pose[:3], atol=2e-3)  # holding
+    assert {k: st["requests"].get(k, 0) for k in n_grip} == n_grip  # gripper untouched
