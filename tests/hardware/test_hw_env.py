@@ -171,3 +171,16 @@ def test_server_killed_mid_episode(tmp_path) -> None:
         assert time.monotonic() - t0 < 3
     finally:
         srv.stop()
+
+
+def test_hardware_does_not_import_the_training_stack() -> None:
+    import subprocess
+    import sys
+
+    code = ("import sys; import symmgrid_mjx.hardware.client, symmgrid_mjx.hardware.real_env, "
+            "symmgrid_mjx.hardware.fake_robot, symmgrid_mjx.hardware.deploy; "
+            "print(sorted(m for m in sys.modules if m.split('.')[:2] in "
+            "(['symmgrid_mjx', 'training'], ['symmgrid_mjx', 'buffer'], ['symmgrid_mjx', 'agents'])))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-500:]
+    assert out.stdout.strip() == "[]"
