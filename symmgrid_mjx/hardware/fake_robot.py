@@ -261,18 +261,22 @@ class FakeRobot:
 
     def stop(self) -> None:
         self._stop.set()
-        for t in self._threads:
-            t.join(timeout=2.0)
+        for t in self._threads:  # incl. a running compile: killing it at exit aborts the process
+            t.join(timeout=30.0 if t.name == "warm" else 2.0)
 
     def warm_in_background(self) -> None:
         """Compile the other SERL parameter sets off the request path."""
         def work() -> None:
             for p in (ctl.PRECISION, ctl.ImpedanceParams()):
+                if self._stop.is_set():
+                    return
                 with self.lock:
                     cs, target = self.cs, self.target
                 z7 = np.zeros(7, np.float32)
                 _control(p, cs, target[:3], target[3:], self.q_reset, z7, z7, self.dt, self.q_reset)
-        threading.Thread(target=work, name="warm", daemon=True).start()
+        t = threading.Thread(target=work, name="warm", daemon=True)
+        self._threads.append(t)
+        t.start()
 
     # ------------------------------------------------------------------ state
     def state(self) -> dict[str, Any]:
@@ -609,7 +613,10 @@ class _Handler(BaseHTTPRequestHandler):
 
 
 class _Server(ThreadingHTTPServer):
-    daemon_threads = True
+    # server_close() joins request threads (each bounded by the 5 s socket timeout): a thread killed at
+    # interpreter exit inside an XLA compile (e.g. /update_param) would abort the process.
+    daemon_threads = False
+    block_on_close = True
     request_queue_size = 64
 
     def __init__(self, addr: tuple[str, int], robot: FakeRobot, token: str | None, debug: bool) -> None:

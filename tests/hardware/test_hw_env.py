@@ -27,6 +27,7 @@ def server(tmp_path_factory):
     yield srv
     srv.stop()
     assert "Traceback" not in srv.stderr_path.read_text()
+    assert srv.proc.returncode == 0, srv.stderr_path.read_text()[-500:]  # clean shutdown on SIGTERM
 
 
 @pytest.fixture(scope="module")
