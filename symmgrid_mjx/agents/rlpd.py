@@ -8,6 +8,8 @@ Owns `AgentConfig` (frozen, validated), the immutable `RLPDAgent` pytree and its
   update_actor(agent, batch)    one actor + temperature update.
   sample_actions(agent, obs, rng, deterministic)  delegates to `symmgrid_mjx.policy.policy_apply`.
 None of these are jitted here: the training loop jits (and donates) the step that calls them.
+`AgentConfig.update_loop` picks lax.scan or a straight-line loop for the U updates ("auto": straight
+line on XLA:CPU, where a conv weight gradient inside a while loop ran ~20x slower; scan elsewhere).
 
 Design notes: the critic owns the encoder (its loss trains it); the actor sees the critic's embedding
 through stop_gradient. One encoder pass on obs is shared by all heads; next_obs is encoded once (by the
@@ -19,7 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import jax
@@ -68,9 +70,10 @@ class AgentConfig:
     critic_actor_ratio: int = 4
     next_obs_encoder: str = "target"  # "target" (SERL) | "online" (DrQ-v2: current encoder, no grad)
     augment_pad: int = 4  # DrQ random shift; 0 disables
-    # Unroll the update scans (lax.scan unroll=True): no while loop. ~3x faster on XLA:CPU, whose
-    # while-loop bodies lose intra-op parallelism; costs compile time. Keep False on GPU unless measured.
-    scan_unroll: bool = False
+    # How `update` loops over the U sub-batches: "scan" (lax.scan), "unroll" (straight-line Python loop,
+    # no while loop; longer compile) or "auto" = unroll on XLA:CPU, scan elsewhere. On XLA:CPU a conv's
+    # weight gradient inside a while loop ran ~20x slower than outside one (jax 0.10, measured).
+    update_loop: str = "auto"
 
     def __post_init__(self) -> None:
         for name in ("image_keys", "conv_features", "conv_strides", "hidden_dims"):
@@ -112,6 +115,7 @@ class AgentConfig:
               "int >= 1")
         check("next_obs_encoder", self.next_obs_encoder in ("target", "online"), "target | online")
         check("augment_pad", isinstance(self.augment_pad, int) and self.augment_pad >= 0, "int >= 0")
+        check("update_loop", self.update_loop in ("auto", "scan", "unroll"), "auto | scan | unroll")
 
     @property
     def target_entropy_value(self) -> float:
@@ -337,17 +341,29 @@ def update(agent: RLPDAgent, batches: Batch) -> tuple[RLPDAgent, Info]:
     keys = jax.random.split(key, (n, ratio + 1))  # ratio critic keys + one actor-sample key per round
     agent = agent.replace(rng=rng)
 
+    unroll = cfg.update_loop == "unroll" or (cfg.update_loop == "auto" and jax.default_backend() == "cpu")
+
+    def loop(body: Callable[[Any, Any], tuple[Any, Any]], carry: Any, xs: Any, n_: int) -> tuple[Any, Any]:
+        """lax.scan, or its straight-line twin."""
+        if not unroll:
+            return jax.lax.scan(body, carry, xs)
+        outs = []
+        for i in range(n_):
+            carry, out = body(carry, jax.tree.map(lambda v, i=i: v[i], xs))
+            outs.append(out)
+        return carry, jax.tree.map(lambda *v: jnp.stack(v), *outs)
+
     def critic_body(a: RLPDAgent, x: tuple[Batch, jax.Array]) -> tuple[RLPDAgent, Info]:
         return _critic_step(a, x[0], x[1])
 
     def round_body(a: RLPDAgent, x: tuple[Batch, jax.Array]) -> tuple[RLPDAgent, tuple[Info, Info]]:
         rb, rk = x
-        a, c_info = jax.lax.scan(critic_body, a, (rb, rk[:ratio]), unroll=cfg.scan_unroll)
+        a, c_info = loop(critic_body, a, (rb, rk[:ratio]), ratio)
         last = jax.tree.map(lambda v: v[-1], rb)
         a, a_info = _actor_step(a, last, _aug_keys(rk[ratio - 1])[0], rk[ratio])
         return a, (c_info, a_info)
 
-    agent, (c_info, a_info) = jax.lax.scan(round_body, agent, (rounds, keys), unroll=cfg.scan_unroll)
+    agent, (c_info, a_info) = loop(round_body, agent, (rounds, keys), n)
     info = {k: jnp.mean(v) for k, v in {**c_info, **a_info}.items()}
     return agent, info
 

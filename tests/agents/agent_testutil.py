@@ -14,6 +14,7 @@ CAMS = ("wrist_1", "wrist_2")
 TINY = dict(
     action_dim=A, image_keys=CAMS, conv_features=(8, 8), conv_strides=(2, 2), hidden_dims=(32, 32),
     bottleneck_dim=16, proprio_latent_dim=8, num_critics=4, critic_subsample_size=2,
+    update_loop="scan",  # cheapest compile; the unrolled path is checked against it in test_agent_rlpd
 )
 
 

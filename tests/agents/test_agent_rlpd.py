@@ -32,6 +32,17 @@ def test_critic_loss_falls_on_fixed_batch_and_counters_advance() -> None:
     assert int(agent.step) == 25 * 8 and int(agent.actor_step) == 25 * 2
 
 
+def test_unrolled_update_matches_scanned_update() -> None:
+    agent = tiny_agent()
+    batches = _stack([make_batch(s) for s in range(4)])
+    unrolled = agent.replace(config=tiny_config(update_loop="unroll"))
+    a, info_a = UPDATE(agent, batches)
+    b, info_b = UPDATE(unrolled, batches)
+    assert int(a.step) == int(b.step) == 4 and int(a.actor_step) == int(b.actor_step) == 1
+    for x, y in zip(jax.tree.leaves((a, info_a)), jax.tree.leaves((b, info_b)), strict=True):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=2e-4, atol=1e-5)
+
+
 def test_update_rejects_u_not_multiple_of_ratio() -> None:
     batches = _stack([make_batch(s) for s in range(6)])
     with pytest.raises(ValueError, match="multiple of critic_actor_ratio=4"):
@@ -135,6 +146,7 @@ def test_bf16_compute_keeps_fp32_params_and_close_outputs() -> None:
         ("critic_lr", -1.0, "finite > 0"),
         ("critic_actor_ratio", 0, "int >= 1"),
         ("compute_dtype", "float16", "float32 | bfloat16"),
+        ("update_loop", "while", "auto | scan | unroll"),
         ("conv_strides", (2,), "as many as conv_features"),
     ],
 )

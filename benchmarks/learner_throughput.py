@@ -1,0 +1,287 @@
+"""RLPD learner throughput: critic updates/s at batch 256, two cameras, 10 critics, default encoder.
+
+Modes (same agent, same batched DrQ augmentation, same fused target):
+  scan      one jitted, donated call = U critic updates under lax.scan + 1 actor/temperature update
+  unrolled  the same U + 1 updates as straight-line code in one call (no while loop: on XLA:CPU a
+            conv weight gradient inside a while loop runs ~20x slower)
+  naive     one jitted update per Python call (U critic calls, then 1 actor call): the baseline
+  sampling  (when `symmgrid_mjx.buffer` imports) the faster of scan/unrolled, and the call also draws
+            the U 50/50 batches from on-device replay with K x K symmetric sampling (K = --K, 27)
+Compile time is measured separately (lower + compile); steady state is timed over whole calls after
+a warm-up, ending with block_until_ready. Needs only jax, flax, optax and numpy (no mujoco/brax).
+
+  python benchmarks/learner_throughput.py --device-tag h100
+  python benchmarks/learner_throughput.py --quick            # CPU smoke run (a few minutes)
+Writes benchmarks/results/learner_throughput_<device-tag>.json atomically.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import platform
+import re
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from symmgrid_mjx.agents import AgentConfig, RLPDAgent, update, update_actor, update_critic  # noqa: E402
+
+try:  # another engineer's module; optional here
+    from symmgrid_mjx import buffer as _buffer
+    from symmgrid_mjx import symmetry as _symmetry
+except ImportError as e:  # e.g. no cv2 on the host
+    _buffer = _symmetry = None
+    _BUFFER_ERR = f"{type(e).__name__}: {e}"
+else:
+    _BUFFER_ERR = None
+
+CAMERAS = ("wrist_1", "wrist_2")
+STATE_DIM, ACTION_DIM = 19, 6
+
+
+def device_tag() -> str:
+    d = jax.devices()[0]
+    if d.platform == "cpu":
+        return "cpu"
+    m = re.search(r"(h100|h200|a100|l40s?|a10g?|v100|rtx ?\d{4}|gh200|b200)", d.device_kind.lower())
+    return (m.group(1) if m else re.sub(r"[^a-z0-9]+", "_", d.device_kind.lower())).replace(" ", "")
+
+
+def random_batches(u: int, b: int, res: int, seed: int = 0) -> dict[str, Any]:
+    """U sub-batches in the buffer's sample format, generated on the device."""
+    k = jax.random.split(jax.random.PRNGKey(seed), 8)
+
+    def obs(k0: jax.Array, k1: jax.Array) -> dict[str, jax.Array]:
+        cams = {c: jax.random.randint(kk, (u, b, res, res, 3), 0, 256, jnp.int32).astype(jnp.uint8)
+                for c, kk in zip(CAMERAS, jax.random.split(k0, len(CAMERAS)), strict=True)}
+        return {"state": jax.random.normal(k1, (u, b, STATE_DIM)), **cams}
+
+    return {
+        "observations": obs(k[0], k[1]),
+        "next_observations": obs(k[2], k[3]),
+        "actions": jax.random.uniform(k[4], (u, b, ACTION_DIM), minval=-1, maxval=1),
+        "rewards": (jax.random.uniform(k[5], (u, b)) < 0.2).astype(jnp.float32),
+        "masks": (jax.random.uniform(k[6], (u, b)) < 0.95).astype(jnp.float32),
+    }
+
+
+def make_agent(res: int, dtype: str, utd: int, unroll: bool = False) -> RLPDAgent:
+    cfg = AgentConfig(action_dim=ACTION_DIM, image_keys=CAMERAS, compute_dtype=dtype, critic_actor_ratio=utd,
+                      update_loop="unroll" if unroll else "scan")
+    example = jax.tree.map(lambda x: x[0, :1], random_batches(1, 1, res)["observations"])
+    return RLPDAgent.create(cfg, example, jax.random.PRNGKey(0))
+
+
+def _block(tree: Any) -> None:
+    jax.block_until_ready(tree)
+
+
+def bench_scan(agent: RLPDAgent, batches: dict, calls: int, warmup: int) -> dict[str, float]:
+    u = int(batches["rewards"].shape[0])
+    step = jax.jit(update, donate_argnums=0)
+    t = time.perf_counter()
+    compiled = step.lower(agent, batches).compile()
+    compile_s = time.perf_counter() - t
+    for _ in range(warmup):
+        agent, info = compiled(agent, batches)
+    _block(agent)
+    t = time.perf_counter()
+    for _ in range(calls):
+        agent, info = compiled(agent, batches)
+    _block((agent, info))
+    dt = time.perf_counter() - t
+    return {"compile_s": compile_s, "timed_s": dt, "critic_updates": calls * u,
+            "updates_per_s": calls * u / dt,
+            "actor_updates_per_s": calls * u / agent.config.critic_actor_ratio / dt,
+            "critic_loss": float(info["critic_loss"])}
+
+
+def bench_naive(agent: RLPDAgent, batches: dict, rounds: int, warmup: int) -> dict[str, float]:
+    u = int(batches["rewards"].shape[0])
+    subs = [jax.tree.map(lambda x, i=i: x[i], batches) for i in range(u)]
+    crit = jax.jit(update_critic, donate_argnums=0)
+    act = jax.jit(update_actor, donate_argnums=0)
+    t = time.perf_counter()
+    c_comp = crit.lower(agent, subs[0]).compile()
+    a_comp = act.lower(agent, subs[0]).compile()
+    compile_s = time.perf_counter() - t
+
+    def one_round(a: RLPDAgent) -> RLPDAgent:
+        for s in subs:
+            a, _ = c_comp(a, s)
+        a, _ = a_comp(a, subs[-1])
+        return a
+
+    for _ in range(warmup):
+        agent = one_round(agent)
+    _block(agent)
+    t = time.perf_counter()
+    for _ in range(rounds):
+        agent = one_round(agent)
+    _block(agent)
+    dt = time.perf_counter() - t
+    return {"compile_s": compile_s, "timed_s": dt, "critic_updates": rounds * u,
+            "updates_per_s": rounds * u / dt, "actor_updates_per_s": rounds / dt}
+
+
+def make_buffers(res: int, k: int, worlds: int, lane: int) -> tuple[Any, Any]:
+    """A replay buffer (spec, state) filled with `lane` random steps of `worlds` worlds (K x K copies)."""
+    layout = _symmetry.TransitionLayout.create(ego_keys=CAMERAS)
+    sym = _symmetry.SymmetryConfig(K=k, width=0.30)
+    spec = _buffer.ReplaySpec.create(layout, sym, worlds, worlds * lane, {c: (res, res, 3) for c in CAMERAS},
+                                     ACTION_DIM, episode_length_hint=lane)
+    r = np.random.default_rng(0)
+
+    def obs() -> dict[str, np.ndarray]:
+        o = {"state": r.normal(size=(lane, worlds, STATE_DIM)).astype(np.float32) * 0.02}
+        o.update({c: r.integers(0, 256, (lane, worlds, res, res, 3), dtype=np.uint8) for c in CAMERAS})
+        return o
+
+    reset = np.zeros((lane, worlds, 7), np.float32)
+    reset[..., :3] = (0.59, 0.08, 0.19)
+    reset[..., 3] = 1.0  # quaternion xyzw facing down: x = 1
+    seq = {"observations": obs(), "next_observations": obs(),
+           "actions": r.uniform(-1, 1, (lane, worlds, ACTION_DIM)).astype(np.float32),
+           "rewards": np.zeros((lane, worlds), np.float32), "masks": np.ones((lane, worlds), np.float32),
+           "dones": np.zeros((lane, worlds), bool), "reset_pose": reset}
+    fns = _buffer.make_buffer(spec)
+    state = fns.insert_sequence(fns.init(), seq)
+    return spec, state
+
+
+def bench_scan_sampling(
+    agent: RLPDAgent, res: int, batch: int, u: int, k: int, calls: int, warmup: int, worlds: int, lane: int
+) -> dict[str, float]:
+    spec, state = make_buffers(res, k, worlds, lane)
+
+    def step(a: RLPDAgent, online: Any, demo: Any, key: jax.Array) -> tuple[RLPDAgent, Any]:
+        keys = jax.random.split(key, u)
+        batches = jax.vmap(lambda kk: _buffer.sample_mixed(spec, online, spec, demo, kk, batch))(keys)
+        return update(a, batches)
+
+    jstep = jax.jit(step, donate_argnums=0)
+    key = jax.random.PRNGKey(1)
+    t = time.perf_counter()
+    compiled = jstep.lower(agent, state, state, key).compile()
+    compile_s = time.perf_counter() - t
+    for i in range(warmup):
+        agent, info = compiled(agent, state, state, jax.random.fold_in(key, i))
+    _block(agent)
+    keys = [jax.random.fold_in(key, 1000 + i) for i in range(calls)]
+    t = time.perf_counter()
+    for kk in keys:
+        agent, info = compiled(agent, state, state, kk)
+    _block((agent, info))
+    dt = time.perf_counter() - t
+    return {"compile_s": compile_s, "timed_s": dt, "critic_updates": calls * u,
+            "updates_per_s": calls * u / dt,
+            "actor_updates_per_s": calls * u / agent.config.critic_actor_ratio / dt,
+            "buffer_real_transitions": spec.capacity}
+
+
+def write_json_atomic(path: Path, payload: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    with os.fdopen(fd, "w") as f:
+        json.dump(payload, f, indent=2)
+        f.write("\n")
+    os.replace(tmp, path)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--device-tag", default=None, help="suffix of the JSON name (default: detected)")
+    p.add_argument("--quick", action="store_true", help="few iterations (CPU smoke run)")
+    p.add_argument("--batch", type=int, default=256)
+    p.add_argument("--utd", type=int, default=4, help="critic updates per jitted call (= critic:actor ratio)")
+    p.add_argument("--resolutions", default="128,64")
+    p.add_argument("--dtypes", default="float32,bfloat16")
+    p.add_argument("--K", type=int, default=27, help="grid size for the sampling rows")
+    p.add_argument("--calls", type=int, default=None, help="timed scanned calls per row")
+    p.add_argument("--modes", default=None,
+                   help="default scan,unrolled,naive,sampling; with --quick: unrolled,naive,sampling (the "
+                        "rolled scan runs ~20x slower on XLA:CPU) and bf16 rows unrolled only. "
+                        "scan (lax.scan), unrolled (straight-line), naive (one update per call), "
+                        "sampling (K x K buffer sampling inside the call)")
+    p.add_argument("--out", default=None)
+    a = p.parse_args(argv)
+    tag = a.device_tag or device_tag()
+    quick_cpu = a.quick
+    calls = a.calls or (1 if quick_cpu else 50)
+    warmup = 0 if quick_cpu else 3  # compile is separate (lower + compile); quick skips the warm-up call
+    naive_rounds = calls
+    worlds, lane = (16, 8) if quick_cpu else (64, 32)
+    default_modes = "unrolled,naive,sampling" if quick_cpu else "scan,unrolled,naive,sampling"
+    modes = (a.modes or default_modes).split(",")
+    sampling = _buffer is not None
+    rows: list[dict[str, Any]] = []
+    dev = jax.devices()[0]
+    print(f"device {dev.platform}:{dev.device_kind} tag={tag} batch={a.batch} U={a.utd} calls={calls}",
+          flush=True)
+    for res in (int(r) for r in a.resolutions.split(",")):
+        batches = random_batches(a.utd, a.batch, res)
+        for dtype in a.dtypes.split(","):
+            base = {"batch": a.batch, "cameras": len(CAMERAS), "resolution": res, "dtype": dtype,
+                    "num_critics": 10, "encoder": "conv", "utd": a.utd}
+            best: dict[str, float] = {}
+            for mode in modes:
+                if (mode == "sampling" and not sampling) or (quick_cpu and not a.modes and dtype != "float32"
+                                                            and mode != "unrolled"):
+                    continue
+                # sampling rows reuse the faster of scan / unrolled measured just before
+                faster_unrolled = best.get("unrolled", 0.0) > best.get("scan", 0.0)
+                unroll = mode == "unrolled" or (mode == "sampling" and faster_unrolled)
+                agent = make_agent(res, dtype, a.utd, unroll)
+                k = a.K if mode == "sampling" else None
+                if mode == "sampling":
+                    m = bench_scan_sampling(agent, res, a.batch, a.utd, a.K, calls, warmup, worlds, lane)
+                elif mode == "naive":
+                    m = bench_naive(agent, batches, naive_rounds, warmup)
+                else:
+                    m = bench_scan(agent, batches, calls, warmup)
+                best[mode] = m["updates_per_s"]
+                r = {**base, "mode": mode, "update_loop": "unroll" if unroll else "scan", "K": k,
+                     "sampling_included": k is not None, **m}
+                rows.append(r)
+                print(f"  {res:>3}^2 {dtype:<8} {mode:<5} K={k!s:<4} {r['updates_per_s']:9.2f} critic upd/s"
+                      f"  (compile {r['compile_s']:.1f} s, timed {r['timed_s']:.2f} s)", flush=True)
+                del agent
+        del batches
+    payload = {
+        "benchmark": "learner_throughput",
+        "device": f"{dev.platform}:{dev.device_kind}",
+        "device_tag": tag,
+        "num_devices": jax.device_count(),
+        "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+        "jax": jax.__version__,
+        "host": platform.node(),
+        "cpu_count": os.cpu_count(),
+        "quick": quick_cpu,
+        "command": " ".join([Path(sys.argv[0]).name] + (argv if argv is not None else sys.argv[1:])),
+        "notes": ("updates_per_s = critic updates per second (batch rows each); scan: U critic + 1 actor "
+                  "update per jitted call; naive: one jitted update per Python call; sampling rows also draw "
+                  "the U 50/50 batches with K x K symmetric sampling inside the call"),
+        "sampling_available": _buffer is not None,
+        "sampling_unavailable_reason": _BUFFER_ERR,
+        "rows": rows,
+    }
+    out = Path(a.out) if a.out else ROOT / "benchmarks" / "results" / f"learner_throughput_{tag}.json"
+    write_json_atomic(out, payload)
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
