@@ -113,9 +113,16 @@ class Task:
 class Env(BraxEnv):
     """A single FR3 world with SERL's observation/action interface (see module docstring)."""
 
-    def __init__(self, config: EnvConfig, task_cls: type[Task], num_worlds: int = 1) -> None:
-        if not isinstance(num_worlds, int) or num_worlds < 1:
-            raise ValueError(f"num_worlds={num_worlds!r} is invalid; allowed: a positive integer")
+    def __init__(
+        self, config: EnvConfig, task_cls: type[Task], num_worlds: int = 1, num_replicas: int = 1
+    ) -> None:
+        """`num_worlds` worlds per `BatchedEnv`; `num_replicas` > 1 sizes the Warp buffers and the render
+        context for that many BatchedEnv calls vmapped together (e.g. training seeds)."""
+        for name, v in (("num_worlds", num_worlds), ("num_replicas", num_replicas)):
+            if not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name}={v!r} is invalid; allowed: a positive integer")
+        self.num_replicas = num_replicas
+        total = num_worlds * num_replicas
         self.config = config
         self.params = config.params
         self.num_worlds = num_worlds
@@ -129,7 +136,7 @@ class Env(BraxEnv):
         kw: dict[str, Any] = {}
         if config.impl == "warp":
             kw = dict(
-                naconmax=num_worlds * config.max_contacts_per_world,
+                naconmax=total * config.max_contacts_per_world,
                 njmax=config.max_constraints_per_world,
             )
         self._data0 = mjx.make_data(m, impl=config.impl, **kw)
@@ -140,7 +147,7 @@ class Env(BraxEnv):
             res = config.image_size
             self._rc = mjx.create_render_context(
                 m,
-                nworld=num_worlds,
+                nworld=total,
                 cam_res=(res, res),
                 render_rgb=True,
                 render_depth=False,
@@ -275,7 +282,8 @@ class Env(BraxEnv):
     def render_batch(self, d: mjx.Data) -> tuple[mjx.Data, dict[str, jnp.ndarray]]:
         """All worlds' cameras in one `mjx.render` call: {camera: (N, H, W, 3) uint8}.
 
-        `d` carries a leading world axis of exactly `num_worlds` (the render context's size).
+        `d` carries a leading world axis of `num_worlds` (under a vmap over `num_replicas` replicas:
+        the render context holds num_worlds * num_replicas worlds; mjx flattens nested batch axes).
         """
         if not self.cameras:
             return d, {}

@@ -20,7 +20,7 @@ PROFILES: dict[str, dict[str, Any]] = {
     "gpu": dict(num_worlds=64, image_size=128, batch_size=256, updates_per_iter=16, online_capacity=200_000,
                 eval_episodes=50, eval_every=4096, env_steps=60_000, iters_per_call=8, checkpoint_every=16384),
     "cpu": dict(num_worlds=8, image_size=32, batch_size=64, updates_per_iter=4, online_capacity=20_000,
-                eval_episodes=10, eval_every=800, env_steps=4_000, iters_per_call=4, checkpoint_every=1600),
+                eval_episodes=10, eval_every=800, env_steps=4_000, iters_per_call=1, checkpoint_every=1600),
 }
 FRAMES = ("relative", "base")
 OUT_OF_BOX = ("keep", "resample")  # the buffer's "mask" needs masked losses, which RLPD lacks
@@ -35,6 +35,7 @@ class TrainConfig:
     frame: str = "relative"
     out_of_box: str = "keep"
     seed: int = 0
+    num_seeds: int = 1  # seeds seed, seed+1, ... trained together (vmapped, one compile)
     profile: str = "auto"
     num_worlds: int = 64
     image_size: int = 128
@@ -74,7 +75,7 @@ class TrainConfig:
             raise bad("capacity_unit", ", ".join(CAPACITY_UNITS))
         if self.profile not in ("auto", "gpu", "cpu", "none"):
             raise bad("profile", "auto, gpu, cpu, none")
-        for name in ("num_worlds", "image_size", "batch_size", "updates_per_iter", "critic_actor_ratio",
+        for name in ("num_seeds", "num_worlds", "image_size", "batch_size", "updates_per_iter", "critic_actor_ratio",
                      "online_capacity", "demo_capacity", "env_steps", "eval_every", "eval_episodes",
                      "iters_per_call", "checkpoint_every"):
             v = getattr(self, name)
@@ -123,7 +124,7 @@ def add_train_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--profile", choices=("auto", "gpu", "cpu", "none"), default=None,
                    help="defaults for this device (auto: by the JAX backend)")
-    for name in ("num_worlds", "image_size", "batch_size", "updates_per_iter", "online_capacity",
+    for name in ("num_seeds", "num_worlds", "image_size", "batch_size", "updates_per_iter", "online_capacity",
                  "demo_capacity", "num_demos", "learning_starts", "env_steps", "eval_every", "eval_episodes",
                  "iters_per_call", "checkpoint_every"):
         p.add_argument("--" + name.replace("_", "-"), type=int, default=None)

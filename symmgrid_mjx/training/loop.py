@@ -12,8 +12,10 @@ changes: env state, agent, online and demo buffers, RNG, counters) and the pure 
 - `eval_round`: the deterministic policy (the very `policy_apply` deploy uses) for one episode per
   world.
 
-The host loop (`run`) does demos, evaluation scheduling, logging (JSONL + CSV, flushed per line),
-learning-curve PNGs, eval GIFs and orbax checkpoints, with `--resume`.
+`Trainer` jits these vmapped over a leading seed axis (`num_seeds`, 1 by default): seeds train
+together in one XLA program and one compile. The host loop (`run`) does demos, evaluation scheduling,
+logging (JSONL + CSV, one row per seed, flushed per line), learning-curve PNGs, eval GIFs and orbax
+checkpoints, with `--resume`.
 """
 
 from __future__ import annotations
@@ -72,7 +74,7 @@ def make_setup(cfg: TrainConfig) -> Setup:
     params = rec.params
     cameras = () if cfg.state_only else params.cameras
     env_cfg = EnvConfig(task=cfg.task, image_size=cfg.image_size, cameras=cameras)
-    env = make_env(env_cfg, cfg.num_worlds)
+    env = make_env(env_cfg, cfg.num_worlds, num_replicas=cfg.num_seeds)
     batched = BatchedEnv(env)
     layout = TransitionLayout.create(ego_keys=tuple(c for c in cameras if c.startswith("wrist")), exo={})
     if any(not c.startswith("wrist") for c in cameras):
@@ -92,11 +94,12 @@ def make_setup(cfg: TrainConfig) -> Setup:
     return Setup(cfg, env, batched, online, demo, agent_cfg, tuple(cameras))
 
 
-def init_state(setup: Setup, seed: int) -> TrainState:
+def init_state(setup: Setup, seed: int | jax.Array) -> TrainState:
+    """One seed's initial state (pure; vmap it over seeds, see `Trainer.init`)."""
     key = jax.random.PRNGKey(seed)
     k_env, k_agent, k_run = jax.random.split(key, 3)
-    env_state = setup.batched.reset(k_env)
-    agent = rlpd.RLPDAgent.create(setup.agent_cfg, env_state.obs, k_agent)
+    env_state = setup.batched._reset(k_env)
+    agent = rlpd._create(setup.agent_cfg, rlpd._select_obs(env_state.obs, setup.agent_cfg), k_agent)
     return TrainState(
         env=env_state, agent=agent, online=replay.init(setup.online_spec), demo=replay.init(setup.demo_spec),
         rng=k_run, env_steps=jnp.zeros((), jnp.int32), updates=jnp.zeros((), jnp.int32),
@@ -142,8 +145,11 @@ def train_iter(setup: Setup, ts: TrainState, learn: bool) -> tuple[TrainState, d
 
 
 def train_call(setup: Setup, ts: TrainState, learn: bool) -> tuple[TrainState, dict[str, Any]]:
-    """`iters_per_call` iterations under lax.scan (info stacked over iterations)."""
-    return jax.lax.scan(lambda s, _: train_iter(setup, s, learn), ts, None, length=setup.cfg.iters_per_call)
+    """`iters_per_call` iterations under lax.scan (info stacked over iterations). On CPU the scan is
+    unrolled: XLA:CPU runs conv weight gradients ~20x slower inside a loop (see agents.rlpd)."""
+    n = setup.cfg.iters_per_call
+    unroll = n if jax.default_backend() == "cpu" else 1
+    return jax.lax.scan(lambda s, _: train_iter(setup, s, learn), ts, None, length=n, unroll=unroll)
 
 
 def eval_round(setup: Setup, agent: rlpd.RLPDAgent, key: jax.Array, record: bool):
@@ -161,7 +167,7 @@ def eval_round(setup: Setup, agent: rlpd.RLPDAgent, key: jax.Array, record: bool
         succ = jnp.where(ends, s.metrics["success"] > 0, succ)
         length = jnp.where(finished, length, length + 1)
         finished = finished | ends
-        frames = {c: s.obs[c][0] for c in setup.cameras} if record else {}
+        frames = {c: s.obs[c][0] for c in setup.cameras} if record else {}  # world 0 only: cheap
         return (s, finished, succ, length), frames
 
     init = (s0, jnp.zeros(n, bool), jnp.zeros(n, bool), jnp.zeros(n, jnp.int32))
@@ -170,7 +176,7 @@ def eval_round(setup: Setup, agent: rlpd.RLPDAgent, key: jax.Array, record: bool
 
 
 class Trainer:
-    """Compiled functions for one Setup; each is traced once (see `trace_counts`)."""
+    """Compiled functions for one Setup, vmapped over a leading seed axis; each traces once."""
 
     def __init__(self, setup: Setup) -> None:
         self.setup = setup
@@ -182,11 +188,16 @@ class Trainer:
                 return fn(*a)
             return wrapper
 
-        self.collect = jax.jit(counted("collect", lambda ts: train_call(setup, ts, False)), donate_argnums=0)
-        self.train = jax.jit(counted("train", lambda ts: train_call(setup, ts, True)), donate_argnums=0)
-        self.evaluate = jax.jit(counted("eval", lambda ag, k: eval_round(setup, ag, k, False)))
-        self.evaluate_recorded = jax.jit(counted("eval_rec", lambda ag, k: eval_round(setup, ag, k, True)))
+        v = jax.vmap
+        self.init = jax.jit(counted("init", v(lambda seed: init_state(setup, seed))))
+        self.collect = jax.jit(counted("collect", v(lambda ts: train_call(setup, ts, False))), donate_argnums=0)
+        self.train = jax.jit(counted("train", v(lambda ts: train_call(setup, ts, True))), donate_argnums=0)
+        self.evaluate = jax.jit(counted("eval", v(lambda ag, k: eval_round(setup, ag, k, True))))
         self.insert_demos = partial(replay.insert_episodes, setup.demo_spec)
+
+    def initial_state(self) -> TrainState:
+        cfg = self.setup.cfg
+        return self.init(jnp.arange(cfg.seed, cfg.seed + cfg.num_seeds))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -232,19 +243,24 @@ def plot_curves(run_dir: Path, rows: list[dict[str, Any]]) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    ev = [r for r in rows if "eval_success" in r]
-    tr = [r for r in rows if "train_success" in r]
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    seeds = sorted({r.get("seed", 0) for r in rows})
     for ax, xkey, xlabel in ((axes[0], "env_steps", "env steps"), (axes[1], "wall_s", "wall-clock (s)")):
-        if tr:
-            ax.plot([r[xkey] for r in tr], [r["train_success"] for r in tr], label="train (running 50)", alpha=0.7)
-        if ev:
-            ax.plot([r[xkey] for r in ev], [r["eval_success"] for r in ev], "o-", label="eval (deterministic)")
+        for i, sd in enumerate(seeds):
+            ev = [r for r in rows if "eval_success" in r and r.get("seed", 0) == sd]
+            tr = [r for r in rows if "train_success" in r and r.get("seed", 0) == sd]
+            c = f"C{i % 10}"
+            if tr:
+                ax.plot([r[xkey] for r in tr], [r["train_success"] for r in tr], color=c, alpha=0.35,
+                        label=f"train s{sd} (running 50)")
+            if ev:
+                ax.plot([r[xkey] for r in ev], [r["eval_success"] for r in ev], "o-", color=c,
+                        label=f"eval s{sd}")
         ax.set_xlabel(xlabel)
         ax.set_ylabel("success rate")
         ax.set_ylim(-0.02, 1.02)
         ax.grid(alpha=0.3)
-    axes[0].legend(loc="lower right")
+    axes[0].legend(loc="lower right", fontsize=7)
     fig.suptitle(run_dir.name)
     fig.tight_layout()
     tmp = run_dir / ".learning_curve.tmp.png"
@@ -257,21 +273,21 @@ def _policy_spec(setup: Setup, obs: dict[str, Any]) -> pol.PolicySpec:
     return pol.spec_from_observation(obs, setup.agent_cfg.action_dim, setup.cfg.task, batched=True)
 
 
-def evaluate(trainer: Trainer, agent, key: jax.Array, episodes: int, record: bool = False):
-    """Success rate over exactly `episodes` deterministic episodes, mean length, and frames of world 0."""
-    n = trainer.setup.cfg.num_worlds
+def evaluate(trainer: Trainer, agents, key: jax.Array, episodes: int, record: bool = False):
+    """Per seed: success rate over exactly `episodes` deterministic episodes and mean length (S,);
+    frames of seed 0, world 0 when `record`."""
+    cfg = trainer.setup.cfg
     succ, lens, frames = [], [], None
-    for r in range(-(-episodes // n)):
-        k = jax.random.fold_in(key, r)
+    for r in range(-(-episodes // cfg.num_worlds)):
+        keys = jax.random.split(jax.random.fold_in(key, r), cfg.num_seeds)
+        s, ln, fr = trainer.evaluate(agents, keys)
         if record and r == 0:
-            s, ln, frames = trainer.evaluate_recorded(agent, k)
-        else:
-            s, ln, _ = trainer.evaluate(agent, k)
+            frames = jax.tree.map(lambda x: np.asarray(x[0]), fr)
         succ.append(np.asarray(s))
         lens.append(np.asarray(ln))
-    succ = np.concatenate(succ)[:episodes]
-    lens = np.concatenate(lens)[:episodes]
-    return float(succ.mean()), float(lens.mean()), frames
+    succ = np.concatenate(succ, 1)[:, :episodes]
+    lens = np.concatenate(lens, 1)[:, :episodes]
+    return succ.mean(1), lens.mean(1), frames
 
 
 def _write_eval_gif(run_dir: Path, frames: dict[str, Any], cameras: tuple[str, ...]) -> None:
@@ -293,14 +309,25 @@ def _demos(setup: Setup, run_dir: Path, seed: int, progress: bool) -> list[dict[
         return eps
     cfg = setup.cfg
     n_demos = cfg.num_demos or setup.env.params.num_demos
+    # The run's env renders num_seeds x num_worlds worlds at once; single-seed runs can reuse it.
+    batched = setup.batched if cfg.num_seeds == 1 else None
     eps, stats = dm.collect_demos(setup.env.config, n_demos, seed=seed + 10_000, num_worlds=cfg.num_worlds,
-                                  progress=progress, batched=setup.batched)
+                                  progress=progress, batched=batched)
     dm.save_demos(path, eps, {"task": cfg.task, "image_size": cfg.image_size, **stats})
     return eps
 
 
-def run(cfg: TrainConfig, resume: bool = False, progress: bool = True, log=print) -> dict[str, Any]:
-    """Train to `cfg.env_steps`; returns a summary. Writes everything under `cfg.run_dir`."""
+def _seed_slice(tree: Any, i: int) -> Any:
+    return jax.tree.map(lambda x: x[i], tree)
+
+
+def run(
+    cfg: TrainConfig, resume: bool = False, progress: bool = True, log=print, trainer: Trainer | None = None
+) -> dict[str, Any]:
+    """Train to `cfg.env_steps` (every seed); returns a summary. Writes everything under `cfg.run_dir`.
+
+    `trainer`: reuse the compiled functions of an earlier run whose config differs at most in
+    run_dir, env_steps, eval/checkpoint schedule (sweeps and tests: no recompilation)."""
     from tqdm.auto import tqdm
 
     run_dir = Path(cfg.run_dir)
@@ -309,10 +336,16 @@ def run(cfg: TrainConfig, resume: bool = False, progress: bool = True, log=print
     tmp.write_text(json.dumps(cfg.to_dict(), indent=2, sort_keys=True))
     os.replace(tmp, run_dir / "config.json")
     t_start = time.perf_counter()
-    setup = make_setup(cfg)
-    trainer = Trainer(setup)
-    ts = init_state(setup, cfg.seed)
-    spec = _policy_spec(setup, jax.device_get(ts.env.obs))
+    if trainer is None:
+        trainer = Trainer(make_setup(cfg))
+    else:
+        loose = ("run_dir", "env_steps", "eval_every", "eval_episodes", "checkpoint_every")
+        strip = lambda c: {k: v for k, v in c.to_dict().items() if k not in loose}  # noqa: E731
+        if strip(trainer.setup.cfg) != strip(cfg):
+            raise ValueError("trainer was compiled for a different config; allowed: differences in " + ", ".join(loose))
+    setup = trainer.setup
+    ts = trainer.initial_state()
+    spec = _policy_spec(setup, _seed_slice(jax.device_get(ts.env.obs), 0))
     wall_offset = 0.0
     if resume:
         if ckpt.latest_checkpoint(run_dir) is None:
@@ -321,72 +354,86 @@ def run(cfg: TrainConfig, resume: bool = False, progress: bool = True, log=print
         restored, meta = ckpt.restore_checkpoint(run_dir, target)
         ts = ts.replace(**restored)
         wall_offset = float(meta["metadata"].get("wall_s", 0.0))
-        log(f"resumed from step {int(ts.env_steps)} (buffers refill from scratch; see README)")
+        log(f"resumed from step {int(ts.env_steps[0])} (buffers refill from scratch; see README)")
     eps = _demos(setup, run_dir, cfg.seed, progress)
-    ts = ts.replace(demo=trainer.insert_demos(ts.demo, eps))
+    demo = trainer.insert_demos(_seed_slice(ts.demo, 0), eps)  # the same demos for every seed
+    ts = ts.replace(demo=jax.tree.map(lambda x: jnp.broadcast_to(x, (cfg.num_seeds,) + x.shape), demo))
     log_file = MetricsLog(run_dir)
-    recent = mt.RunningMean(50)
+    seeds = list(range(cfg.seed, cfg.seed + cfg.num_seeds))
+    recent = [mt.RunningMean(50) for _ in seeds]
+    episodes = [0 for _ in seeds]
+    random_phase = [0, 0]  # (successes, episodes) while acting uniformly at random (before learning starts)
     per_call = cfg.num_worlds * cfg.iters_per_call
-    next_eval = int(ts.env_steps)
-    next_ckpt = int(ts.env_steps) + cfg.checkpoint_every
+    steps = int(ts.env_steps[0])
+    next_eval, next_ckpt = steps, steps + cfg.checkpoint_every
     summary: dict[str, Any] = {}
-    bar = tqdm(total=cfg.env_steps, initial=int(ts.env_steps), disable=not progress, desc="env steps",
-               unit="step")
+    bar = tqdm(total=cfg.env_steps, initial=steps, disable=not progress, desc="env steps", unit="step")
     eval_key = jax.random.PRNGKey(cfg.seed + 1)
-    episodes = 0
+    wall = 0.0
     try:
         while True:
-            steps = int(ts.env_steps)
+            steps = int(ts.env_steps[0])
             if steps >= next_eval or steps >= cfg.env_steps:
                 record = steps >= cfg.env_steps or steps == 0
                 sr, ln, frames = evaluate(trainer, ts.agent, jax.random.fold_in(eval_key, steps),
                                           cfg.eval_episodes, record)
                 wall = time.perf_counter() - t_start + wall_offset
-                row = {"env_steps": steps, "updates": int(ts.updates), "wall_s": wall,
-                       "robot_minutes": steps / 10.0 / 60.0, "eval_success": sr, "eval_episode_len": ln,
-                       "eval_episodes": cfg.eval_episodes}
-                log_file.write(row)
+                for i, sd in enumerate(seeds):
+                    log_file.write({"seed": sd, "env_steps": steps, "updates": int(ts.updates[i]), "wall_s": wall,
+                                    "robot_minutes": steps / 10.0 / 60.0, "eval_success": float(sr[i]),
+                                    "eval_episode_len": float(ln[i]), "eval_episodes": cfg.eval_episodes})
                 plot_curves(run_dir, log_file.rows)
                 if record:
                     _write_eval_gif(run_dir, frames, setup.cameras)
-                bar.set_postfix(eval=f"{sr:.2f}", train=f"{recent.value:.2f}")
-                log(f"eval @ {steps} env steps, {wall:.0f} s: success {sr:.2f} over {cfg.eval_episodes} episodes")
-                summary = {"env_steps": steps, "eval_success": sr, "wall_s": wall}
+                bar.set_postfix(eval=f"{sr.mean():.2f}", train=f"{np.nanmean([r.value for r in recent]):.2f}")
+                log(f"eval @ {steps} env steps, {wall:.0f} s: success {np.round(sr, 2).tolist()} "
+                    f"({cfg.eval_episodes} episodes per seed)")
+                summary = {"env_steps": steps, "eval_success": float(sr.mean()),
+                           "eval_success_per_seed": [float(x) for x in sr], "wall_s": wall}
                 next_eval = steps + cfg.eval_every
                 if steps >= cfg.env_steps:
                     break
-            learn = int(replay.size(setup.online_spec, ts.online)) >= cfg.learning_starts
+            learn = int(replay.size(setup.online_spec, _seed_slice(ts.online, 0))) >= cfg.learning_starts
             ts, info = (trainer.train if learn else trainer.collect)(ts)
             info = jax.device_get(info)
-            done, succ = np.asarray(info["done"]), np.asarray(info["success"])
-            for t in range(done.shape[0]):
-                ended = done[t] > 0
-                if ended.any():
-                    recent.add(*succ[t][ended].tolist())
-                    episodes += int(ended.sum())
             wall = time.perf_counter() - t_start + wall_offset
-            row = {"env_steps": int(ts.env_steps), "updates": int(ts.updates), "wall_s": wall,
-                   "robot_minutes": int(ts.env_steps) / 10.0 / 60.0, "episodes": episodes,
-                   "train_success": recent.value if len(recent) else 0.0}
-            row.update({k: float(np.mean(v)) for k, v in info.items() if k not in ("done", "success", "reward")})
-            log_file.write(row)
+            for i, sd in enumerate(seeds):
+                done, succ = np.asarray(info["done"][i]), np.asarray(info["success"][i])
+                ended = done > 0
+                if ended.any():
+                    recent[i].add(*succ[ended].tolist())
+                    episodes[i] += int(ended.sum())
+                    if not learn:
+                        random_phase[0] += int((succ[ended] > 0).sum())
+                        random_phase[1] += int(ended.sum())
+                row = {"seed": sd, "env_steps": int(ts.env_steps[i]), "updates": int(ts.updates[i]),
+                       "wall_s": wall, "robot_minutes": int(ts.env_steps[i]) / 10.0 / 60.0,
+                       "episodes": episodes[i], "train_success": recent[i].value if len(recent[i]) else 0.0}
+                row.update({k: float(np.mean(v[i])) for k, v in info.items()
+                            if k not in ("done", "success", "reward")})
+                log_file.write(row)
             bar.update(per_call)
-            if int(ts.env_steps) >= next_ckpt:
+            if int(ts.env_steps[0]) >= next_ckpt:
                 _save(run_dir, ts, spec, wall, cfg)
                 next_ckpt += cfg.checkpoint_every
     finally:
         bar.close()
         log_file.close()
-    _save(run_dir, ts, spec, summary.get("wall_s", 0.0), cfg)
-    summary.update(run_dir=str(run_dir), trace_counts=dict(trainer.trace_counts),
-                   setup_s=None, episodes=episodes, train_success=recent.value if len(recent) else 0.0)
+    _save(run_dir, ts, spec, wall, cfg)
+    summary.update(run_dir=str(run_dir), trace_counts=dict(trainer.trace_counts), episodes=episodes,
+                   train_success=[r.value if len(r) else 0.0 for r in recent],
+                   random_policy_success=random_phase[0] / random_phase[1] if random_phase[1] else None,
+                   random_policy_episodes=random_phase[1])
     return summary
 
 
 def _save(run_dir: Path, ts: TrainState, spec: pol.PolicySpec, wall: float, cfg: TrainConfig) -> None:
+    """Stacked training state of every seed; the deployable policy is the first seed's."""
     state = {"agent": ts.agent, "rng": ts.rng, "env_steps": ts.env_steps, "updates": ts.updates}
-    ckpt.save_checkpoint(run_dir, int(ts.env_steps), state, policy=ts.agent.policy_params(), spec=spec,
-                         metadata={"wall_s": wall, "task": cfg.task, "K": cfg.K, "width": cfg.width})
+    ckpt.save_checkpoint(run_dir, int(ts.env_steps[0]), state, policy=_seed_slice(ts.agent, 0).policy_params(),
+                         spec=spec, metadata={"wall_s": wall, "task": cfg.task, "K": cfg.K, "width": cfg.width,
+                                              "seeds": list(range(cfg.seed, cfg.seed + cfg.num_seeds)),
+                                              "rng": np.asarray(jax.device_get(ts.rng)).tolist()})
 
 
 def main(args: argparse.Namespace) -> None:

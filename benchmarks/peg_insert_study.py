@@ -1,0 +1,142 @@
+"""Peg insertion from pixels: SERL baseline (K = 1) against SymmGrid (K = 27, W = 0.3), several seeds.
+
+Each K trains its seeds together (vmapped in one XLA program, one compile), to a fixed env-step
+budget, evaluating the deterministic policy every `--eval-every` env steps. Per seed it reports env
+steps and wall-clock to 90% eval success (null where not reached; wall-clock includes compile and
+is of the joint multi-seed run), the standard nAUC over [0, budget] and the final eval success; and
+the nAUC ratio K=27 / K=1 of the seed means. Curves with SEM bands go to a PNG.
+
+    python benchmarks/peg_insert_study.py --seeds 3 --env-steps 60000 --device-tag h100
+Writes benchmarks/results/peg_insert_study_<device-tag>.json (atomically) and ..._curves.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime
+import json
+import os
+from pathlib import Path
+
+import jax
+import numpy as np
+
+RESULTS = Path(__file__).resolve().parent / "results"
+
+
+def _eval_curves(run_dir: Path) -> dict[int, dict[str, np.ndarray]]:
+    rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines() if line.strip()]
+    out: dict[int, dict[str, list]] = {}
+    for r in rows:
+        if "eval_success" in r:
+            d = out.setdefault(r.get("seed", 0), {"steps": [], "wall": [], "success": []})
+            d["steps"].append(r["env_steps"])
+            d["wall"].append(r["wall_s"])
+            d["success"].append(r["eval_success"])
+    return {s: {k: np.asarray(v, float) for k, v in d.items()} for s, d in out.items()}
+
+
+def main() -> None:
+    from symmgrid_mjx.training import loop
+    from symmgrid_mjx.training import metrics as mt
+    from symmgrid_mjx.training.config import resolve_profile
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--K-values", default="1,27")
+    ap.add_argument("--width", type=float, default=0.3)
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--env-steps", type=int, default=60_000)
+    ap.add_argument("--eval-every", type=int, default=4096)
+    ap.add_argument("--eval-episodes", type=int, default=50)
+    ap.add_argument("--num-worlds", type=int, default=64)
+    ap.add_argument("--image-size", type=int, default=128)
+    ap.add_argument("--updates-per-iter", type=int, default=16)
+    ap.add_argument("--batch-size", type=int, default=256)
+    ap.add_argument("--compute-dtype", default="float32")
+    ap.add_argument("--threshold", type=float, default=0.9)
+    ap.add_argument("--task", default="peg_insert")
+    ap.add_argument("--runs-dir", default="runs/study")
+    ap.add_argument("--device-tag", default=None)
+    args = ap.parse_args()
+    tag = args.device_tag or jax.devices()[0].platform
+    device = jax.devices()[0].device_kind
+    out = RESULTS / f"{args.task}_study_{tag}.json"
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    doc: dict = {"benchmark": f"{args.task}_study", "device": device, "date": datetime.date.today().isoformat(),
+                 "settings": vars(args), "K": {}}
+
+    def flush() -> None:
+        tmp = out.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(doc, indent=2))
+        os.replace(tmp, out)
+
+    curves: dict[int, dict] = {}
+    for K in [int(k) for k in args.K_values.split(",")]:
+        cfg = resolve_profile(dict(
+            task=args.task, K=K, width=args.width, seed=0, num_seeds=args.seeds, env_steps=args.env_steps,
+            eval_every=args.eval_every, eval_episodes=args.eval_episodes, num_worlds=args.num_worlds,
+            image_size=args.image_size, updates_per_iter=args.updates_per_iter, batch_size=args.batch_size,
+            compute_dtype=args.compute_dtype, run_dir=f"{args.runs_dir}/{args.task}_K{K}",
+            checkpoint_every=10**9,
+        ), "gpu")
+        summary = loop.run(cfg, progress=False, log=lambda m, K=K: print(f"[K={K}] {m}", flush=True))
+        per_seed = []
+        ev = _eval_curves(Path(cfg.run_dir))
+        curves[K] = ev
+        for seed, c in sorted(ev.items()):
+            per_seed.append({
+                "seed": seed,
+                "steps_to_90": mt.steps_to_threshold(c["steps"], c["success"], args.threshold),
+                "wallclock_to_90_s": mt.time_to_threshold(c["wall"], c["success"], args.threshold),
+                "nauc": mt.nauc(c["steps"], c["success"], 0, args.env_steps),
+                "final_eval_success": float(c["success"][-1]),
+            })
+        naucs = [p["nauc"] for p in per_seed]
+        m, sem = mt.mean_sem(naucs)
+        doc["K"][str(K)] = {"config": dataclasses.asdict(cfg), "seeds": per_seed, "nauc_mean": float(m),
+                            "nauc_sem": float(sem), "total_wall_s": summary["wall_s"]}
+        flush()
+    ks = sorted(doc["K"], key=int)
+    if "1" in doc["K"] and len(ks) > 1:
+        hi = ks[-1]
+        base = doc["K"]["1"]["nauc_mean"]
+        doc[f"nauc_ratio_K{hi}_over_K1"] = doc["K"][hi]["nauc_mean"] / base if base > 0 else None
+    flush()
+    _plot(curves, args, RESULTS / f"{args.task}_study_{tag}_curves.png")
+    print(json.dumps({k: v for k, v in doc.items() if k != "K"}, indent=1))
+    for K, d in doc["K"].items():
+        print(K, json.dumps(d["seeds"]), "nAUC", d["nauc_mean"], "+-", d["nauc_sem"])
+
+
+def _plot(curves: dict, args: argparse.Namespace, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from symmgrid_mjx.training import metrics as mt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
+    for i, (K, ev) in enumerate(sorted(curves.items())):
+        for ax, key, label in ((axes[0], "steps", "env steps"), (axes[1], "wall", "wall-clock (s)")):
+            xs = [c[key] for c in ev.values()]
+            ys = [c["success"] for c in ev.values()]
+            grid = np.linspace(max(x[0] for x in xs), min(x[-1] for x in xs), 50)
+            m, sem = mt.curves_mean_sem(xs, ys, grid)
+            ax.plot(grid, m, color=f"C{i}", label=f"K={K}" + (" (SERL)" if K == 1 else f", W={args.width}"))
+            ax.fill_between(grid, m - np.nan_to_num(sem), m + np.nan_to_num(sem), color=f"C{i}", alpha=0.25)
+            ax.set_xlabel(label)
+            ax.set_ylabel("eval success (mean +- SEM)")
+            ax.set_ylim(-0.02, 1.02)
+            ax.grid(alpha=0.3)
+    axes[0].axhline(args.threshold, color="grey", lw=0.8, ls="--")
+    axes[0].legend()
+    fig.suptitle(f"{args.task}: {args.seeds} seeds per K")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,132 @@
+"""The training loop end to end on CPU: a tiny state-only reach run beats the random policy, traces
+once, writes its run dir, resumes its counters and RNG stream; train_iter vmaps over seeds; CLI errors."""
+
+import json
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from symmgrid_mjx import cli
+from symmgrid_mjx.training import checkpoint as ckpt
+from symmgrid_mjx.training import loop
+from symmgrid_mjx.training.config import TrainConfig, resolve_profile
+
+TINY = dict(task="peg_reach", state_only=True, num_worlds=8, K=3, width=0.05, batch_size=64,
+            updates_per_iter=8, iters_per_call=2, learning_starts=240, eval_episodes=8, eval_every=320,
+            env_steps=960, checkpoint_every=320, online_capacity=4000, demo_capacity=500, num_demos=4)
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("run")
+    cfg = resolve_profile(dict(TINY, run_dir=str(run_dir)), "cpu")
+    trainer = loop.Trainer(loop.make_setup(cfg))
+    summary = loop.run(cfg, progress=False, log=lambda *_: None, trainer=trainer)
+    return cfg, summary, run_dir, trainer
+
+
+def test_tiny_reach_run_beats_random_policy(tiny_run):
+    cfg, summary, run_dir, _ = tiny_run
+    # Before learning starts the loop acts uniformly at random: that is the baseline it must beat.
+    assert summary["random_policy_episodes"] >= 8
+    assert summary["eval_success"] >= 0.75, summary
+    assert summary["eval_success"] > summary["random_policy_success"] + 0.4, summary
+
+
+def test_each_jitted_function_traced_once(tiny_run):
+    _, summary, _, _ = tiny_run
+    assert summary["trace_counts"] == {"init": 1, "collect": 1, "train": 1, "eval": 1}
+
+
+def test_run_dir_contents(tiny_run):
+    cfg, _, run_dir, _ = tiny_run
+    assert json.loads((run_dir / "config.json").read_text())["task"] == "peg_reach"
+    rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    evals = [r for r in rows if "eval_success" in r]
+    assert [r["env_steps"] for r in evals] == [0, 320, 640, 960]
+    assert all(r["robot_minutes"] == pytest.approx(r["env_steps"] / 600) for r in rows)
+    steps = [r["env_steps"] for r in rows if "train_success" in r]
+    assert steps == sorted(steps) and steps[-1] == cfg.env_steps
+    assert any("critic_loss" in r for r in rows)
+    header = (run_dir / "metrics.csv").read_text().splitlines()[0].split(",")
+    assert {"env_steps", "eval_success", "wall_s", "robot_minutes", "train_success"} <= set(header)
+    assert (run_dir / "learning_curve.png").stat().st_size > 1000
+    assert (run_dir / "demos.npz").is_file()
+    assert ckpt.latest_checkpoint(run_dir).name == f"ckpt_{cfg.env_steps:010d}"
+
+
+def test_resume_continues_counters_and_rng_without_recompiling(tiny_run, tmp_path):
+    import shutil
+
+    cfg, _, run_dir, trainer = tiny_run
+    resumed_dir = tmp_path / "resumed"
+    shutil.copytree(run_dir, resumed_dir)
+    meta = ckpt.read_meta(resumed_dir)
+    saved_rng = np.asarray(meta["metadata"]["rng"], np.uint32)
+    # A torn last line (killed mid-write) must not survive the reopen.
+    with open(resumed_dir / "metrics.jsonl", "ab") as f:
+        f.write(b'{"env_steps": 99')
+    more = TrainConfig.from_dict({**cfg.to_dict(), "run_dir": str(resumed_dir), "env_steps": cfg.env_steps + 16})
+    seen = {}
+    originals = {name: getattr(trainer, name) for name in ("collect", "train")}
+    for name, fn in originals.items():
+        def first_call(ts, fn=fn):
+            seen.setdefault("rng", np.asarray(ts.rng))
+            seen.setdefault("steps", int(ts.env_steps[0]))
+            return fn(ts)
+        setattr(trainer, name, first_call)
+    try:
+        summary = loop.run(more, resume=True, progress=False, log=lambda *_: None, trainer=trainer)
+    finally:
+        for name, fn in originals.items():
+            setattr(trainer, name, fn)
+    assert seen["steps"] == meta["step"] == cfg.env_steps
+    np.testing.assert_array_equal(seen["rng"], saved_rng)
+    assert summary["env_steps"] == cfg.env_steps + 16
+    rows = [json.loads(line) for line in (resumed_dir / "metrics.jsonl").read_text().splitlines()]
+    assert rows[-1]["env_steps"] == cfg.env_steps + 16  # every line parses: the torn one was dropped
+    assert summary["trace_counts"] == {"init": 1, "collect": 1, "train": 1, "eval": 1}  # nothing retraced
+
+
+def test_seeds_vmapped_together_equal_seeds_run_alone(tiny_run):
+    """num_seeds=2 in one program gives each seed the same trajectory and parameters as running it alone."""
+    from symmgrid_mjx.buffer import replay
+
+    cfg, _, _, alone = tiny_run  # compiled for one seed
+    both = loop.Trainer(loop.make_setup(TrainConfig.from_dict({**cfg.to_dict(), "num_seeds": 2})))
+    one = {"observations": {"state": jnp.zeros((1, 19))}, "actions": jnp.zeros((1, 6)), "rewards": jnp.ones(1),
+           "masks": jnp.zeros(1), "dones": jnp.ones(1, bool), "next_observations": {"state": jnp.zeros((1, 19))},
+           "reset_pose": jnp.array([[0.5, 0, 0.2, 1, 0, 0, 0.0]])}
+
+    def drive(trainer, seeds):
+        ts = trainer.init(jnp.asarray(seeds))
+        demo = jax.vmap(lambda d: replay.insert(trainer.setup.demo_spec, d, one))(ts.demo)
+        ts = ts.replace(demo=demo)
+        ts, _ = trainer.collect(ts)
+        ts, _ = trainer.train(ts)
+        return ts
+
+    together = drive(both, [0, 1])
+    for i in (0, 1):
+        solo = drive(alone, [i])
+        got = jax.tree.map(lambda x, i=i: x[i], together)
+        ref = jax.tree.map(lambda x: x[0], solo)
+        np.testing.assert_allclose(got.env.obs["state"], ref.env.obs["state"], atol=1e-4)
+        for a, b in zip(jax.tree.leaves(got.agent.critic), jax.tree.leaves(ref.agent.critic), strict=True):
+            np.testing.assert_allclose(a, b, atol=2e-4, rtol=1e-3)
+    assert not np.allclose(together.env.obs["state"][0], together.env.obs["state"][1])
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["train", "--K", "0"], "K=0 is invalid"),
+    (["train", "--width", "-0.1"], "width=-0.1 is invalid"),
+    (["train", "--task", "pegg"], "unknown task 'pegg'"),
+    (["train", "--resume", "/nonexistent/run"], "is not a run directory"),
+])
+def test_cli_errors_exit_2_with_one_line(argv, needle, capsys):
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert needle in err and "\n" not in err and "Traceback" not in err
