@@ -113,6 +113,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=10, help="timed env steps per row")
     ap.add_argument("--baseline-steps", type=int, default=50)
     ap.add_argument("--skip-physics-only", action="store_true")
+    ap.add_argument("--append", action="store_true", help="add rows to an existing JSON of the same tag")
     ap.add_argument("--device-tag", default=None, help="file suffix; default from the JAX device")
     ap.add_argument("--gl", default=None, help="MUJOCO_GL for the baseline renderer (osmesa/egl)")
     args = ap.parse_args()
@@ -128,8 +129,8 @@ def main() -> None:
     worlds = [int(w) for w in args.worlds.split(",")]
     resolutions = [int(r) for r in args.res.split(",")]
     tag = args.device_tag or jax.devices()[0].platform
-    rows = []
     out = RESULTS / f"env_throughput_{tag}.json"
+    rows = json.loads(out.read_text())["rows"] if args.append and out.exists() else []
     RESULTS.mkdir(parents=True, exist_ok=True)
 
     def flush() -> None:
@@ -153,13 +154,14 @@ def main() -> None:
         tmp.write_text(json.dumps(doc, indent=2))
         os.replace(tmp, out)
 
-    rows.append(bench_cpu_mujoco(False, 0, args.baseline_steps))
-    for res in resolutions:
-        try:
-            rows.append(bench_cpu_mujoco(True, res, max(5, args.baseline_steps // 5)))
-        except Exception as e:  # noqa: BLE001 - no GL on this host: say so in the JSON
-            rows.append({"impl": "mujoco-cpu-1world", "cameras": 2, "resolution": res, "error": str(e)[:200]})
-    flush()
+    if args.baseline_steps > 0:
+        rows.append(bench_cpu_mujoco(False, 0, args.baseline_steps))
+        for res in resolutions:
+            try:
+                rows.append(bench_cpu_mujoco(True, res, max(5, args.baseline_steps // 5)))
+            except Exception as e:  # noqa: BLE001 - no GL on this host: say so in the JSON
+                rows.append({"impl": "mujoco-cpu-1world", "cameras": 2, "resolution": res, "error": str(e)[:200]})
+        flush()
     for n in worlds:
         if not args.skip_physics_only:
             rows.append(bench_mjx(n, (), 0, args.steps))

@@ -1,26 +1,32 @@
 #!/usr/bin/env bash
 # The GPU benchmark suite as run on the offline GPU host (after `source .c2/install.sh`, see
 # ../shared/device/README.md). Results land in benchmarks/results/*_<tag>.json and are copied to $OUT.
-#   bash benchmarks/gpu_suite.sh [env|buffer|learner|study ...]
+#   bash benchmarks/gpu_suite.sh [env|buffer|learner|study ...]     (default: env buffer learner)
 set -uo pipefail
 export PYTHONUNBUFFERED=1 MUJOCO_GL=egl
 TAG=$(nvidia-smi --query-gpu=name --format=csv,noheader | head -1 | grep -o 'H[0-9]\+' | tr 'A-Z' 'a-z')
 TAG=${TAG:-gpu}
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
-nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
+R=benchmarks/results
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
 filt() { grep -v '^Module ' ; }
 [ $# -gt 0 ] || set -- env buffer learner
 for what in "$@"; do
   case $what in
-    env) timeout 420 python benchmarks/env_throughput.py --worlds 2048,8192 --res 64,128 --steps 20 \
-           --baseline-steps 40 --device-tag "$TAG" 2>&1 | filt | tee "$OUT/env.log" ;;
-    buffer) timeout 240 python benchmarks/buffer_throughput.py --iters 50 --capacity 20000 \
-           --device-tag "$TAG" 2>&1 | filt | tee "$OUT/buffer.log" ;;
-    learner) timeout 300 python benchmarks/learner_throughput.py --device-tag "$TAG" 2>&1 | filt \
-           | tee "$OUT/learner.log" ;;
-    study) timeout 560 python benchmarks/peg_insert_study.py --device-tag "$TAG" ${STUDY_ARGS:-} 2>&1 | filt \
-           | tee "$OUT/study.log" ;;
+    env) timeout 230 python benchmarks/env_throughput.py --worlds 8192 --res 64,128 --steps 20 \
+           --baseline-steps 40 --device-tag "$TAG" 2>&1 | filt | tee "$OUT/env.log"
+         cp $R/env_throughput_"$TAG".json "$OUT"/ ;;
+    buffer) timeout 90 python benchmarks/buffer_throughput.py --iters 50 --capacity 20000 \
+           --device-tag "$TAG" 2>&1 | filt | tee "$OUT/buffer.log"
+         cp $R/buffer_throughput_"$TAG".json "$OUT"/ ;;
+    learner) timeout 150 python benchmarks/learner_throughput.py --device-tag "$TAG" --utd 8 \
+           --modes scan,naive,sampling --calls 20 2>&1 | filt | tee "$OUT/learner.log"
+         cp $R/learner_throughput_"$TAG".json "$OUT"/ ;;
+    study) timeout 540 python benchmarks/peg_insert_study.py --device-tag "$TAG" \
+           ${STUDY_ARGS:---seeds 3 --num-worlds 32 --updates-per-iter 16 --image-size 64 --env-steps 24000 --eval-every 3000} \
+           2>&1 | filt | tee "$OUT/study.log"
+         cp $R/peg_insert_study_"$TAG".json $R/peg_insert_study_"$TAG"_curves.png "$OUT"/
+         for k in runs/study/*/; do cp "$k/metrics.jsonl" "$OUT/metrics_$(basename "$k").jsonl"; done ;;
   esac
-  cp benchmarks/results/*_"$TAG"*.json benchmarks/results/*_"$TAG"*.png "$OUT"/ 2>/dev/null
 done
 ls -la "$OUT"

@@ -228,6 +228,7 @@ def main(argv: list[str] | None = None) -> int:
     sampling = _buffer is not None
     rows: list[dict[str, Any]] = []
     dev = jax.devices()[0]
+    _write = _payload_writer(a, argv, tag, quick_cpu, dev)
     print(f"device {dev.platform}:{dev.device_kind} tag={tag} batch={a.batch} U={a.utd} calls={calls}",
           flush=True)
     for res in (int(r) for r in a.resolutions.split(",")):
@@ -257,8 +258,20 @@ def main(argv: list[str] | None = None) -> int:
                 rows.append(r)
                 print(f"  {res:>3}^2 {dtype:<8} {mode:<5} K={k!s:<4} {r['updates_per_s']:9.2f} critic upd/s"
                       f"  (compile {r['compile_s']:.1f} s, timed {r['timed_s']:.2f} s)", flush=True)
+                _write(rows)  # after every row: a run cut short keeps what it measured
                 del agent
         del batches
+    _write(rows)
+    return 0
+
+
+def _payload_writer(a, argv, tag, quick_cpu, dev):
+    def write(rows):
+        _write_payload(a, argv, tag, quick_cpu, dev, rows)
+    return write
+
+
+def _write_payload(a, argv, tag, quick_cpu, dev, rows) -> None:
     payload = {
         "benchmark": "learner_throughput",
         "device": f"{dev.platform}:{dev.device_kind}",
@@ -279,8 +292,6 @@ def main(argv: list[str] | None = None) -> int:
     }
     out = Path(a.out) if a.out else ROOT / "benchmarks" / "results" / f"learner_throughput_{tag}.json"
     write_json_atomic(out, payload)
-    print(f"wrote {out}")
-    return 0
 
 
 if __name__ == "__main__":

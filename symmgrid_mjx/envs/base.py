@@ -114,15 +114,17 @@ class Env(BraxEnv):
     """A single FR3 world with SERL's observation/action interface (see module docstring)."""
 
     def __init__(
-        self, config: EnvConfig, task_cls: type[Task], num_worlds: int = 1, num_replicas: int = 1
+        self,
+        config: EnvConfig,
+        task_cls: type[Task],
+        num_worlds: int = 1,
+        render_devices: list[str] | None = None,
     ) -> None:
-        """`num_worlds` worlds per `BatchedEnv`; `num_replicas` > 1 sizes the Warp buffers and the render
-        context for that many BatchedEnv calls vmapped together (e.g. training seeds)."""
-        for name, v in (("num_worlds", num_worlds), ("num_replicas", num_replicas)):
-            if not isinstance(v, int) or v < 1:
-                raise ValueError(f"{name}={v!r} is invalid; allowed: a positive integer")
-        self.num_replicas = num_replicas
-        total = num_worlds * num_replicas
+        """`num_worlds` worlds (per device); `render_devices` (Warp names, e.g. ["cuda:0", "cuda:1"]) makes
+        one render context per device for a world batch sharded over devices."""
+        if not isinstance(num_worlds, int) or num_worlds < 1:
+            raise ValueError(f"num_worlds={num_worlds!r} is invalid; allowed: a positive integer")
+        total = num_worlds
         self.config = config
         self.params = config.params
         self.num_worlds = num_worlds
@@ -153,6 +155,7 @@ class Env(BraxEnv):
                 render_depth=False,
                 cam_active=list(self.cameras),
                 use_shadows=False,
+                devices=render_devices,
             )
             from mujoco.mjx.warp import render_context as _wrc
 
@@ -282,8 +285,8 @@ class Env(BraxEnv):
     def render_batch(self, d: mjx.Data) -> tuple[mjx.Data, dict[str, jnp.ndarray]]:
         """All worlds' cameras in one `mjx.render` call: {camera: (N, H, W, 3) uint8}.
 
-        `d` carries a leading world axis of `num_worlds` (under a vmap over `num_replicas` replicas:
-        the render context holds num_worlds * num_replicas worlds; mjx flattens nested batch axes).
+        `d` carries a leading world axis of exactly `num_worlds` (the render context's size; call it
+        outside any further vmap: batch more worlds instead).
         """
         if not self.cameras:
             return d, {}
@@ -356,14 +359,20 @@ class BatchedEnv:
         d, images = self.env.render_batch(state.pipeline_state)
         return state.replace(pipeline_state=d, obs={**state.obs, **images})
 
+    def reset_worlds(self, keys: jax.Array) -> State:
+        """Pure: reset every world with its own key (num_worlds keys)."""
+        return self._with_images(jax.vmap(self.env.reset)(keys))
+
+    def step_worlds(self, state: State, action: jax.Array, keys: jax.Array) -> State:
+        """Pure: step (or reset, if its episode ended) every world with its own key."""
+        state = state.replace(obs={"state": state.obs["state"]})
+        return self._with_images(jax.vmap(self.env.step_or_reset)(state, action, keys))
+
     def _reset(self, rng: jax.Array) -> State:
         self.trace_count += 1
-        state = jax.vmap(self.env.reset)(jax.random.split(rng, self.num_worlds))
-        return self._with_images(state)
+        return self.reset_worlds(jax.random.split(rng, self.num_worlds))
 
     def _step(self, state: State, action: jax.Array, rng: jax.Array) -> State:
         self.trace_count += 1  # Python side effect: runs once per trace, so tests can count them
-        keys = jax.random.split(rng, self.num_worlds)
-        state = state.replace(obs={"state": state.obs["state"]})
-        return self._with_images(jax.vmap(self.env.step_or_reset)(state, action, keys))
+        return self.step_worlds(state, action, jax.random.split(rng, self.num_worlds))
 

@@ -41,8 +41,8 @@ def get_task(name: str) -> TaskRecord:
     return recs[name]
 
 
-def make_env(config: EnvConfig, num_worlds: int = 1, num_replicas: int = 1) -> Env:
-    return Env(config, get_task(config.task).task_cls, num_worlds=num_worlds, num_replicas=num_replicas)
+def make_env(config: EnvConfig, num_worlds: int = 1, render_devices: list[str] | None = None) -> Env:
+    return Env(config, get_task(config.task).task_cls, num_worlds=num_worlds, render_devices=render_devices)
 
 
 def make_batched_env(config: EnvConfig, num_worlds: int) -> BatchedEnv:

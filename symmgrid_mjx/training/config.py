@@ -36,6 +36,7 @@ class TrainConfig:
     out_of_box: str = "keep"
     seed: int = 0
     num_seeds: int = 1  # seeds seed, seed+1, ... trained together (vmapped, one compile)
+    num_devices: int = 1  # local devices the seed axis is sharded over (0: all); num_seeds must divide evenly
     profile: str = "auto"
     num_worlds: int = 64
     image_size: int = 128
@@ -85,6 +86,10 @@ class TrainConfig:
             raise bad("updates_per_iter", f"a multiple of critic_actor_ratio={self.critic_actor_ratio}")
         if self.batch_size % 2:
             raise bad("batch_size", "an even number (half online, half demos)")
+        if not isinstance(self.num_devices, int) or self.num_devices < 0:
+            raise bad("num_devices", "0 (all local devices) or a positive integer")
+        if self.num_devices > 1 and self.num_seeds % self.num_devices:
+            raise bad("num_devices", f"a divisor of num_seeds={self.num_seeds} (each device trains whole seeds)")
         if not isinstance(self.learning_starts, int) or self.learning_starts < 0:
             raise bad("learning_starts", "a non-negative integer")
         if self.num_demos is not None and (not isinstance(self.num_demos, int) or self.num_demos < 1):
@@ -122,6 +127,8 @@ def add_train_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--frame", choices=FRAMES, default=None, help="frame the translations are applied in")
     p.add_argument("--out-of-box", choices=OUT_OF_BOX, default=None, help="copies leaving the safety box")
     p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--devices", dest="num_devices", type=int, default=None,
+                   help="shard the seeds over this many local devices (0: all; default 1)")
     p.add_argument("--profile", choices=("auto", "gpu", "cpu", "none"), default=None,
                    help="defaults for this device (auto: by the JAX backend)")
     for name in ("num_seeds", "num_worlds", "image_size", "batch_size", "updates_per_iter", "online_capacity",

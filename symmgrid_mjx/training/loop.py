@@ -51,22 +51,36 @@ class Setup:
     """Static pieces of a run (hashable by identity, so it can be closed over in jit)."""
 
     cfg: TrainConfig
-    env: Any  # envs.Env
+    env: Any  # envs.Env over all local worlds (seeds_per_device x num_worlds)
     batched: BatchedEnv
     online_spec: replay.ReplaySpec
     demo_spec: replay.ReplaySpec
     agent_cfg: rlpd.AgentConfig
     cameras: tuple[str, ...]
+    seeds_per_device: int
 
 
 class TrainState(struct.PyTreeNode):
+    """Leading axis S (seeds on this device) on every field, except `env`: its S * num_worlds worlds
+    are one flat batch, seed-major (mjx.render renders one flat world batch per device)."""
+
     env: Any
     agent: rlpd.RLPDAgent
     online: replay.ReplayState
     demo: replay.ReplayState
     rng: jax.Array
-    env_steps: jax.Array  # transitions collected (all worlds)
-    updates: jax.Array  # critic updates done
+    env_steps: jax.Array  # transitions collected per seed
+    updates: jax.Array  # critic updates done per seed
+
+
+def local_devices(cfg: TrainConfig) -> list:
+    devs = jax.local_devices()
+    n = len(devs) if cfg.num_devices == 0 else cfg.num_devices
+    if n > len(devs):
+        raise ValueError(f"num_devices={cfg.num_devices} is invalid; allowed: at most {len(devs)} local devices")
+    if cfg.num_seeds % n:
+        raise ValueError(f"num_seeds={cfg.num_seeds} does not split over {n} devices; allowed: a multiple of {n}")
+    return devs[:n]
 
 
 def make_setup(cfg: TrainConfig) -> Setup:
@@ -74,7 +88,15 @@ def make_setup(cfg: TrainConfig) -> Setup:
     params = rec.params
     cameras = () if cfg.state_only else params.cameras
     env_cfg = EnvConfig(task=cfg.task, image_size=cfg.image_size, cameras=cameras)
-    env = make_env(env_cfg, cfg.num_worlds, num_replicas=cfg.num_seeds)
+    devices = local_devices(cfg)
+    render_devices = None
+    if len(devices) > 1 and cameras:
+        if devices[0].platform != "gpu":
+            raise ValueError("num_devices > 1 with cameras needs GPUs (one render context per GPU); "
+                             "allowed on CPU: --state-only")
+        render_devices = [f"cuda:{d.local_hardware_id}" for d in devices]
+    per_dev = cfg.num_seeds // len(devices)
+    env = make_env(env_cfg, cfg.num_worlds * per_dev, render_devices=render_devices)
     batched = BatchedEnv(env)
     layout = TransitionLayout.create(ego_keys=tuple(c for c in cameras if c.startswith("wrist")), exo={})
     if any(not c.startswith("wrist") for c in cameras):
@@ -91,96 +113,121 @@ def make_setup(cfg: TrainConfig) -> Setup:
         action_dim=params.action_dim, image_keys=tuple(cameras), encoder=cfg.encoder,
         compute_dtype=cfg.compute_dtype, critic_actor_ratio=cfg.critic_actor_ratio,
     )
-    return Setup(cfg, env, batched, online, demo, agent_cfg, tuple(cameras))
+    return Setup(cfg, env, batched, online, demo, agent_cfg, tuple(cameras), per_dev)
 
 
-def init_state(setup: Setup, seed: int | jax.Array) -> TrainState:
-    """One seed's initial state (pure; vmap it over seeds, see `Trainer.init`)."""
-    key = jax.random.PRNGKey(seed)
-    k_env, k_agent, k_run = jax.random.split(key, 3)
-    env_state = setup.batched._reset(k_env)
-    agent = rlpd._create(setup.agent_cfg, rlpd._select_obs(env_state.obs, setup.agent_cfg), k_agent)
+def _by_seed(tree: Any, s: int) -> Any:
+    """(S * N, ...) world-major leaves -> (S, N, ...)."""
+    return jax.tree.map(lambda x: x.reshape((s, -1) + x.shape[1:]), tree)
+
+
+def _flat(x: jax.Array) -> jax.Array:
+    return x.reshape((-1,) + x.shape[2:])
+
+
+def _world_keys(setup: Setup, keys: jax.Array) -> jax.Array:
+    """One key per seed -> num_worlds keys per seed, flattened seed-major (as a lone seed would split)."""
+    return _flat(jax.vmap(lambda k: jax.random.split(k, setup.cfg.num_worlds))(keys))
+
+
+def init_state(setup: Setup, seeds: jax.Array) -> TrainState:
+    """Initial state of the seeds `seeds` (S,), pure."""
+    keys = jax.vmap(lambda s: jax.random.split(jax.random.PRNGKey(s), 3))(seeds)
+    k_env, k_agent, k_run = keys[:, 0], keys[:, 1], keys[:, 2]
+    env_state = setup.batched.reset_worlds(_world_keys(setup, k_env))
+    obs = _by_seed(env_state.obs, seeds.shape[0])
+    agent = jax.vmap(lambda o, k: rlpd._create(setup.agent_cfg, rlpd._select_obs(o, setup.agent_cfg), k))(
+        obs, k_agent)
+    stack = lambda x: jnp.broadcast_to(x, seeds.shape + x.shape)  # noqa: E731
+    zeros = jnp.zeros(seeds.shape, jnp.int32)
     return TrainState(
-        env=env_state, agent=agent, online=replay.init(setup.online_spec), demo=replay.init(setup.demo_spec),
-        rng=k_run, env_steps=jnp.zeros((), jnp.int32), updates=jnp.zeros((), jnp.int32),
+        env=env_state, agent=agent, online=jax.tree.map(stack, replay.init(setup.online_spec)),
+        demo=jax.tree.map(stack, replay.init(setup.demo_spec)), rng=k_run, env_steps=zeros, updates=zeros,
     )
 
 
-def _sample_updates(setup: Setup, ts: TrainState, key: jax.Array) -> dict[str, Any]:
-    """(U, B) batches, each half online, half demos, symmetry applied."""
+def _sample_updates(setup: Setup, online: replay.ReplayState, demo: replay.ReplayState, key: jax.Array):
+    """(U, B) batches for one seed, each half online, half demos, symmetry applied."""
     u, b = setup.cfg.updates_per_iter, setup.cfg.batch_size
     ko, kd = jax.random.split(key)
-    on = replay.sample(setup.online_spec, ts.online, ko, u * (b // 2))
-    de = replay.sample(setup.demo_spec, ts.demo, kd, u * (b // 2))
+    on = replay.sample(setup.online_spec, online, ko, u * (b // 2))
+    de = replay.sample(setup.demo_spec, demo, kd, u * (b // 2))
     split = lambda x: x.reshape((u, b // 2) + x.shape[1:])  # noqa: E731
     return jax.tree.map(lambda x, y: jnp.concatenate([split(x), split(y)], 1), on, de)
 
 
 def train_iter(setup: Setup, ts: TrainState, learn: bool) -> tuple[TrainState, dict[str, Any]]:
-    """One env step of all worlds + (if `learn`) `updates_per_iter` critic updates. Pure."""
-    rng, k_act, k_env, k_samp = jax.random.split(ts.rng, 4)
-    obs = ts.env.obs
+    """One env step of every world of every seed + (if `learn`) `updates_per_iter` critic updates per
+    seed. Pure; seeds are a batch axis (per-seed RNG streams, so a seed's run does not depend on the
+    others)."""
+    s = ts.rng.shape[0]
     n, a_dim = setup.cfg.num_worlds, setup.agent_cfg.action_dim
+    keys = jax.vmap(lambda k: jax.random.split(k, 4))(ts.rng)
+    rng, k_act, k_env, k_samp = keys[:, 0], keys[:, 1], keys[:, 2], keys[:, 3]
+    obs = _by_seed(ts.env.obs, s)
     if learn:
-        actions = pol.policy_apply(ts.agent, obs, k_act, deterministic=False)
+        actions = jax.vmap(lambda ag, o, k: pol.policy_apply(ag, o, k, deterministic=False))(ts.agent, obs, k_act)
     else:
-        actions = jax.random.uniform(k_act, (n, a_dim), minval=-1.0, maxval=1.0)
-    new = setup.batched._step(ts.env, actions, k_env)
-    success = new.metrics["success"]
+        actions = jax.vmap(lambda k: jax.random.uniform(k, (n, a_dim), minval=-1.0, maxval=1.0))(k_act)
+    new = setup.batched.step_worlds(ts.env, _flat(actions), _world_keys(setup, k_env))
+    success = _by_seed(new.metrics["success"], s)
     transition = {
-        "observations": obs, "actions": actions, "rewards": new.reward,
+        "observations": obs, "actions": actions, "rewards": _by_seed(new.reward, s),
         "masks": 1.0 - success,  # success terminates; the time limit keeps bootstrapping
-        "dones": new.done > 0, "next_observations": new.obs, "reset_pose": ts.env.info["reset_pose"],
-        "valid": new.info["reset_step"] == 0,
+        "dones": _by_seed(new.done, s) > 0, "next_observations": _by_seed(new.obs, s),
+        "reset_pose": _by_seed(ts.env.info["reset_pose"], s), "valid": _by_seed(new.info["reset_step"], s) == 0,
     }
-    online = replay.insert(setup.online_spec, ts.online, transition)
+    online = jax.vmap(lambda st, tr: replay.insert(setup.online_spec, st, tr))(ts.online, transition)
     ts = ts.replace(env=new, online=online, rng=rng, env_steps=ts.env_steps + n)
-    info: dict[str, Any] = {"done": new.done, "success": success, "reward": new.reward}
+    info: dict[str, Any] = {"done": _by_seed(new.done, s), "success": success}
     if learn:
-        batches = _sample_updates(setup, ts, k_samp)
-        agent, upd = rlpd.update(ts.agent, batches)
+        batches = jax.vmap(lambda o, d, k: _sample_updates(setup, o, d, k))(ts.online, ts.demo, k_samp)
+        agent, upd = jax.vmap(rlpd.update)(ts.agent, batches)
         ts = ts.replace(agent=agent, updates=ts.updates + setup.cfg.updates_per_iter)
-        info.update({k: jnp.mean(v) for k, v in upd.items()})
+        info.update({k: jnp.mean(v, axis=tuple(range(1, jnp.ndim(v)))) for k, v in upd.items()})
     return ts, info
 
 
 def train_call(setup: Setup, ts: TrainState, learn: bool) -> tuple[TrainState, dict[str, Any]]:
-    """`iters_per_call` iterations under lax.scan (info stacked over iterations). On CPU the scan is
-    unrolled: XLA:CPU runs conv weight gradients ~20x slower inside a loop (see agents.rlpd)."""
+    """`iters_per_call` iterations under lax.scan; info leaves come back as (S, iters, ...). On CPU the
+    scan is unrolled: XLA:CPU runs conv weight gradients ~20x slower inside a loop (see agents.rlpd)."""
     n = setup.cfg.iters_per_call
     unroll = n if jax.default_backend() == "cpu" else 1
-    return jax.lax.scan(lambda s, _: train_iter(setup, s, learn), ts, None, length=n, unroll=unroll)
+    ts, info = jax.lax.scan(lambda t, _: train_iter(setup, t, learn), ts, None, length=n, unroll=unroll)
+    return ts, jax.tree.map(lambda x: jnp.moveaxis(x, 0, 1), info)
 
 
-def eval_round(setup: Setup, agent: rlpd.RLPDAgent, key: jax.Array, record: bool):
-    """One episode per world with the deterministic policy: (success (N,), steps (N,), frames)."""
-    n = setup.cfg.num_worlds
-    k_reset, k_run = jax.random.split(key)
-    s0 = setup.batched._reset(k_reset)
+def eval_round(setup: Setup, agents: rlpd.RLPDAgent, keys: jax.Array):
+    """One episode per world with the deterministic policy (the very `policy_apply` deploy uses):
+    success (S, N), episode length (S, N), and the frames of the first local seed's world 0."""
+    s, n = keys.shape[0], setup.cfg.num_worlds
     horizon = setup.env.params.max_episode_steps
+    ks = jax.vmap(lambda k: jax.random.split(k, horizon + 1))(keys)  # (S, T + 1, 2)
+    s0 = setup.batched.reset_worlds(_world_keys(setup, ks[:, 0]))
 
     def body(carry, k):
-        s, finished, succ, length = carry
-        a = pol.policy_apply(agent, s.obs, deterministic=True)
-        s = setup.batched._step(s, a, k)
-        ends = (s.done > 0) & ~finished
-        succ = jnp.where(ends, s.metrics["success"] > 0, succ)
+        st, finished, succ, length = carry
+        a = jax.vmap(lambda ag, o: pol.policy_apply(ag, o, deterministic=True))(agents, _by_seed(st.obs, s))
+        st = setup.batched.step_worlds(st, _flat(a), _world_keys(setup, k))
+        ends = (st.done > 0) & ~finished
+        succ = jnp.where(ends, st.metrics["success"] > 0, succ)
         length = jnp.where(finished, length, length + 1)
-        finished = finished | ends
-        frames = {c: s.obs[c][0] for c in setup.cameras} if record else {}  # world 0 only: cheap
-        return (s, finished, succ, length), frames
+        frames = {c: st.obs[c][0] for c in setup.cameras}  # one world: cheap
+        return (st, finished | ends, succ, length), frames
 
-    init = (s0, jnp.zeros(n, bool), jnp.zeros(n, bool), jnp.zeros(n, jnp.int32))
-    (_, _, succ, length), frames = jax.lax.scan(body, init, jax.random.split(k_run, horizon))
-    return succ, length, frames
+    init = (s0, jnp.zeros(s * n, bool), jnp.zeros(s * n, bool), jnp.zeros(s * n, jnp.int32))
+    (_, _, succ, length), frames = jax.lax.scan(body, init, jnp.moveaxis(ks[:, 1:], 1, 0))
+    return succ.reshape(s, n), length.reshape(s, n), jax.tree.map(lambda x: x[None], frames)
 
 
 class Trainer:
-    """Compiled functions for one Setup, vmapped over a leading seed axis; each traces once."""
+    """Compiled functions for one Setup, each traced once; the seed axis is sharded over local devices
+    (shard_map) when `num_devices` > 1, so every device runs whole seeds with their worlds."""
 
     def __init__(self, setup: Setup) -> None:
         self.setup = setup
         self.trace_counts: collections.Counter = collections.Counter()
+        self.devices = local_devices(setup.cfg)
 
         def counted(name, fn):
             def wrapper(*a):
@@ -188,12 +235,27 @@ class Trainer:
                 return fn(*a)
             return wrapper
 
-        v = jax.vmap
-        self.init = jax.jit(counted("init", v(lambda seed: init_state(setup, seed))))
-        self.collect = jax.jit(counted("collect", v(lambda ts: train_call(setup, ts, False))), donate_argnums=0)
-        self.train = jax.jit(counted("train", v(lambda ts: train_call(setup, ts, True))), donate_argnums=0)
-        self.evaluate = jax.jit(counted("eval", v(lambda ag, k: eval_round(setup, ag, k, True))))
+        if len(self.devices) > 1:
+            from jax.sharding import Mesh, PartitionSpec
+
+            mesh = Mesh(np.asarray(self.devices), ("seeds",))
+            seeds, per_iter = PartitionSpec("seeds"), PartitionSpec(None, "seeds")
+
+            def shard(fn, out_specs):
+                return jax.shard_map(fn, mesh=mesh, in_specs=seeds, out_specs=out_specs, check_vma=False)
+        else:
+            def shard(fn, out_specs):
+                return fn
+            seeds = per_iter = None
+        self.init = jax.jit(counted("init", shard(lambda sd: init_state(setup, sd), seeds)))
+        step_specs = (seeds, seeds)
+        self.collect = jax.jit(counted("collect", shard(lambda ts: train_call(setup, ts, False), step_specs)),
+                               donate_argnums=0)
+        self.train = jax.jit(counted("train", shard(lambda ts: train_call(setup, ts, True), step_specs)),
+                             donate_argnums=0)
+        self.evaluate = jax.jit(counted("eval", shard(lambda ag, k: eval_round(setup, ag, k), (seeds,) * 3)))
         self.insert_demos = partial(replay.insert_episodes, setup.demo_spec)
+        del per_iter
 
     def initial_state(self) -> TrainState:
         cfg = self.setup.cfg
@@ -345,7 +407,7 @@ def run(
             raise ValueError("trainer was compiled for a different config; allowed: differences in " + ", ".join(loose))
     setup = trainer.setup
     ts = trainer.initial_state()
-    spec = _policy_spec(setup, _seed_slice(jax.device_get(ts.env.obs), 0))
+    spec = _policy_spec(setup, jax.device_get(ts.env.obs))  # leading axis: worlds
     wall_offset = 0.0
     if resume:
         if ckpt.latest_checkpoint(run_dir) is None:

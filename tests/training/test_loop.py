@@ -112,12 +112,12 @@ def test_seeds_vmapped_together_equal_seeds_run_alone(tiny_run):
     together = drive(both, [0, 1])
     for i in (0, 1):
         solo = drive(alone, [i])
-        got = jax.tree.map(lambda x, i=i: x[i], together)
-        ref = jax.tree.map(lambda x: x[0], solo)
-        np.testing.assert_allclose(got.env.obs["state"], ref.env.obs["state"], atol=1e-4)
-        for a, b in zip(jax.tree.leaves(got.agent.critic), jax.tree.leaves(ref.agent.critic), strict=True):
-            np.testing.assert_allclose(a, b, atol=2e-4, rtol=1e-3)
-    assert not np.allclose(together.env.obs["state"][0], together.env.obs["state"][1])
+        n = cfg.num_worlds  # env worlds are one flat, seed-major batch
+        np.testing.assert_allclose(together.env.obs["state"][i * n:(i + 1) * n], solo.env.obs["state"], atol=1e-4)
+        for a, b in zip(jax.tree.leaves(together.agent.critic), jax.tree.leaves(solo.agent.critic), strict=True):
+            np.testing.assert_allclose(a[i], b[0], atol=2e-4, rtol=1e-3)
+    n = cfg.num_worlds
+    assert not np.allclose(together.env.obs["state"][:n], together.env.obs["state"][n:])
 
 
 @pytest.mark.parametrize("argv, needle", [

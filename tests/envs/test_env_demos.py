@@ -1,0 +1,65 @@
+"""Scripted demos: collected from the batched env, saved atomically in the versioned format, loaded back
+in exactly the layout the replay buffer consumes."""
+
+import numpy as np
+import pytest
+
+from symmgrid_mjx.buffer import ReplaySpec, init, insert_episodes, size
+from symmgrid_mjx.envs import demos as dm
+from symmgrid_mjx.symmetry import SymmetryConfig, TransitionLayout
+
+
+@pytest.fixture(scope="module")
+def collected(peg_batched):
+    eps, stats = dm.collect_demos(peg_batched.env.config, 3, seed=0, batched=peg_batched, progress=False)
+    return eps, stats
+
+
+def test_demos_are_successful_consistent_episodes(collected):
+    eps, stats = collected
+    assert len(eps) == 3 and stats["successes"] >= 3
+    for ep in eps:
+        t = len(ep["actions"])
+        assert ep["observations"]["state"].shape == (t, 19) and ep["observations"]["wrist_1"].shape == (t, 32, 32, 3)
+        assert ep["observations"]["wrist_1"].dtype == np.uint8 and ep["actions"].shape == (t, 6)
+        assert ep["rewards"][-1] == 1.0 and ep["dones"][-1] and ep["masks"][-1] == 0.0
+        assert not ep["dones"][:-1].any() and np.all(ep["masks"][:-1] == 1.0)
+        # Pointer consistency: each next obs is the following step's obs.
+        np.testing.assert_array_equal(ep["next_observations"]["wrist_2"][:-1], ep["observations"]["wrist_2"][1:])
+        np.testing.assert_allclose(ep["observations"]["state"][0, 4:10], 0.0, atol=1e-4)  # relative frame origin
+
+
+def test_save_load_round_trip_and_buffer_layout(collected, tmp_path):
+    eps, _ = collected
+    path = dm.save_demos(tmp_path / "d.npz", eps, {"task": "peg_insert"})
+    loaded, meta = dm.load_demos(path)
+    assert meta["format"] == dm.FORMAT and meta["version"] == dm.VERSION and meta["cameras"] == ["wrist_1", "wrist_2"]
+    for a, b in zip(eps, loaded, strict=True):
+        for k in ("actions", "rewards", "masks", "dones", "reset_pose"):
+            np.testing.assert_array_equal(a[k], b[k])
+        for part in ("observations", "next_observations"):
+            for k in a[part]:
+                np.testing.assert_array_equal(a[part][k], b[part][k])
+    spec = ReplaySpec.create(TransitionLayout.create(ego_keys=("wrist_1", "wrist_2"), exo={}),
+                             SymmetryConfig(K=3, width=0.1), 1, 500, {"wrist_1": (32, 32, 3), "wrist_2": (32, 32, 3)}, 6)
+    st = insert_episodes(spec, init(spec), loaded)
+    assert int(size(spec, st)) == sum(len(e["actions"]) for e in eps)
+
+
+def test_killed_write_leaves_no_file_and_bad_files_are_refused(collected, tmp_path, monkeypatch):
+    eps, _ = collected
+    target = tmp_path / "demos.npz"
+
+    def boom(*a, **k):
+        raise KeyboardInterrupt  # a kill in the middle of writing
+
+    monkeypatch.setattr(np, "savez_compressed", boom)
+    with pytest.raises(KeyboardInterrupt):
+        dm.save_demos(target, eps, {})
+    monkeypatch.undo()
+    assert not target.exists() and not list(tmp_path.iterdir())  # no half file, no temp left behind
+    np.savez(tmp_path / "other.npz", x=np.zeros(3))
+    with pytest.raises(ValueError, match="not a symmgrid_mjx demo file"):
+        dm.load_demos(tmp_path / "other.npz")
+    with pytest.raises(FileNotFoundError, match="not found"):
+        dm.load_demos(tmp_path / "missing.npz")
