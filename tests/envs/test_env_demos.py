@@ -40,8 +40,9 @@ def test_save_load_round_trip_and_buffer_layout(collected, tmp_path):
         for part in ("observations", "next_observations"):
             for k in a[part]:
                 np.testing.assert_array_equal(a[part][k], b[part][k])
+    shapes = {"wrist_1": (32, 32, 3), "wrist_2": (32, 32, 3)}
     spec = ReplaySpec.create(TransitionLayout.create(ego_keys=("wrist_1", "wrist_2"), exo={}),
-                             SymmetryConfig(K=3, width=0.1), 1, 500, {"wrist_1": (32, 32, 3), "wrist_2": (32, 32, 3)}, 6)
+                             SymmetryConfig(K=3, width=0.1), 1, 500, shapes, 6)
     st = insert_episodes(spec, init(spec), loaded)
     assert int(size(spec, st)) == sum(len(e["actions"]) for e in eps)
 

@@ -2,7 +2,6 @@
 once, writes its run dir, resumes its counters and RNG stream; train_iter vmaps over seeds; CLI errors."""
 
 import json
-import math
 
 import jax
 import jax.numpy as jnp
