@@ -447,7 +447,8 @@ def run(
                 plot_curves(run_dir, log_file.rows)
                 if record:
                     _write_eval_gif(run_dir, frames, setup.cameras)
-                bar.set_postfix(eval=f"{sr.mean():.2f}", train=f"{np.nanmean([r.value for r in recent]):.2f}")
+                seen = [r.value for r in recent if len(r)]
+                bar.set_postfix(eval=f"{sr.mean():.2f}", train=f"{np.mean(seen):.2f}" if seen else "-")
                 log(f"eval @ {steps} env steps, {wall:.0f} s: success {np.round(sr, 2).tolist()} "
                     f"({cfg.eval_episodes} episodes per seed)")
                 summary = {"env_steps": steps, "eval_success": float(sr.mean()),
