@@ -53,7 +53,7 @@ def _spec_dict(spec: Any) -> dict[str, Any] | None:
 
 def checkpoint_dirs(run_dir: str | os.PathLike) -> list[Path]:
     """Complete checkpoints of a run, oldest first."""
-    root = Path(run_dir) / CKPT_DIR
+    root = Path(run_dir).resolve() / CKPT_DIR  # orbax wants absolute paths
     if not root.is_dir():
         return []
     found = [(int(m.group(1)), p) for p in root.iterdir() if (m := _CKPT_RE.match(p.name)) and p.is_dir()]
@@ -82,7 +82,7 @@ def save_checkpoint(
     """
     if keep < 1:
         raise ValueError(f"keep={keep} invalid; allowed: >= 1")
-    root = Path(run_dir) / CKPT_DIR
+    root = Path(run_dir).resolve() / CKPT_DIR  # orbax wants absolute paths
     root.mkdir(parents=True, exist_ok=True)
     for stale in root.glob(".tmp_*"):  # leftovers of a killed save
         shutil.rmtree(stale, ignore_errors=True)
@@ -109,7 +109,7 @@ def save_checkpoint(
 
 def resolve_checkpoint(path: str | os.PathLike) -> Path:
     """A checkpoint dir as given, or the latest one of a run dir (or of its checkpoints/ dir)."""
-    p = Path(path)
+    p = Path(path).resolve()
     if (p / "meta.json").is_file():
         return p
     latest = latest_checkpoint(p.parent if p.name == CKPT_DIR else p)

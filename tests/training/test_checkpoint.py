@@ -73,3 +73,17 @@ def test_errors(tmp_path: Path) -> None:
         ckpt.restore_checkpoint(tmp_path, {"x": np.zeros(1)})
     with pytest.raises(ValueError, match="keep=0"):
         ckpt.save_checkpoint(tmp_path, 1, {"x": np.zeros(1)}, keep=0)
+
+
+def test_relative_run_dir_round_trip(tmp_path, monkeypatch):
+    """Orbax refuses relative paths; run dirs given relative to the cwd (the CLI's default) must work."""
+    import jax.numpy as jnp
+
+    from symmgrid_mjx.training import checkpoint as ck
+
+    monkeypatch.chdir(tmp_path)
+    state = {"w": jnp.arange(3.0), "step": jnp.asarray(7)}
+    path = ck.save_checkpoint("runs/rel", 7, state)
+    assert path.is_absolute() and ck.latest_checkpoint("runs/rel") == path
+    restored, meta = ck.restore_checkpoint("runs/rel", state)
+    assert meta["step"] == 7 and float(restored["w"][2]) == 2.0
