@@ -119,7 +119,8 @@ def main() -> None:
     args = ap.parse_args()
     if args.gl:
         os.environ["MUJOCO_GL"] = args.gl
-    os.environ.setdefault("MUJOCO_GL", "egl" if jax.devices()[0].platform == "gpu" else "osmesa")
+    if jax.devices()[0].platform == "cpu":  # GPU hosts: pass --gl egl where EGL libraries exist
+        os.environ.setdefault("MUJOCO_GL", "osmesa")
     try:
         import warp as wp
 

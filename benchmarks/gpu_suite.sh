@@ -3,7 +3,7 @@
 # ../shared/device/README.md). Results land in benchmarks/results/*_<tag>.json and are copied to $OUT.
 #   bash benchmarks/gpu_suite.sh [env|buffer|learner|study ...]     (default: env buffer learner)
 set -uo pipefail
-export PYTHONUNBUFFERED=1 MUJOCO_GL=egl
+export PYTHONUNBUFFERED=1  # no MUJOCO_GL: the GPU host lacks EGL libs for mujoco.Renderer (baseline renders then error out, recorded)
 TAG=$(nvidia-smi --query-gpu=name --format=csv,noheader | head -1 | grep -o 'H[0-9]\+' | tr 'A-Z' 'a-z')
 TAG=${TAG:-gpu}
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
@@ -13,7 +13,7 @@ filt() { grep -v '^Module ' ; }
 [ $# -gt 0 ] || set -- env buffer learner
 for what in "$@"; do
   case $what in
-    env) timeout 230 python benchmarks/env_throughput.py --worlds 8192 --res 64,128 --steps 20 \
+    env) timeout 170 python benchmarks/env_throughput.py --worlds 8192 --res 64,128 --steps 20 \
            --baseline-steps 40 --device-tag "$TAG" 2>&1 | filt | tee "$OUT/env.log"
          cp $R/env_throughput_"$TAG".json "$OUT"/ ;;
     buffer) timeout 90 python benchmarks/buffer_throughput.py --iters 50 --capacity 20000 \

@@ -327,22 +327,26 @@ class Env(BraxEnv):
         return State(pipeline_state=d, obs=obs, reward=reward, done=done, metrics=metrics, info=info)
 
     # ---------------------------------------------------------------- brax Env API
+    # Robot math runs at full float32: GPUs would otherwise take TF32 for f32 matmuls (mm-level FK error).
     def reset(self, rng: jax.Array) -> State:
-        d, info = self._physics_reset(rng)
-        return self._state(d, info)
+        with jax.default_matmul_precision("float32"):
+            d, info = self._physics_reset(rng)
+            return self._state(d, info)
 
     def step(self, state: State, action: jax.Array) -> State:
-        d, info = self._physics_step(state.pipeline_state, state.info, action)
-        return self._state(d, info)
+        with jax.default_matmul_precision("float32"):
+            d, info = self._physics_step(state.pipeline_state, state.info, action)
+            return self._state(d, info)
 
     def step_or_reset(self, state: State, action: jax.Array, rng: jax.Array) -> State:
         """Steps the world, or resets it if its previous step ended an episode (one render)."""
-        d1, i1 = self._physics_step(state.pipeline_state, state.info, action)
-        d0, i0 = self._physics_reset(rng)
-        redo = state.done > 0
-        d = d1.where(redo, d0)  # mjx's merge: contact buffers are shared across worlds under Warp
-        info = jax.tree.map(lambda a, b: jnp.where(redo, a, b), i0, i1)
-        return self._state(d, info)
+        with jax.default_matmul_precision("float32"):
+            d1, i1 = self._physics_step(state.pipeline_state, state.info, action)
+            d0, i0 = self._physics_reset(rng)
+            redo = state.done > 0
+            d = d1.where(redo, d0)  # mjx's merge: contact buffers are shared across worlds under Warp
+            info = jax.tree.map(lambda a, b: jnp.where(redo, a, b), i0, i1)
+            return self._state(d, info)
 
 
 class BatchedEnv:

@@ -155,7 +155,9 @@ def inverse_shift_homographies(m: np.ndarray, d: jnp.ndarray) -> jnp.ndarray:
     """
     m = np.asarray(m, np.float64)
     minv_row = jnp.asarray(np.linalg.inv(m)[2], jnp.float32)
-    col = jnp.asarray(d, jnp.float32) @ jnp.asarray(m[:, :2].T, jnp.float32)  # (..., 3) = M[:, :2] D
+    d = jnp.asarray(d, jnp.float32)
+    m2 = jnp.asarray(m[:, :2], jnp.float32)
+    col = d[..., :1] * m2[:, 0] + d[..., 1:2] * m2[:, 1]  # (..., 3) = M[:, :2] D, exact f32 (no TF32 matmul)
     return jnp.eye(3, dtype=jnp.float32) - col[..., :, None] * minv_row
 
 
@@ -179,8 +181,9 @@ def warp_images(images: jnp.ndarray, h_inv: jnp.ndarray) -> jnp.ndarray:
     h, w = images.shape[-3], images.shape[-2]
     batch = images.shape[:-3]
     vv, uu = jnp.meshgrid(jnp.arange(h, dtype=jnp.float32), jnp.arange(w, dtype=jnp.float32), indexing="ij")
-    pix = jnp.stack([uu.ravel(), vv.ravel(), jnp.ones(h * w, jnp.float32)], 0)  # (3, HW)
-    src = h_inv.astype(jnp.float32) @ pix  # (..., 3, HW)
+    u, v = uu.ravel(), vv.ravel()
+    hm = h_inv.astype(jnp.float32)[..., None]  # (..., 3, 3, 1); elementwise, not a matmul: GPUs would
+    src = hm[..., 0, :] * u + hm[..., 1, :] * v + hm[..., 2, :]  # use TF32 (0.1 px at the far edge)
     den = src[..., 2, :]
     den = jnp.where(jnp.abs(den) < 1e-8, 1e-8, den)
     # Clamp far-away sources first (replicate makes them equal to the clamped ones; avoids int overflow).

@@ -148,14 +148,19 @@ def reset_rotation(reset_pose: jnp.ndarray) -> jnp.ndarray:
     return serl.quat_xyzw_to_mat(jnp.asarray(reset_pose)[..., 3:7])
 
 
+def _mv(m: jnp.ndarray, v: jnp.ndarray) -> jnp.ndarray:
+    """m @ v for (..., 3, 3) x (..., 3) as exact f32 elementwise sums (GPU matmuls would take TF32)."""
+    return jnp.sum(m * v[..., None, :], axis=-1)
+
+
 def relative_to_base(d_rel: jnp.ndarray, reset_pose: jnp.ndarray) -> jnp.ndarray:
     """Base-frame displacement R_reset @ d_rel for a reset-relative displacement d_rel (..., 3)."""
-    return (reset_rotation(reset_pose) @ d_rel[..., None])[..., 0]
+    return _mv(reset_rotation(reset_pose), d_rel)
 
 
 def base_to_relative(d_base: jnp.ndarray, reset_pose: jnp.ndarray) -> jnp.ndarray:
     """Reset-relative displacement R_reset^T @ d_base for a base displacement d_base (..., 3)."""
-    return (jnp.swapaxes(reset_rotation(reset_pose), -1, -2) @ d_base[..., None])[..., 0]
+    return _mv(jnp.swapaxes(reset_rotation(reset_pose), -1, -2), d_base)
 
 
 def homography_in_reset_frame(m: np.ndarray, reset_pose: np.ndarray) -> np.ndarray:
@@ -204,8 +209,8 @@ def tcp_box_xy(
     xyz = jnp.stack([state[..., tcp.x], state[..., tcp.y], state[..., tcp.z]], -1)
     r = reset_rotation(reset_pose)
     if tcp.frame == "relative":  # p = p_reset + R rel
-        return reset_pose[..., :2] + (r @ xyz[..., None])[..., :2, 0]
-    return (jnp.swapaxes(r, -1, -2) @ (xyz - reset_pose[..., :3])[..., None])[..., :2, 0]
+        return reset_pose[..., :2] + _mv(r, xyz)[..., :2]
+    return _mv(jnp.swapaxes(r, -1, -2), xyz - reset_pose[..., :3])[..., :2]
 
 
 def _box_delta(config: SymmetryConfig, d_rel: jnp.ndarray, d_base: jnp.ndarray) -> jnp.ndarray:
