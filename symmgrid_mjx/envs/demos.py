@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -24,6 +23,7 @@ import numpy as np
 
 from symmgrid_mjx.envs.base import BatchedEnv, EnvConfig
 from symmgrid_mjx.envs.registry import get_task, make_env
+from symmgrid_mjx.fileio import atomic_write_npz
 
 FORMAT = "symmgrid_mjx.demos"
 VERSION = 1
@@ -137,17 +137,7 @@ def save_demos(path: str | os.PathLike, episodes: list[Episode], meta: dict[str,
         ).astype(np.uint8)
     full_meta = {"format": FORMAT, "version": VERSION, "cameras": cams, **meta}
     arrays["meta"] = np.frombuffer(json.dumps(full_meta).encode(), np.uint8)
-    fd, tmp = tempfile.mkstemp(prefix=".demos-", suffix=".npz", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez_compressed(f, **arrays)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    return atomic_write_npz(path, arrays)
 
 
 def load_demos(path: str | os.PathLike) -> tuple[list[Episode], dict[str, Any]]:

@@ -20,13 +20,13 @@ import json
 import os
 import signal
 import sys
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from symmgrid_mjx import serl
+from symmgrid_mjx.fileio import atomic_write_npz
 
 
 class _ArgParser(argparse.ArgumentParser):
@@ -46,16 +46,7 @@ def _parse_camera_ids(text: str) -> dict[str, int | str]:
 
 
 def _atomic_write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}_", suffix=".npz")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez_compressed(f, **arrays)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write_npz(path, arrays)
 
 
 class EpisodeRecorder:

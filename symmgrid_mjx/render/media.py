@@ -3,24 +3,12 @@
 from __future__ import annotations
 
 import os
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
-
-def _atomic_write(path: Path, write) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}-", suffix=path.suffix, dir=path.parent)
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+from symmgrid_mjx.fileio import atomic_write
 
 
 def _upscale(img: np.ndarray, min_side: int) -> np.ndarray:
@@ -44,12 +32,12 @@ def tile(frames: Sequence[dict[str, np.ndarray]], cameras: Sequence[str], min_si
 def write_png(path: str | os.PathLike, image: np.ndarray) -> Path:
     import imageio.v2 as imageio
 
-    return _atomic_write(Path(path), lambda tmp: imageio.imwrite(tmp, image, format="png"))
+    return atomic_write(Path(path), lambda tmp: imageio.imwrite(tmp, image, format="png"))
 
 
 def write_gif(path: str | os.PathLike, frames: Sequence[np.ndarray], fps: float = 10.0) -> Path:
     import imageio.v2 as imageio
 
-    return _atomic_write(
+    return atomic_write(
         Path(path), lambda tmp: imageio.mimsave(tmp, list(frames), format="gif", duration=1.0 / fps, loop=0)
     )
