@@ -3,19 +3,20 @@
 Owns `Setup` (everything static: env, buffer specs, agent config), `TrainState` (everything that
 changes: env state, agent, online and demo buffers, RNG, counters) and the pure step functions:
 
-- `train_iter(setup, ts, learn)`: act in N worlds with `policy.policy_apply` (uniform random before
-  learning starts), step the batched env, insert the N transitions (reset steps of the delayed
+- `train_iter(setup, ts, learn)`: act in N worlds per seed with `policy.policy_apply` (uniform random
+  before learning starts), step the batched env, insert the transitions (reset steps of the delayed
   auto-reset are marked invalid), then `updates_per_iter` critic updates (+ actor updates at the
-  critic-to-actor ratio) on 50/50 online/demo batches drawn with the symmetry applied, under
-  `lax.scan` inside `agents.rlpd.update`. Pure: `jax.vmap` over seeds works on it.
+  critic-to-actor ratio) per seed on 50/50 online/demo batches drawn with the symmetry applied, under
+  `lax.scan` inside `agents.rlpd.update`. Seeds are a batch axis of this one step (agents and
+  buffers vmapped; the worlds of all seeds stepped and rendered as one flat batch, which is what
+  `mjx.render` wants), each with its own RNG stream, so a seed's run does not depend on the others.
 - `train_call`: `iters_per_call` iterations under `lax.scan`; this is what gets jitted and donated.
 - `eval_round`: the deterministic policy (the very `policy_apply` deploy uses) for one episode per
   world.
 
-`Trainer` jits these vmapped over a leading seed axis (`num_seeds`, 1 by default): seeds train
-together in one XLA program and one compile. The host loop (`run`) does demos, evaluation scheduling,
-logging (JSONL + CSV, one row per seed, flushed per line), learning-curve PNGs, eval GIFs and orbax
-checkpoints, with `--resume`.
+`Trainer` jits these once each, sharding the seed axis over local devices with `shard_map` when
+`num_devices` > 1. The host loop (`run`) does demos, evaluation scheduling, logging (JSONL + CSV, one
+row per seed, flushed per line), learning-curve PNGs, eval GIFs and orbax checkpoints, `--resume`.
 """
 
 from __future__ import annotations
@@ -239,14 +240,14 @@ class Trainer:
             from jax.sharding import Mesh, PartitionSpec
 
             mesh = Mesh(np.asarray(self.devices), ("seeds",))
-            seeds, per_iter = PartitionSpec("seeds"), PartitionSpec(None, "seeds")
+            seeds = PartitionSpec("seeds")  # every input/output leaf leads with seeds (or seed-major worlds)
 
             def shard(fn, out_specs):
                 return jax.shard_map(fn, mesh=mesh, in_specs=seeds, out_specs=out_specs, check_vma=False)
         else:
             def shard(fn, out_specs):
                 return fn
-            seeds = per_iter = None
+            seeds = None
         self.init = jax.jit(counted("init", shard(lambda sd: init_state(setup, sd), seeds)))
         step_specs = (seeds, seeds)
         self.collect = jax.jit(counted("collect", shard(lambda ts: train_call(setup, ts, False), step_specs)),
@@ -255,7 +256,6 @@ class Trainer:
                              donate_argnums=0)
         self.evaluate = jax.jit(counted("eval", shard(lambda ag, k: eval_round(setup, ag, k), (seeds,) * 3)))
         self.insert_demos = partial(replay.insert_episodes, setup.demo_spec)
-        del per_iter
 
     def initial_state(self) -> TrainState:
         cfg = self.setup.cfg
