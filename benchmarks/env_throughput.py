@@ -18,19 +18,15 @@ import argparse
 import datetime
 import json
 import os
-import platform
 import time
 from pathlib import Path
 
 import jax
 import numpy as np
+from _common import device_name
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
-
-def _device_name() -> str:
-    d = jax.devices()[0]
-    return d.device_kind if d.platform != "cpu" else f"cpu ({os.cpu_count()} cores, {platform.processor() or 'x86'})"
 
 
 def bench_mjx(nworld: int, cameras: tuple[str, ...], res: int, steps: int) -> dict:
@@ -137,7 +133,7 @@ def main() -> None:
     def flush() -> None:
         doc = {
             "benchmark": "env_throughput",
-            "device": _device_name(),
+            "device": device_name(),
             "date": datetime.date.today().isoformat(),
             "jax": jax.__version__,
             "task": "peg_insert",

@@ -22,8 +22,6 @@ from __future__ import annotations
 import argparse
 import datetime
 import json
-import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -32,19 +30,11 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+from _common import atomic_write_bytes, device_name
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
-def _device_name() -> str:
-    d = jax.devices()[0]
-    return d.device_kind if d.platform != "cpu" else f"cpu ({os.cpu_count()} cores, {platform.processor() or 'x86'})"
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
 
 
 def _savefig(fig: Any, path: Path) -> None:
@@ -52,7 +42,7 @@ def _savefig(fig: Any, path: Path) -> None:
 
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
-    _atomic_write(path, buf.getvalue())
+    atomic_write_bytes(path, buf.getvalue())
 
 
 class Renderer:
@@ -329,7 +319,7 @@ def main() -> None:
 
     doc = {
         "benchmark": "homography_fidelity",
-        "device": _device_name(),
+        "device": device_name(),
         "date": datetime.date.today().isoformat(),
         "jax": jax.__version__,
         "task": "peg_insert",
@@ -351,7 +341,7 @@ def main() -> None:
         },
     }
     out = RESULTS / f"homography_fidelity_{tag}.json"
-    _atomic_write(out, json.dumps(doc, indent=1).encode())
+    atomic_write_bytes(out, json.dumps(doc, indent=1).encode())
     print(f"wrote {out}", flush=True)
     if not args.no_plots:
         _plots(ev["shift_pic"], ev["per_copy"], ws, None if ev_tex is None else ev_tex["per_copy"])

@@ -24,8 +24,6 @@ import argparse
 import datetime
 import io
 import json
-import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -34,20 +32,12 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+from _common import atomic_write_bytes, device_name
 
 RESULTS = Path(__file__).resolve().parent / "results"
 DEFAULT_SETTINGS = "0.002x50,0.005x20,0.01x10,0.02x5"
 
 
-def _device_name() -> str:
-    d = jax.devices()[0]
-    return d.device_kind if d.platform != "cpu" else f"cpu ({os.cpu_count()} cores, {platform.processor() or 'x86'})"
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
 
 
 def _parse_settings(text: str) -> list[tuple[float, int]]:
@@ -182,7 +172,7 @@ def _plot(settings: list[tuple[float, int]], runs: list[dict[str, Any]], path: P
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
     plt.close(fig)
-    _atomic_write(path, buf.getvalue())
+    atomic_write_bytes(path, buf.getvalue())
 
 
 def main() -> None:
@@ -216,7 +206,7 @@ def main() -> None:
         print(rows[-1], flush=True)
         doc = {
             "benchmark": "physics_stability",
-            "device": _device_name(),
+            "device": device_name(),
             "date": datetime.date.today().isoformat(),
             "jax": jax.__version__,
             "task": "peg_insert",
@@ -233,7 +223,7 @@ def main() -> None:
                          "steps of the phase; tcp_rms_vs_ref over all steps and worlds"),
             "rows": rows,
         }
-        _atomic_write(out, json.dumps(doc, indent=1).encode())
+        atomic_write_bytes(out, json.dumps(doc, indent=1).encode())
     _plot(settings, runs, RESULTS / "physics_stability.png")
     print(f"wrote {out}; total {time.perf_counter() - t_start:.1f} s", flush=True)
 
