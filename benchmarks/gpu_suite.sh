@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The GPU benchmark suite as run on the offline GPU host (after `source .c2/install.sh`, see
 # ../shared/device/README.md). Results land in benchmarks/results/*_<tag>.json and are copied to $OUT.
-#   bash benchmarks/gpu_suite.sh [env|buffer|learner|profile|study ...]     (default: env buffer learner)
+#   bash benchmarks/gpu_suite.sh [env|buffer|learner|profile|study|study1|study27 ...]     (default: env buffer learner)
 set -uo pipefail
 export PYTHONUNBUFFERED=1  # no MUJOCO_GL: the GPU host lacks EGL libs for mujoco.Renderer (baseline renders then error out, recorded)
 TAG=$(nvidia-smi --query-gpu=name --format=csv,noheader | head -1 | grep -o 'H[0-9]\+' | tr 'A-Z' 'a-z')
@@ -25,11 +25,13 @@ for what in "$@"; do
     profile) for dt in float32 bfloat16; do timeout 120 python benchmarks/profile_update.py --res 128 --dtype $dt \
            --device-tag "$TAG" 2>&1 | filt | tee -a "$OUT/profile.log"; done
          cp $R/profile_update_"$TAG"_*.json "$OUT"/ ;;
-    study) timeout 540 python benchmarks/peg_insert_study.py --device-tag "$TAG" \
+    study|study1|study27) KV=${what#study}; KV=${KV:-1,27}; NAME=peg_insert_study_"$TAG"_K${KV/,/_}
+         timeout ${STUDY_TIMEOUT:-540} python benchmarks/peg_insert_study.py --device-tag "$TAG" --K-values "$KV" \
+           --out $R/$NAME.json --runs-dir runs/study_K${KV/,/_} \
            ${STUDY_ARGS:---seeds 3 --num-worlds 32 --updates-per-iter 16 --image-size 64 --env-steps 24000 --eval-every 3000} \
-           2>&1 | filt | tee "$OUT/study.log"
-         cp $R/peg_insert_study_"$TAG".json $R/peg_insert_study_"$TAG"_curves.png "$OUT"/
-         for k in runs/study/*/; do cp "$k/metrics.jsonl" "$OUT/metrics_$(basename "$k").jsonl"; done ;;
+           2>&1 | filt | tee "$OUT/study_K${KV/,/_}.log"
+         cp $R/$NAME.json $R/${NAME}_curves.png "$OUT"/
+         for k in runs/study_K${KV/,/_}/*/; do cp "$k/metrics.jsonl" "$OUT/metrics_$(basename "$k").jsonl"; done ;;
   esac
 done
 ls -la "$OUT"

@@ -7,6 +7,7 @@ is of the joint multi-seed run), the standard nAUC over [0, budget] and the fina
 the nAUC ratio K=27 / K=1 of the seed means. Curves with SEM bands go to a PNG.
 
     python benchmarks/peg_insert_study.py --seeds 3 --env-steps 60000 --device-tag h100
+    python benchmarks/peg_insert_study.py --combine a.json b.json --out c.json   # K values run apart
 Writes benchmarks/results/peg_insert_study_<device-tag>.json (atomically) and ..._curves.png.
 """
 
@@ -58,10 +59,16 @@ def main() -> None:
     ap.add_argument("--task", default="peg_insert")
     ap.add_argument("--runs-dir", default="runs/study")
     ap.add_argument("--device-tag", default=None)
+    ap.add_argument("--combine", nargs="+", default=None, metavar="JSON",
+                    help="merge these study JSONs (one K each) into --out and re-plot; trains nothing")
+    ap.add_argument("--out", default=None, help="output JSON (default results/<task>_study_<tag>.json)")
     args = ap.parse_args()
+    if args.combine:
+        combine(args.combine, Path(args.out or RESULTS / f"{args.task}_study_{args.device_tag or 'combined'}.json"))
+        return
     tag = args.device_tag or jax.devices()[0].platform
     device = jax.devices()[0].device_kind
-    out = RESULTS / f"{args.task}_study_{tag}.json"
+    out = Path(args.out) if args.out else RESULTS / f"{args.task}_study_{tag}.json"
     RESULTS.mkdir(parents=True, exist_ok=True)
     doc: dict = {"benchmark": f"{args.task}_study", "device": device, "date": datetime.date.today().isoformat(),
                  "settings": vars(args), "K": {}}
@@ -91,22 +98,52 @@ def main() -> None:
                 "wallclock_to_90_s": mt.time_to_threshold(c["wall"], c["success"], args.threshold),
                 "nauc": mt.nauc(c["steps"], c["success"], 0, args.env_steps),
                 "final_eval_success": float(c["success"][-1]),
+                "curve": {"env_steps": c["steps"].tolist(), "wall_s": c["wall"].tolist(),
+                          "eval_success": c["success"].tolist()},
             })
         naucs = [p["nauc"] for p in per_seed]
         m, sem = mt.mean_sem(naucs)
         doc["K"][str(K)] = {"config": dataclasses.asdict(cfg), "seeds": per_seed, "nauc_mean": float(m),
                             "nauc_sem": float(sem), "total_wall_s": summary["wall_s"]}
         flush()
+    _finish(doc, curves, args, out, flush)
+
+
+def _finish(doc: dict, curves: dict, args: argparse.Namespace, out: Path, flush) -> None:
     ks = sorted(doc["K"], key=int)
     if "1" in doc["K"] and len(ks) > 1:
         hi = ks[-1]
         base = doc["K"]["1"]["nauc_mean"]
         doc[f"nauc_ratio_K{hi}_over_K1"] = doc["K"][hi]["nauc_mean"] / base if base > 0 else None
     flush()
-    _plot(curves, args, RESULTS / f"{args.task}_study_{tag}_curves.png")
+    _plot(curves, args, out.with_name(out.stem + "_curves.png"))
     print(json.dumps({k: v for k, v in doc.items() if k != "K"}, indent=1))
     for K, d in doc["K"].items():
-        print(K, json.dumps(d["seeds"]), "nAUC", d["nauc_mean"], "+-", d["nauc_sem"])
+        print(K, json.dumps([{k: v for k, v in s.items() if k != "curve"} for s in d["seeds"]]),
+              "nAUC", d["nauc_mean"], "+-", d["nauc_sem"])
+
+
+def combine(paths: list[str], out: Path) -> None:
+    """Merge the K entries of several study JSONs (e.g. K = 1 and K = 27 run in separate calls)."""
+    docs = [json.loads(Path(p).read_text()) for p in paths]
+    doc = {**docs[0], "K": {}, "combined_from": [Path(p).name for p in paths]}
+    curves: dict[int, dict] = {}
+    for d in docs:
+        for K, entry in d["K"].items():
+            doc["K"][K] = entry
+            curves[int(K)] = {s["seed"]: {"steps": np.asarray(s["curve"]["env_steps"], float),
+                                          "wall": np.asarray(s["curve"]["wall_s"], float),
+                                          "success": np.asarray(s["curve"]["eval_success"], float)}
+                              for s in entry["seeds"]}
+    args = argparse.Namespace(**doc["settings"])
+    args.seeds = max(len(e["seeds"]) for e in doc["K"].values())
+
+    def flush() -> None:
+        tmp = out.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(doc, indent=2))
+        os.replace(tmp, out)
+
+    _finish(doc, curves, args, out, flush)
 
 
 def _plot(curves: dict, args: argparse.Namespace, path: Path) -> None:
