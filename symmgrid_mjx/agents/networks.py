@@ -30,6 +30,7 @@ from flax import serialization, struct
 Params = Any  # a nested dict of arrays
 
 ENCODERS = ("conv", "resnet10")
+CAMERA_BATCHING = ("stacked", "per_camera")
 COMPUTE_DTYPES = ("float32", "bfloat16")
 _IMAGENET_MEAN = (0.485, 0.456, 0.406)
 _IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -54,6 +55,9 @@ class NetworkConfig:
     std_min: float = 1e-5
     std_max: float = 5.0
     compute_dtype: str = "float32"  # convs and matmuls; params and LayerNorms stay fp32
+    # "stacked": cameras of one shape run as one vmapped (grouped) conv stack; "per_camera": one module
+    # call per camera. Same params and same function; only the XLA program differs.
+    camera_batching: str = "per_camera"
 
     @property
     def dtype(self) -> jnp.dtype:
@@ -233,7 +237,22 @@ class PolicyParams(struct.PyTreeNode):
 
 
 def encode(cfg: NetworkConfig, encoder_params: Params, observations: Mapping[str, jax.Array]) -> jax.Array:
-    return ObservationEncoder(cfg).apply(encoder_params, observations)
+    """Embedding (B, D): cameras in `cfg.image_keys` order, then the proprio latent (ObservationEncoder)."""
+    keys = cfg.image_keys
+    shapes = {tuple(observations[k].shape) for k in keys}
+    if cfg.camera_batching == "per_camera" or len(keys) < 2 or len(shapes) != 1:
+        return ObservationEncoder(cfg).apply(encoder_params, observations)
+    # Same function, one program for all cameras: stack the per-camera params and images, vmap.
+    params = encoder_params["params"]
+    stacked = jax.tree.map(lambda *p: jnp.stack(p), *[params[f"image_{k}"] for k in keys])
+    images = jnp.stack([observations[k] for k in keys])
+    feats = jax.vmap(lambda p, x: PixelEncoder(cfg).apply({"params": p}, x))(stacked, images)  # (C, B, D)
+    feats = [feats[i] for i in range(len(keys))]
+    if cfg.use_proprio:
+        s = nn.Dense(cfg.proprio_latent_dim, kernel_init=_mlp_init()).apply(
+            {"params": params["proprio"]}, observations["state"].astype(jnp.float32))
+        feats.append(jnp.tanh(nn.LayerNorm().apply({"params": params["proprio_norm"]}, s)))
+    return jnp.concatenate(feats, axis=-1)
 
 
 def critic_heads(
