@@ -1,4 +1,5 @@
-"""Encoders: ResNet-10 variant forward, weights file save/load round trip, shape-mismatch refusal."""
+"""Encoders: ResNet-10 variant forward, stacked = per-camera encoding, weights file save/load round trip,
+shape-mismatch refusal."""
 
 from __future__ import annotations
 
@@ -53,3 +54,32 @@ def test_trunk_weights_shape_mismatch_refused(tmp_path: Path) -> None:
         nets.load_trunk_weights(INIT(0), path)
     with pytest.raises(ValueError, match="extension"):
         nets.save_params(tmp_path / "w.pkl", {})
+
+
+def test_stacked_camera_batching_is_the_same_function() -> None:
+    """One vmapped conv stack for both cameras gives the per-camera embedding and gradients."""
+    import dataclasses
+
+    per = nets.NetworkConfig(conv_features=(8, 8), conv_strides=(2, 2), bottleneck_dim=16, proprio_latent_dim=8,
+                             camera_batching="per_camera")
+    stacked = dataclasses.replace(per, camera_batching="stacked")
+    r = np.random.default_rng(0)
+    obs = {"wrist_1": r.integers(0, 256, (3, 16, 16, 3), dtype=np.uint8),
+           "wrist_2": r.integers(0, 256, (3, 16, 16, 3), dtype=np.uint8),
+           "state": r.normal(size=(3, 19)).astype(np.float32)}
+    params = nets.ObservationEncoder(per).init(jax.random.PRNGKey(0), obs)
+
+    def grads(cfg: nets.NetworkConfig):
+        f = lambda p: jnp.sum(nets.encode(cfg, p, obs) * jnp.arange(40.0))  # noqa: E731
+        return nets.encode(cfg, params, obs), jax.grad(f)(params)
+
+    (e_per, g_per), (e_st, g_st) = grads(per), grads(stacked)
+    assert e_per.shape == (3, 16 * 2 + 8)
+    np.testing.assert_allclose(e_st, e_per, atol=1e-5)
+    # the two cameras' encoders differ, so swapping their params must change the stacked output
+    swapped = jax.tree.map(lambda x: x, params)
+    p = swapped["params"]
+    p["image_wrist_1"], p["image_wrist_2"] = p["image_wrist_2"], p["image_wrist_1"]
+    assert not np.allclose(nets.encode(stacked, swapped, obs), e_per, atol=1e-3)
+    for a, b in zip(jax.tree.leaves(g_per), jax.tree.leaves(g_st), strict=True):
+        np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-4 * float(np.abs(a).max()) + 1e-6)
