@@ -153,11 +153,6 @@ def main() -> None:
 
     if args.baseline_steps > 0:
         rows.append(bench_cpu_mujoco(False, 0, args.baseline_steps))
-        for res in resolutions:
-            try:
-                rows.append(bench_cpu_mujoco(True, res, max(5, args.baseline_steps // 5)))
-            except Exception as e:  # noqa: BLE001 - no GL on this host: say so in the JSON
-                rows.append({"impl": "mujoco-cpu-1world", "cameras": 2, "resolution": res, "error": str(e)[:200]})
         flush()
     for n in worlds:
         if not args.skip_physics_only:
@@ -167,6 +162,18 @@ def main() -> None:
         for res in resolutions:
             rows.append(bench_mjx(n, ("wrist_1", "wrist_2"), res, args.steps))
             print(rows[-1], flush=True)
+            flush()
+    # Renderer baseline last: without a GL backend, mujoco.Renderer can abort the process (GLFW, no DISPLAY).
+    if args.baseline_steps > 0:
+        for res in resolutions:
+            if not os.environ.get("MUJOCO_GL"):
+                rows.append({"impl": "mujoco-cpu-1world", "cameras": 2, "resolution": res,
+                             "error": "not run: no MUJOCO_GL backend on this host (pass --gl osmesa|egl)"})
+                continue
+            try:
+                rows.append(bench_cpu_mujoco(True, res, max(5, args.baseline_steps // 5)))
+            except Exception as e:  # noqa: BLE001 - no GL on this host: say so in the JSON
+                rows.append({"impl": "mujoco-cpu-1world", "cameras": 2, "resolution": res, "error": str(e)[:200]})
             flush()
     flush()
     print(f"wrote {out}")
