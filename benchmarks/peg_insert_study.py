@@ -26,8 +26,9 @@ import numpy as np
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
-def _eval_curves(run_dir: Path) -> dict[int, dict[str, np.ndarray]]:
-    rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines() if line.strip()]
+def _eval_curves(run_dir: Path, metrics_file: bool = False) -> dict[int, dict[str, np.ndarray]]:
+    path = run_dir if metrics_file else run_dir / "metrics.jsonl"
+    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
     out: dict[int, dict[str, list]] = {}
     for r in rows:
         if "eval_success" in r:
@@ -40,7 +41,6 @@ def _eval_curves(run_dir: Path) -> dict[int, dict[str, np.ndarray]]:
 
 def main() -> None:
     from symmgrid_mjx.training import loop
-    from symmgrid_mjx.training import metrics as mt
     from symmgrid_mjx.training.config import resolve_profile
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -61,8 +61,14 @@ def main() -> None:
     ap.add_argument("--device-tag", default=None)
     ap.add_argument("--combine", nargs="+", default=None, metavar="JSON",
                     help="merge these study JSONs (one K each) into --out and re-plot; trains nothing")
+    ap.add_argument("--from-metrics", nargs="+", default=None, metavar="K=METRICS_JSONL",
+                    help="build the JSON from runs' metrics.jsonl (nAUC over [0, --env-steps]); trains nothing")
+    ap.add_argument("--device-name", default=None, help="with --from-metrics: the device the runs used")
     ap.add_argument("--out", default=None, help="output JSON (default results/<task>_study_<tag>.json)")
     args = ap.parse_args()
+    if args.from_metrics:
+        from_metrics(args.from_metrics, args, Path(args.out or RESULTS / f"{args.task}_study_{args.device_tag}.json"))
+        return
     if args.combine:
         combine(args.combine, Path(args.out or RESULTS / f"{args.task}_study_{args.device_tag or 'combined'}.json"))
         return
@@ -88,24 +94,52 @@ def main() -> None:
             checkpoint_every=10**9,
         ), "gpu")
         summary = loop.run(cfg, progress=False, log=lambda m, K=K: print(f"[K={K}] {m}", flush=True))
-        per_seed = []
         ev = _eval_curves(Path(cfg.run_dir))
         curves[K] = ev
-        for seed, c in sorted(ev.items()):
-            per_seed.append({
-                "seed": seed,
-                "steps_to_90": mt.steps_to_threshold(c["steps"], c["success"], args.threshold),
-                "wallclock_to_90_s": mt.time_to_threshold(c["wall"], c["success"], args.threshold),
-                "nauc": mt.nauc(c["steps"], c["success"], 0, args.env_steps),
-                "final_eval_success": float(c["success"][-1]),
-                "curve": {"env_steps": c["steps"].tolist(), "wall_s": c["wall"].tolist(),
-                          "eval_success": c["success"].tolist()},
-            })
-        naucs = [p["nauc"] for p in per_seed]
-        m, sem = mt.mean_sem(naucs)
-        doc["K"][str(K)] = {"config": dataclasses.asdict(cfg), "seeds": per_seed, "nauc_mean": float(m),
-                            "nauc_sem": float(sem), "total_wall_s": summary["wall_s"]}
+        doc["K"][str(K)] = {"config": dataclasses.asdict(cfg), **_k_entry(ev, args, args.env_steps),
+                            "total_wall_s": summary["wall_s"]}
         flush()
+    _finish(doc, curves, args, out, flush)
+
+
+def _k_entry(ev: dict[int, dict[str, np.ndarray]], args: argparse.Namespace, span: float) -> dict:
+    """Per-seed figures (steps/wall-clock to threshold, nAUC over [0, span], final success) and the mean."""
+    from symmgrid_mjx.training import metrics as mt
+
+    per_seed = []
+    for seed, c in sorted(ev.items()):
+        keep = c["steps"] <= span
+        per_seed.append({
+            "seed": seed,
+            "steps_to_90": mt.steps_to_threshold(c["steps"][keep], c["success"][keep], args.threshold),
+            "wallclock_to_90_s": mt.time_to_threshold(c["wall"][keep], c["success"][keep], args.threshold),
+            "nauc": mt.nauc(c["steps"], c["success"], 0, span),
+            "final_eval_success": float(c["success"][keep][-1]),
+            "curve": {"env_steps": c["steps"].tolist(), "wall_s": c["wall"].tolist(),
+                      "eval_success": c["success"].tolist()},
+        })
+    m, sem = mt.mean_sem([p["nauc"] for p in per_seed])
+    return {"seeds": per_seed, "nauc_mean": float(m), "nauc_sem": float(sem), "nauc_span_env_steps": span}
+
+
+def from_metrics(pairs: list[str], args: argparse.Namespace, out: Path) -> None:
+    """Study JSON from runs' metrics.jsonl files (K=path each), e.g. runs cut by a time limit. The nAUC
+    span is --env-steps, which must not exceed the last evaluation every seed of every K reached."""
+    doc: dict = {"benchmark": f"{args.task}_study", "device": args.device_name,
+                 "date": datetime.date.today().isoformat(), "settings": vars(args), "K": {},
+                 "source": "metrics.jsonl of runs cut before their budget"}
+    curves: dict[int, dict] = {}
+    for pair in pairs:
+        k, path = pair.split("=", 1)
+        ev = _eval_curves(Path(path), metrics_file=True)
+        curves[int(k)] = {s: {kk: v[c["steps"] <= args.env_steps] for kk, v in c.items()} for s, c in ev.items()}
+        doc["K"][k] = _k_entry(ev, args, args.env_steps)
+
+    def flush() -> None:
+        tmp = out.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(doc, indent=2))
+        os.replace(tmp, out)
+
     _finish(doc, curves, args, out, flush)
 
 
