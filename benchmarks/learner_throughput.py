@@ -77,10 +77,11 @@ def random_batches(u: int, b: int, res: int, seed: int = 0) -> dict[str, Any]:
     }
 
 
-def make_agent(res: int, dtype: str, utd: int, unroll: bool = False, camera_batching: str = "per_camera"
-               ) -> RLPDAgent:
+def make_agent(res: int, dtype: str, utd: int, unroll: bool = False, camera_batching: str = "per_camera",
+               conv_lowering: str = "patches") -> RLPDAgent:
     cfg = AgentConfig(action_dim=ACTION_DIM, image_keys=CAMERAS, compute_dtype=dtype, critic_actor_ratio=utd,
-                      update_loop="unroll" if unroll else "scan", camera_batching=camera_batching)
+                      update_loop="unroll" if unroll else "scan", camera_batching=camera_batching,
+                      conv_lowering=conv_lowering)
     example = jax.tree.map(lambda x: x[0, :1], random_batches(1, 1, res)["observations"])
     return RLPDAgent.create(cfg, example, jax.random.PRNGKey(0))
 
@@ -211,6 +212,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--dtypes", default="float32,bfloat16")
     p.add_argument("--camera-batching", default="per_camera",
                    help="comma list of per_camera | stacked (cameras as one vmapped conv stack)")
+    p.add_argument("--conv-lowering", default="patches",
+                   help="comma list of stem_patches | patches | xla (how convs are lowered; same function)")
     p.add_argument("--K", type=int, default=27, help="grid size for the sampling rows")
     p.add_argument("--calls", type=int, default=None, help="timed scanned calls per row")
     p.add_argument("--modes", default=None,
@@ -236,9 +239,11 @@ def main(argv: list[str] | None = None) -> int:
           flush=True)
     for res in (int(r) for r in a.resolutions.split(",")):
         batches = random_batches(a.utd, a.batch, res)
-        for dtype, cb in ((d, c) for d in a.dtypes.split(",") for c in a.camera_batching.split(",")):
+        variants = [(d, c, lw) for d in a.dtypes.split(",") for c in a.camera_batching.split(",")
+                    for lw in a.conv_lowering.split(",")]
+        for dtype, cb, low in variants:
             base = {"batch": a.batch, "cameras": len(CAMERAS), "resolution": res, "dtype": dtype,
-                    "num_critics": 10, "encoder": "conv", "utd": a.utd, "camera_batching": cb}
+                    "num_critics": 10, "encoder": "conv", "utd": a.utd, "camera_batching": cb, "conv_lowering": low}
             best: dict[str, float] = {}
             for mode in modes:
                 if (mode == "sampling" and not sampling) or (quick_cpu and not a.modes and dtype != "float32"
@@ -247,7 +252,7 @@ def main(argv: list[str] | None = None) -> int:
                 # sampling rows reuse the faster of scan / unrolled measured just before
                 faster_unrolled = best.get("unrolled", 0.0) > best.get("scan", 0.0)
                 unroll = mode == "unrolled" or (mode == "sampling" and faster_unrolled)
-                agent = make_agent(res, dtype, a.utd, unroll, cb)
+                agent = make_agent(res, dtype, a.utd, unroll, cb, low)
                 k = a.K if mode == "sampling" else None
                 if mode == "sampling":
                     m = bench_scan_sampling(agent, res, a.batch, a.utd, a.K, calls, warmup, worlds, lane)
@@ -259,7 +264,8 @@ def main(argv: list[str] | None = None) -> int:
                 r = {**base, "mode": mode, "update_loop": "unroll" if unroll else "scan", "K": k,
                      "sampling_included": k is not None, **m}
                 rows.append(r)
-                print(f"  {res:>3}^2 {dtype:<8} {cb:<10} {mode:<5} K={k!s:<4} {r['updates_per_s']:9.2f} critic upd/s"
+                print(f"  {res:>3}^2 {dtype:<8} {cb:<10} {low:<12} {mode:<5} K={k!s:<4} "
+                      f"{r['updates_per_s']:9.2f} critic upd/s"
                       f"  (compile {r['compile_s']:.1f} s, timed {r['timed_s']:.2f} s)", flush=True)
                 _write(rows)  # after every row: a run cut short keeps what it measured
                 del agent

@@ -31,6 +31,7 @@ Params = Any  # a nested dict of arrays
 
 ENCODERS = ("conv", "resnet10")
 CAMERA_BATCHING = ("stacked", "per_camera")
+CONV_LOWERINGS = ("stem_patches", "patches", "xla")
 COMPUTE_DTYPES = ("float32", "bfloat16")
 _IMAGENET_MEAN = (0.485, 0.456, 0.406)
 _IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -58,6 +59,13 @@ class NetworkConfig:
     # "stacked": cameras of one shape run as one vmapped (grouped) conv stack; "per_camera": one module
     # call per camera. Same params and same function; only the XLA program differs.
     camera_batching: str = "per_camera"
+    # How convs become XLA ops; the function and params are the same either way. "xla": lax.conv for
+    # every layer. "stem_patches": the first (3-channel) layer as patch extraction + one matmul (on an
+    # H200, cuDNN ran that layer with generic non-tensor-core kernels plus layout transposes: ~1/3 of an
+    # update, benchmarks/profile_update.py). "patches": every conv of the compact trunk that way (2x
+    # faster updates on CPU; vmapped over seeds it becomes batched GEMMs). The ResNet-10 variant lowers
+    # only its 7x7 stem.
+    conv_lowering: str = "patches"
 
     @property
     def dtype(self) -> jnp.dtype:
@@ -94,17 +102,62 @@ class SpatialLearnedEmbeddings(nn.Module):
         return out.reshape(b, c * self.num_features)
 
 
+def _same_pads(size: int, k: int, s: int) -> tuple[int, int]:
+    """lax's SAME padding for one spatial axis: output ceil(size / s), the extra pixel at the end."""
+    total = max((-(-size // s) - 1) * s + k - size, 0)
+    return total // 2, total - total // 2
+
+
+class PatchConv(nn.Module):
+    """nn.Conv (same param names, shapes and init) lowered as patch extraction + one matmul.
+
+    The k*k shifted, strided slices of the zero-padded input are concatenated on the channel axis in
+    (row, col, channel) order, i.e. the HWIO kernel flattened; then one (..., k*k*Cin) x (k*k*Cin, Cout)
+    matmul. For a 3-channel stem this replaces a poorly vectorised conv by a dense GEMM.
+    """
+
+    features: int
+    kernel_size: tuple[int, int]
+    strides: tuple[int, int] = (1, 1)
+    padding: Any = "SAME"  # "SAME" | ((lo, hi), (lo, hi))
+    use_bias: bool = True
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        (kh, kw), (sh, sw) = self.kernel_size, self.strides
+        _, h, w, cin = x.shape
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (kh, kw, cin, self.features))
+        if self.padding == "SAME":
+            ph, pw = _same_pads(h, kh, sh), _same_pads(w, kw, sw)
+        else:
+            ph, pw = (tuple(p) for p in self.padding)
+        oh, ow = (h + sum(ph) - kh) // sh + 1, (w + sum(pw) - kw) // sw + 1
+        x = jnp.pad(x.astype(self.dtype), ((0, 0), ph, pw, (0, 0)))
+        cols = [x[:, i:i + (oh - 1) * sh + 1:sh, j:j + (ow - 1) * sw + 1:sw, :] for i in range(kh) for j in range(kw)]
+        y = jnp.concatenate(cols, axis=-1) @ kernel.reshape(kh * kw * cin, self.features).astype(self.dtype)
+        if self.use_bias:
+            y = y + self.param("bias", nn.initializers.zeros_init(), (self.features,)).astype(self.dtype)
+        return y
+
+
+def _conv(patches: bool, *args: Any, **kw: Any) -> nn.Module:
+    return (PatchConv if patches else nn.Conv)(*args, **kw)
+
+
 class ConvTrunk(nn.Module):
     """Compact from-scratch encoder: 3x3 convs (stride 2 by default) with ReLU."""
 
     features: tuple[int, ...]
     strides: tuple[int, ...]
     dtype: Any = jnp.float32
+    lowering: str = "patches"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         for i, (f, s) in enumerate(zip(self.features, self.strides, strict=True)):
-            x = nn.Conv(f, (3, 3), (s, s), padding="SAME", dtype=self.dtype, name=f"conv{i}")(x)
+            patches = self.lowering == "patches" or (self.lowering == "stem_patches" and i == 0)
+            x = _conv(patches, f, (3, 3), (s, s), padding="SAME", dtype=self.dtype, name=f"conv{i}")(x)
             x = nn.relu(x)
         return x
 
@@ -132,12 +185,13 @@ class ResNet10Trunk(nn.Module):
 
     width: int = 64
     dtype: Any = jnp.float32
+    lowering: str = "patches"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         x = (x - jnp.asarray(_IMAGENET_MEAN, x.dtype)) / jnp.asarray(_IMAGENET_STD, x.dtype)
-        x = nn.Conv(self.width, (7, 7), (2, 2), padding=[(3, 3), (3, 3)], use_bias=False,
-                    dtype=self.dtype, name="conv_init")(x)
+        x = _conv(self.lowering != "xla", self.width, (7, 7), (2, 2), padding=((3, 3), (3, 3)), use_bias=False,
+                  dtype=self.dtype, name="conv_init")(x)
         x = nn.relu(nn.GroupNorm(num_groups=4, epsilon=1e-5, dtype=self.dtype, name="norm_init")(x))
         x = nn.max_pool(x, (3, 3), (2, 2), padding="SAME")
         for i in range(4):
@@ -155,9 +209,9 @@ class PixelEncoder(nn.Module):
         cfg, dt = self.cfg, self.cfg.dtype
         x = images.astype(dt) / jnp.asarray(255.0, dt)
         if cfg.encoder == "conv":
-            x = ConvTrunk(cfg.conv_features, cfg.conv_strides, dt, name="trunk")(x)
+            x = ConvTrunk(cfg.conv_features, cfg.conv_strides, dt, cfg.conv_lowering, name="trunk")(x)
         else:
-            x = ResNet10Trunk(cfg.resnet_width, dt, name="trunk")(x)
+            x = ResNet10Trunk(cfg.resnet_width, dt, cfg.conv_lowering, name="trunk")(x)
         if cfg.freeze_trunk:
             x = jax.lax.stop_gradient(x)
         x = SpatialLearnedEmbeddings(cfg.num_spatial_blocks, dt, name="spatial")(x)

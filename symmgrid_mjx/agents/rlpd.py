@@ -57,6 +57,7 @@ class AgentConfig:
     std_max: float = 5.0
     compute_dtype: str = "float32"
     camera_batching: str = "per_camera"  # see NetworkConfig
+    conv_lowering: str = "patches"  # see NetworkConfig
     # RLPD
     num_critics: int = 10
     critic_subsample_size: int = 2
@@ -90,6 +91,7 @@ class AgentConfig:
         check("use_proprio", self.use_proprio or len(self.image_keys) > 0, "True when no image_keys")
         check("encoder", self.encoder in nets.ENCODERS, " | ".join(nets.ENCODERS))
         check("compute_dtype", self.compute_dtype in nets.COMPUTE_DTYPES, " | ".join(nets.COMPUTE_DTYPES))
+        check("conv_lowering", self.conv_lowering in nets.CONV_LOWERINGS, " | ".join(nets.CONV_LOWERINGS))
         check("camera_batching", self.camera_batching in nets.CAMERA_BATCHING, " | ".join(nets.CAMERA_BATCHING))
         check("conv_features", len(self.conv_features) >= 1 and all(f >= 1 for f in self.conv_features),
               "one or more ints >= 1")

@@ -1,10 +1,11 @@
-"""Encoders: ResNet-10 variant forward, stacked = per-camera encoding, weights file save/load round trip,
-shape-mismatch refusal."""
+"""Encoders: ResNet-10 variant forward, stacked = per-camera encoding, patch-lowered convs = lax convs,
+weights file save/load round trip, shape-mismatch refusal."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -83,3 +84,37 @@ def test_stacked_camera_batching_is_the_same_function() -> None:
     assert not np.allclose(nets.encode(stacked, swapped, obs), e_per, atol=1e-3)
     for a, b in zip(jax.tree.leaves(g_per), jax.tree.leaves(g_st), strict=True):
         np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-4 * float(np.abs(a).max()) + 1e-6)
+
+
+@pytest.mark.parametrize("size,k,stride,padding", [(9, 3, 2, "SAME"), (8, 3, 1, "SAME"), (11, 7, 2, ((3, 3), (3, 3)))])
+def test_patch_conv_equals_lax_conv(size: int, k: int, stride: int, padding: object) -> None:
+    """PatchConv is nn.Conv lowered differently: same params (names, shapes, init) and same outputs."""
+    x = jnp.asarray(np.random.default_rng(0).normal(size=(2, size, size, 3)), jnp.float32)
+    conv = nn.Conv(5, (k, k), (stride, stride), padding=padding)
+    pconv = nets.PatchConv(5, (k, k), (stride, stride), padding=padding)
+    p = conv.init(jax.random.PRNGKey(1), x)
+    p2 = pconv.init(jax.random.PRNGKey(1), x)
+    for a, b in zip(jax.tree.leaves(p), jax.tree.leaves(p2), strict=True):
+        np.testing.assert_array_equal(a, b)
+    p = jax.tree.map(lambda v: v + 0.1, p)  # non-zero bias too
+    want = conv.apply(p, x)
+    got = pconv.apply(p, x)
+    assert got.shape == want.shape
+    np.testing.assert_allclose(got, want, atol=1e-5)
+
+
+@pytest.mark.parametrize("encoder", ["conv", "resnet10"])
+def test_conv_lowerings_are_the_same_encoder(encoder: str) -> None:
+    import dataclasses
+
+    r = np.random.default_rng(1)
+    obs = {"wrist_1": r.integers(0, 256, (2, 17, 17, 3), dtype=np.uint8), "state": r.normal(size=(2, 19))}
+    base = nets.NetworkConfig(image_keys=("wrist_1",), encoder=encoder, resnet_width=8, conv_features=(8, 8),
+                              conv_strides=(2, 1), bottleneck_dim=16, proprio_latent_dim=8, conv_lowering="xla")
+    params = nets.ObservationEncoder(base).init(jax.random.PRNGKey(0), obs)
+    want = nets.encode(base, params, obs)
+    for low in nets.CONV_LOWERINGS:
+        cfg = dataclasses.replace(base, conv_lowering=low)
+        init = nets.ObservationEncoder(cfg).init(jax.random.PRNGKey(0), obs)
+        assert jax.tree.structure(init) == jax.tree.structure(params)
+        np.testing.assert_allclose(nets.encode(cfg, params, obs), want, atol=2e-5)
