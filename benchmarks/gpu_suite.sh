@@ -22,14 +22,15 @@ for what in "$@"; do
     learner) timeout 150 python benchmarks/learner_throughput.py --device-tag "$TAG" --utd 8 \
            --modes scan,naive,sampling --calls 20 2>&1 | filt | tee "$OUT/learner.log"
          cp $R/learner_throughput_"$TAG".json "$OUT"/ ;;
-    learner_variants) timeout 200 python benchmarks/learner_throughput.py --device-tag "$TAG" --utd 8 \
-           --modes scan --calls 20 --camera-batching ${CB:-per_camera,stacked} --out $R/learner_variants_"$TAG".json \
+    learner_variants) timeout 240 python benchmarks/learner_throughput.py --device-tag "$TAG" --utd 8 \
+           --modes scan --calls 20 --camera-batching ${CB:-per_camera} --conv-lowering ${LOW:-xla,stem_patches,patches} \
+           --out $R/learner_variants_"$TAG".json \
            2>&1 | filt | tee "$OUT/learner_variants.log"
          cp $R/learner_variants_"$TAG".json "$OUT"/ ;;
     profile) for dt in float32 bfloat16; do timeout 120 python benchmarks/profile_update.py --res 128 --dtype $dt \
            --device-tag "$TAG" 2>&1 | filt | tee -a "$OUT/profile.log"; done
-         timeout 120 python benchmarks/profile_update.py --res 128 --dtype bfloat16 --agent camera_batching=stacked \
-           --device-tag "$TAG" --out $R/profile_update_"$TAG"_128_bfloat16_stacked.json 2>&1 | filt | tee -a "$OUT/profile.log"
+         timeout 120 python benchmarks/profile_update.py --res 64 --dtype float32 --seeds 3 \
+           --device-tag "$TAG" --out $R/profile_update_"$TAG"_64_float32_3seeds.json 2>&1 | filt | tee -a "$OUT/profile.log"
          cp $R/profile_update_"$TAG"_*.json "$OUT"/ ;;
     study|study1|study27) KV=${what#study}; KV=${KV:-1,27}; NAME=peg_insert_study_"$TAG"_K${KV/,/_}
          timeout ${STUDY_TIMEOUT:-540} python benchmarks/peg_insert_study.py --device-tag "$TAG" --K-values "$KV" \

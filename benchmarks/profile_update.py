@@ -66,6 +66,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--utd", type=int, default=8)
     p.add_argument("--calls", type=int, default=5)
     p.add_argument("--top", type=int, default=40)
+    p.add_argument("--seeds", type=int, default=1, help="vmap the update over this many agents (as training does)")
     p.add_argument("--agent", default="", help="extra AgentConfig fields, e.g. 'conv_features=16,16,16,16'")
     p.add_argument("--device-tag", default=None)
     p.add_argument("--out", default=None)
@@ -83,6 +84,11 @@ def main(argv: list[str] | None = None) -> int:
         agent = RLPDAgent.create(cfg, ex, jax.random.PRNGKey(0))
     batches = random_batches(a.utd, a.batch, a.res)
     step = jax.jit(update, donate_argnums=0)
+    if a.seeds > 1:  # independent agents and data per seed, one vmapped program (the training loop's layout)
+        stack = lambda trees: jax.tree.map(lambda *x: jax.numpy.stack(x), *trees)  # noqa: E731
+        agent = stack([agent.replace(rng=jax.random.PRNGKey(i)) for i in range(a.seeds)])
+        batches = stack([random_batches(a.utd, a.batch, a.res, seed=i) for i in range(a.seeds)])
+        step = jax.jit(jax.vmap(update), donate_argnums=0)
     compiled = step.lower(agent, batches).compile()
     for _ in range(3):
         agent, info = compiled(agent, batches)
@@ -92,13 +98,13 @@ def main(argv: list[str] | None = None) -> int:
         agent, info = compiled(agent, batches)
     jax.block_until_ready(agent)
     untraced = time.perf_counter() - t
+    n_upd = a.calls * a.utd * a.seeds  # critic updates summed over seeds
     logdir = tempfile.mkdtemp(prefix="profile_update_")
     with jax.profiler.trace(logdir, create_perfetto_trace=True):
         for _ in range(a.calls):
             agent, info = compiled(agent, batches)
         jax.block_until_ready(agent)
     files = glob.glob(f"{logdir}/**/*.trace.json.gz", recursive=True)
-    n_upd = a.calls * a.utd
     summary = summarise_trace(files[0], a.top) if files else {"error": f"no trace.json.gz under {logdir}"}
     for proc in summary.values():
         if isinstance(proc, dict) and "total_us" in proc:
@@ -107,8 +113,9 @@ def main(argv: list[str] | None = None) -> int:
         "benchmark": "profile_update", "device": device_name(), "device_tag": tag,
         "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"), "jax": jax.__version__,
         "command": " ".join(["profile_update.py"] + (argv if argv is not None else sys.argv[1:])),
-        "res": a.res, "dtype": a.dtype, "batch": a.batch, "utd": a.utd, "calls": a.calls,
-        "agent_overrides": a.agent,
+        "res": a.res, "dtype": a.dtype, "batch": a.batch, "utd": a.utd, "calls": a.calls, "seeds": a.seeds,
+        "agent_overrides": a.agent, "conv_lowering": agent.config.conv_lowering,
+        "camera_batching": agent.config.camera_batching,
         "untraced_ms_per_critic_update": 1e3 * untraced / n_upd,
         "untraced_critic_updates_per_s": n_upd / untraced,
         "processes": summary,
