@@ -100,8 +100,16 @@ def cmd_train(args: argparse.Namespace) -> None:
     loop.main(args)
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with a one-line error (no usage block) and exit status 2."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        print(f"{self.prog}: error: {message} (see --help)", file=sys.stderr)
+        raise SystemExit(2)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m symmgrid_mjx", description="SymmGrid RLPD on MJX FR3 tasks")
+    p = _Parser(prog="python -m symmgrid_mjx", description="SymmGrid RLPD on MJX FR3 tasks")
     sub = p.add_subparsers(dest="command", required=True)
 
     def common(sp: argparse.ArgumentParser, image_size: int = 128) -> None:
@@ -148,7 +156,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             from symmgrid_mjx.hardware.deploy import main_deploy as hw_main
         return int(hw_main(argv[1:]) or 0)
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as e:  # --help (0) or a bad argument (2, one line already printed)
+        return int(e.code or 0)
     try:
         args.fn(args)
     except CliError as e:

@@ -38,6 +38,14 @@ _PHYSICS_INFO = ("reset_pose", "controller", "steps", "gripper_cmd", "reset_step
 CONTROLLERS = {"compliance": ctl.COMPLIANCE, "precision": ctl.PRECISION, "default": ctl.ImpedanceParams()}
 
 
+def _mute_solver_limit_prints(mx: Any) -> Any:
+    from mujoco.mjx.third_party.mujoco_warp._src.types import OverflowType
+
+    opt = mx.opt._impl
+    mask = int(OverflowType.ITERATIONS | OverflowType.LS_ITERATIONS)
+    return mx.replace(opt=mx.opt.replace(_impl=opt.replace(warn_overflow=int(opt.warn_overflow) & ~mask)))
+
+
 @dataclasses.dataclass(frozen=True)
 class EnvConfig:
     """Simulation settings. `cameras=None` renders the task's SERL cameras; `()` is state only."""
@@ -52,6 +60,11 @@ class EnvConfig:
     max_contacts_per_world: int = 24
     max_constraints_per_world: int = 128
     randomize_reset: bool = True
+    # MJWarp prints one line per world and substep when the solver or its line search hits its iteration
+    # limit (iterations=20, ls_iterations=10 here; accuracy checked by benchmarks/physics_stability.py).
+    # At thousands of worlds that floods the log, so those two prints are off unless this is True.
+    # Buffer overflows (contacts, constraints) always print.
+    warn_solver_limits: bool = False
 
     def __post_init__(self) -> None:
         serl.get_task_params(self.task)  # unknown task: one-line error naming the allowed ones
@@ -135,6 +148,8 @@ class Env(BraxEnv):
         self.ids = fr3.ModelIds.from_model(m)
         self.impedance = CONTROLLERS[config.controller]
         self.mx = mjx.put_model(m, impl=config.impl)
+        if config.impl == "warp" and not config.warn_solver_limits:
+            self.mx = _mute_solver_limit_prints(self.mx)
         kw: dict[str, Any] = {}
         if config.impl == "warp":
             kw = dict(

@@ -18,13 +18,16 @@ from symmgrid_mjx import serl
 
 PROFILES: dict[str, dict[str, Any]] = {
     "gpu": dict(num_worlds=64, image_size=128, batch_size=256, updates_per_iter=16, online_capacity=200_000,
-                eval_episodes=50, eval_every=4096, env_steps=60_000, iters_per_call=8, checkpoint_every=16384),
+                eval_episodes=50, eval_every=4096, env_steps=60_000, iters_per_call=8, checkpoint_every=16384,
+                conv_lowering="patches"),
     "cpu": dict(num_worlds=8, image_size=32, batch_size=64, updates_per_iter=4, online_capacity=20_000,
-                eval_episodes=10, eval_every=800, env_steps=4_000, iters_per_call=1, checkpoint_every=1600),
+                eval_episodes=10, eval_every=800, env_steps=4_000, iters_per_call=1, checkpoint_every=1600,
+                conv_lowering="xla"),  # at 32^2, batch 64 on 2 cores: xla 7.9 vs patches 7.3 upd/s, 10 s less compile
 }
 FRAMES = ("relative", "base")
 OUT_OF_BOX = ("keep", "resample")  # the buffer's "mask" needs masked losses, which RLPD lacks
 CAPACITY_UNITS = ("real", "virtual")
+CONV_LOWERINGS = ("patches", "stem_patches", "xla")  # = agents.networks.CONV_LOWERINGS (not imported: no jax here)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -55,6 +58,7 @@ class TrainConfig:
     checkpoint_every: int = 16384
     encoder: str = "conv"
     compute_dtype: str = "float32"
+    conv_lowering: str = "patches"  # how encoder convs are lowered (same function; see agents/networks.py)
     state_only: bool = False
     run_dir: str = "runs/default"
     resolved_profile: str = ""  # which profile filled the defaults (informational)
@@ -72,6 +76,8 @@ class TrainConfig:
             raise bad("frame", ", ".join(FRAMES))
         if self.out_of_box not in OUT_OF_BOX:
             raise bad("out_of_box", ", ".join(OUT_OF_BOX))
+        if self.conv_lowering not in CONV_LOWERINGS:
+            raise bad("conv_lowering", ", ".join(CONV_LOWERINGS))
         if self.capacity_unit not in CAPACITY_UNITS:
             raise bad("capacity_unit", ", ".join(CAPACITY_UNITS))
         if self.profile not in ("auto", "gpu", "cpu", "none"):
@@ -139,6 +145,8 @@ def add_train_args(p: argparse.ArgumentParser) -> None:
                    help="online capacity counted in real transitions or virtual entries (x K^2, as the paper)")
     p.add_argument("--encoder", choices=("conv", "resnet10"), default=None)
     p.add_argument("--compute-dtype", choices=("float32", "bfloat16"), default=None)
+    p.add_argument("--conv-lowering", choices=CONV_LOWERINGS, default=None,
+                   help="how encoder convs become XLA ops (same function): patches (GPU default), xla (CPU default)")
     p.add_argument("--state-only", action="store_true", default=None, help="no cameras (smoke tests)")
     p.add_argument("--run-dir", default=None, help="output folder (default runs/<task>_K<K>_s<seed>)")
     p.add_argument("--resume", default=None, metavar="RUN_DIR", help="continue a run from its last checkpoint")

@@ -112,7 +112,7 @@ def make_setup(cfg: TrainConfig) -> Setup:
     demo = replay.ReplaySpec.create(layout, sym, 1, cfg.demo_capacity, shapes, params.action_dim)
     agent_cfg = rlpd.AgentConfig(
         action_dim=params.action_dim, image_keys=tuple(cameras), encoder=cfg.encoder,
-        compute_dtype=cfg.compute_dtype, critic_actor_ratio=cfg.critic_actor_ratio,
+        compute_dtype=cfg.compute_dtype, critic_actor_ratio=cfg.critic_actor_ratio, conv_lowering=cfg.conv_lowering,
     )
     return Setup(cfg, env, batched, online, demo, agent_cfg, tuple(cameras), per_dev)
 

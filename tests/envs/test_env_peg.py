@@ -166,3 +166,14 @@ def test_unsimulated_task_and_bad_world_count():
         get_task("cable_route")
     with pytest.raises(ValueError, match="num_worlds=0 is invalid"):
         make_env(EnvConfig(cameras=()), num_worlds=0)
+
+
+def test_solver_limit_prints_muted_unless_asked(peg_env):
+    """Iteration-limit prints (one per world and substep) are off by default; overflow prints stay on."""
+    from mujoco.mjx.third_party.mujoco_warp._src.types import OverflowType
+
+    flags = OverflowType(int(peg_env.mx.opt._impl.warn_overflow))
+    assert not flags & (OverflowType.ITERATIONS | OverflowType.LS_ITERATIONS)
+    assert flags & OverflowType.NARROWPHASE and flags & OverflowType.NEFC
+    loud = make_env(EnvConfig(task="peg_insert", cameras=(), warn_solver_limits=True), num_worlds=1)
+    assert OverflowType(int(loud.mx.opt._impl.warn_overflow)) & OverflowType.LS_ITERATIONS

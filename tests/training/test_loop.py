@@ -124,8 +124,21 @@ def test_seeds_vmapped_together_equal_seeds_run_alone(tiny_run):
     (["train", "--width", "-0.1"], "width=-0.1 is invalid"),
     (["train", "--task", "pegg"], "unknown task 'pegg'"),
     (["train", "--resume", "/nonexistent/run"], "is not a run directory"),
+    (["train", "--conv-lowering", "fft"], "invalid choice: 'fft'"),
 ])
 def test_cli_errors_exit_2_with_one_line(argv, needle, capsys):
     assert cli.main(argv) == 2
     err = capsys.readouterr().err.strip()
     assert needle in err and "\n" not in err and "Traceback" not in err
+
+
+def test_profiles_pick_a_conv_lowering_the_agent_knows():
+    from symmgrid_mjx.agents import networks as nets
+    from symmgrid_mjx.training import config as tc
+
+    assert set(tc.CONV_LOWERINGS) == set(nets.CONV_LOWERINGS)
+    assert resolve_profile({}, "cpu").conv_lowering == "xla"
+    assert resolve_profile({}, "gpu").conv_lowering == "patches"
+    assert resolve_profile({"conv_lowering": "stem_patches"}, "cpu").conv_lowering == "stem_patches"
+    with pytest.raises(ValueError, match="conv_lowering='fft' is invalid"):
+        TrainConfig(conv_lowering="fft")
