@@ -125,6 +125,7 @@ def _k_entry(ev: dict[int, dict[str, np.ndarray]], args: argparse.Namespace, spa
 def from_metrics(pairs: list[str], args: argparse.Namespace, out: Path) -> None:
     """Study JSON from runs' metrics.jsonl files (K=path each), e.g. runs cut by a time limit. The nAUC
     span is --env-steps, which must not exceed the last evaluation every seed of every K reached."""
+    args.title_note = f"{args.device_name or ''}, runs cut by a time limit; shown to {args.env_steps} env steps"
     doc: dict = {"benchmark": f"{args.task}_study", "device": args.device_name,
                  "date": datetime.date.today().isoformat(), "settings": vars(args), "K": {},
                  "source": "metrics.jsonl of runs cut before their budget"}
@@ -203,7 +204,8 @@ def _plot(curves: dict, args: argparse.Namespace, path: Path) -> None:
             ax.grid(alpha=0.3)
     axes[0].axhline(args.threshold, color="grey", lw=0.8, ls="--")
     axes[0].legend()
-    fig.suptitle(f"{args.task}: {args.seeds} seeds per K")
+    note = getattr(args, "title_note", "")
+    fig.suptitle(f"{args.task}: {args.seeds} seeds per K" + (f" ({note})" if note else ""))
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
