@@ -93,10 +93,38 @@ def cmd_demos(args: argparse.Namespace) -> None:
     print(f"wrote {len(eps)} demos ({stats['successes']}/{stats['attempts']} expert successes) to {path}")
 
 
+DEFAULT_COMPILE_CACHE = "~/.cache/symmgrid_mjx/jax"
+
+
+def _compile_cache(choice: str | None) -> str | None:
+    """Turn on JAX's persistent compilation cache; returns the folder used (None: off).
+
+    Default ("auto"): on CPU only, where it was measured (a repeated small `train` run: first evaluation
+    at 52-56 s instead of 73-75 s, identical metrics); on GPU it stays off until verified with MJX-Warp's
+    FFI calls there. A JAX_COMPILATION_CACHE_DIR set by the user is left alone.
+    """
+    import jax
+
+    if os.environ.get("JAX_COMPILATION_CACHE_DIR") or choice == "off":
+        return os.environ.get("JAX_COMPILATION_CACHE_DIR")
+    if choice in (None, "auto"):
+        if jax.default_backend() != "cpu":
+            return None
+        choice = DEFAULT_COMPILE_CACHE
+    path = os.path.expanduser(choice)
+    os.makedirs(path, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    return path
+
+
 def cmd_train(args: argparse.Namespace) -> None:
     from symmgrid_mjx.training import loop
 
     _quiet_warp()
+    cache = _compile_cache(getattr(args, "compile_cache", None))
+    if cache:
+        print(f"compilation cache: {cache} (--compile-cache off to disable)", flush=True)
     loop.main(args)
 
 
@@ -138,6 +166,8 @@ def build_parser() -> argparse.ArgumentParser:
         add_train_args = None
     if add_train_args is not None:
         add_train_args(t)
+    t.add_argument("--compile-cache", default="auto", metavar="DIR|auto|off",
+                   help=f"JAX persistent compilation cache (auto: {DEFAULT_COMPILE_CACHE} on CPU, off on GPU)")
     t.set_defaults(fn=cmd_train)
 
     fr = sub.add_parser("fake-robot", help="serve SERL's robot HTTP API from a CPU MuJoCo twin", add_help=False)

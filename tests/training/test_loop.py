@@ -142,3 +142,21 @@ def test_profiles_pick_a_conv_lowering_the_agent_knows():
     assert resolve_profile({"conv_lowering": "stem_patches"}, "cpu").conv_lowering == "stem_patches"
     with pytest.raises(ValueError, match="conv_lowering='fft' is invalid"):
         TrainConfig(conv_lowering="fft")
+
+
+def test_compile_cache_choice(tmp_path, monkeypatch):
+    import jax
+
+    calls = {}
+    monkeypatch.setattr(jax.config, "update", lambda k, v: calls.__setitem__(k, v))
+    monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR", raising=False)
+    assert cli._compile_cache("off") is None and not calls
+    target = tmp_path / "cache"
+    assert cli._compile_cache(str(target)) == str(target) and target.is_dir()
+    assert calls["jax_compilation_cache_dir"] == str(target)
+    calls.clear()
+    monkeypatch.setenv("HOME", str(tmp_path))
+    assert cli._compile_cache("auto") == str(tmp_path / ".cache/symmgrid_mjx/jax")  # this suite runs on CPU
+    monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", "/elsewhere")
+    calls.clear()
+    assert cli._compile_cache(str(target)) == "/elsewhere" and not calls  # the user's setting wins
