@@ -115,6 +115,7 @@ def _compile_cache(choice: str | None) -> str | None:
     os.makedirs(path, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", path)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    jax.config.update("jax_compilation_cache_max_size", 2 * 1024**3)  # LRU-evicted beyond 2 GB
     return path
 
 
