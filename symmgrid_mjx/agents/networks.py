@@ -302,10 +302,10 @@ def encode(cfg: NetworkConfig, encoder_params: Params, observations: Mapping[str
     images = jnp.stack([observations[k] for k in keys])
     feats = jax.vmap(lambda p, x: PixelEncoder(cfg).apply({"params": p}, x))(stacked, images)  # (C, B, D)
     feats = [feats[i] for i in range(len(keys))]
-    if cfg.use_proprio:
-        s = nn.Dense(cfg.proprio_latent_dim, kernel_init=_mlp_init()).apply(
-            {"params": params["proprio"]}, observations["state"].astype(jnp.float32))
-        feats.append(jnp.tanh(nn.LayerNorm().apply({"params": params["proprio_norm"]}, s)))
+    if cfg.use_proprio:  # the proprio branch alone: ObservationEncoder without cameras, same param names
+        rest = {k: v for k, v in params.items() if not k.startswith("image_")}
+        no_cams = dataclasses.replace(cfg, image_keys=())
+        feats.append(ObservationEncoder(no_cams).apply({"params": rest}, {"state": observations["state"]}))
     return jnp.concatenate(feats, axis=-1)
 
 

@@ -137,7 +137,6 @@ class Env(BraxEnv):
         one render context per device for a world batch sharded over devices."""
         if not isinstance(num_worlds, int) or num_worlds < 1:
             raise ValueError(f"num_worlds={num_worlds!r} is invalid; allowed: a positive integer")
-        total = num_worlds
         self.config = config
         self.params = config.params
         self.num_worlds = num_worlds
@@ -153,7 +152,7 @@ class Env(BraxEnv):
         kw: dict[str, Any] = {}
         if config.impl == "warp":
             kw = dict(
-                naconmax=total * config.max_contacts_per_world,
+                naconmax=num_worlds * config.max_contacts_per_world,
                 njmax=config.max_constraints_per_world,
             )
         self._data0 = mjx.make_data(m, impl=config.impl, **kw)
@@ -164,7 +163,7 @@ class Env(BraxEnv):
             res = config.image_size
             self._rc = mjx.create_render_context(
                 m,
-                nworld=total,
+                nworld=num_worlds,
                 cam_res=(res, res),
                 render_rgb=True,
                 render_depth=False,
