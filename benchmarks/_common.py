@@ -1,7 +1,9 @@
-"""Helpers shared by the benchmark scripts: the device name recorded in every JSON, atomic writes."""
+"""Helpers shared by the benchmark scripts: the device name and header recorded in every JSON, atomic writes."""
 
 from __future__ import annotations
 
+import datetime
+import json
 import os
 import platform
 from pathlib import Path
@@ -18,3 +20,14 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_bytes(data)
     os.replace(tmp, path)
+
+
+def header(benchmark: str) -> dict[str, str]:
+    """The fields every benchmark JSON starts with: benchmark, device, date, jax version."""
+    return {"benchmark": benchmark, "device": device_name(), "date": datetime.date.today().isoformat(),
+            "jax": jax.__version__}
+
+
+def atomic_write_json(path: Path, payload: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(path, (json.dumps(payload, indent=2) + "\n").encode())

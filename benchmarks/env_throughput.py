@@ -15,7 +15,6 @@ Writes benchmarks/results/env_throughput_<device-tag>.json (atomically).
 from __future__ import annotations
 
 import argparse
-import datetime
 import json
 import os
 import time
@@ -23,7 +22,7 @@ from pathlib import Path
 
 import jax
 import numpy as np
-from _common import device_name
+from _common import header
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -132,10 +131,7 @@ def main() -> None:
 
     def flush() -> None:
         doc = {
-            "benchmark": "env_throughput",
-            "device": device_name(),
-            "date": datetime.date.today().isoformat(),
-            "jax": jax.__version__,
+            **header("env_throughput"),
             "task": "peg_insert",
             "substeps": 20,
             "physics_dt": 0.005,

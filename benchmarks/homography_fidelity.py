@@ -20,7 +20,6 @@ Writes benchmarks/results/homography_fidelity_<device-tag>.json (atomically), th
 from __future__ import annotations
 
 import argparse
-import datetime
 import json
 import sys
 import time
@@ -30,7 +29,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
-from _common import atomic_write_bytes, device_name
+from _common import atomic_write_bytes, header
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -318,10 +317,7 @@ def main() -> None:
                           args.plane_tol)
 
     doc = {
-        "benchmark": "homography_fidelity",
-        "device": device_name(),
-        "date": datetime.date.today().isoformat(),
-        "jax": jax.__version__,
+        **header("homography_fidelity"),
         "task": "peg_insert",
         "camera": "front",
         "resolution": res,

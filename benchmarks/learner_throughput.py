@@ -19,22 +19,23 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import json
+import functools
 import os
 import platform
 import re
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
+from _common import atomic_write_json  # noqa: E402
 
 from symmgrid_mjx.agents import AgentConfig, RLPDAgent, update, update_actor, update_critic  # noqa: E402
 
@@ -77,11 +78,10 @@ def random_batches(u: int, b: int, res: int, seed: int = 0) -> dict[str, Any]:
     }
 
 
-def make_agent(res: int, dtype: str, utd: int, unroll: bool = False, camera_batching: str = "per_camera",
-               conv_lowering: str = "patches") -> RLPDAgent:
-    cfg = AgentConfig(action_dim=ACTION_DIM, image_keys=CAMERAS, compute_dtype=dtype, critic_actor_ratio=utd,
-                      update_loop="unroll" if unroll else "scan", camera_batching=camera_batching,
-                      conv_lowering=conv_lowering)
+def make_agent(res: int, dtype: str, utd: int, unroll: bool = False, **overrides: Any) -> RLPDAgent:
+    """The benchmarked agent; `overrides` are further AgentConfig fields (e.g. conv_lowering)."""
+    cfg = AgentConfig(**{"action_dim": ACTION_DIM, "image_keys": CAMERAS, "compute_dtype": dtype,
+                         "critic_actor_ratio": utd, "update_loop": "unroll" if unroll else "scan", **overrides})
     example = jax.tree.map(lambda x: x[0, :1], random_batches(1, 1, res)["observations"])
     return RLPDAgent.create(cfg, example, jax.random.PRNGKey(0))
 
@@ -193,15 +193,6 @@ def bench_scan_sampling(
             "buffer_real_transitions": spec.capacity}
 
 
-def write_json_atomic(path: Path, payload: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(payload, f, indent=2)
-        f.write("\n")
-    os.replace(tmp, path)
-
-
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--device-tag", default=None, help="suffix of the JSON name (default: detected)")
@@ -234,7 +225,7 @@ def main(argv: list[str] | None = None) -> int:
     sampling = _buffer is not None
     rows: list[dict[str, Any]] = []
     dev = jax.devices()[0]
-    _write = _payload_writer(a, argv, tag, quick_cpu, dev)
+    _write = functools.partial(_write_payload, a, argv, tag, quick_cpu, dev)
     print(f"device {dev.platform}:{dev.device_kind} tag={tag} batch={a.batch} U={a.utd} calls={calls}",
           flush=True)
     for res in (int(r) for r in a.resolutions.split(",")):
@@ -252,7 +243,7 @@ def main(argv: list[str] | None = None) -> int:
                 # sampling rows reuse the faster of scan / unrolled measured just before
                 faster_unrolled = best.get("unrolled", 0.0) > best.get("scan", 0.0)
                 unroll = mode == "unrolled" or (mode == "sampling" and faster_unrolled)
-                agent = make_agent(res, dtype, a.utd, unroll, cb, low)
+                agent = make_agent(res, dtype, a.utd, unroll, camera_batching=cb, conv_lowering=low)
                 k = a.K if mode == "sampling" else None
                 if mode == "sampling":
                     m = bench_scan_sampling(agent, res, a.batch, a.utd, a.K, calls, warmup, worlds, lane)
@@ -274,13 +265,8 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def _payload_writer(a, argv, tag, quick_cpu, dev):
-    def write(rows):
-        _write_payload(a, argv, tag, quick_cpu, dev, rows)
-    return write
-
-
-def _write_payload(a, argv, tag, quick_cpu, dev, rows) -> None:
+def _write_payload(a: argparse.Namespace, argv: list[str] | None, tag: str, quick_cpu: bool, dev: Any,
+                   rows: list[dict[str, Any]]) -> None:
     payload = {
         "benchmark": "learner_throughput",
         "device": f"{dev.platform}:{dev.device_kind}",
@@ -300,7 +286,7 @@ def _write_payload(a, argv, tag, quick_cpu, dev, rows) -> None:
         "rows": rows,
     }
     out = Path(a.out) if a.out else ROOT / "benchmarks" / "results" / f"learner_throughput_{tag}.json"
-    write_json_atomic(out, payload)
+    atomic_write_json(out, payload)
 
 
 if __name__ == "__main__":

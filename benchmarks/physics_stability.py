@@ -21,7 +21,6 @@ Writes benchmarks/results/physics_stability_<device-tag>.json (atomically) and p
 from __future__ import annotations
 
 import argparse
-import datetime
 import io
 import json
 import sys
@@ -32,7 +31,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
-from _common import atomic_write_bytes, device_name
+from _common import atomic_write_bytes, header
 
 RESULTS = Path(__file__).resolve().parent / "results"
 DEFAULT_SETTINGS = "0.002x50,0.005x20,0.01x10,0.02x5"
@@ -205,10 +204,7 @@ def main() -> None:
         rows.append(summarize(dt, n, a, runs[0] if runs[0] is not a else None, args.jitter_window))
         print(rows[-1], flush=True)
         doc = {
-            "benchmark": "physics_stability",
-            "device": device_name(),
-            "date": datetime.date.today().isoformat(),
-            "jax": jax.__version__,
+            **header("physics_stability"),
             "task": "peg_insert",
             "impl": "mjx-warp",
             "worlds": args.worlds,

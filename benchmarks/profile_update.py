@@ -28,7 +28,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import jax  # noqa: E402
-from _common import atomic_write_bytes, device_name  # noqa: E402
+from _common import atomic_write_json, device_name  # noqa: E402
 from learner_throughput import device_tag, make_agent, random_batches  # noqa: E402
 
 from symmgrid_mjx.agents import AgentConfig, update  # noqa: E402
@@ -58,6 +58,17 @@ def summarise_trace(trace_file: str, top: int) -> dict[str, Any]:
     return out
 
 
+def _parse_overrides(spec: str) -> dict[str, Any]:
+    """'conv_lowering=xla;conv_features=16,16' -> AgentConfig fields, typed like their defaults."""
+    defaults, out = AgentConfig(), {}
+    for item in filter(None, spec.split(";")):
+        k, v = item.split("=", 1)
+        kind = type(getattr(defaults, k))
+        out[k] = (tuple(int(x) for x in v.split(",")) if kind is tuple
+                  else v.lower() in ("1", "true") if kind is bool else kind(v))
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--res", type=int, default=128)
@@ -72,16 +83,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
     tag = a.device_tag or device_tag()
-    agent = make_agent(a.res, a.dtype, a.utd)
-    if a.agent:
-        extra: dict[str, Any] = {}
-        for item in a.agent.split(";"):
-            k, v = item.split("=", 1)
-            extra[k] = tuple(int(x) for x in v.split(",")) if "," in v else type(getattr(agent.config, k))(v)
-        cfg = AgentConfig(**{**agent.config.to_dict(), **extra})
-        from symmgrid_mjx.agents import RLPDAgent
-        ex = jax.tree.map(lambda x: x[0, :1], random_batches(1, 1, a.res)["observations"])
-        agent = RLPDAgent.create(cfg, ex, jax.random.PRNGKey(0))
+    agent = make_agent(a.res, a.dtype, a.utd, **_parse_overrides(a.agent))
     batches = random_batches(a.utd, a.batch, a.res)
     step = jax.jit(update, donate_argnums=0)
     if a.seeds > 1:  # independent agents and data per seed, one vmapped program (the training loop's layout)
@@ -121,8 +123,7 @@ def main(argv: list[str] | None = None) -> int:
         "processes": summary,
     }
     out = Path(a.out) if a.out else ROOT / "benchmarks" / "results" / f"profile_update_{tag}_{a.res}_{a.dtype}.json"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(out, (json.dumps(payload, indent=1) + "\n").encode())
+    atomic_write_json(out, payload)
     print(f"{a.res}^2 {a.dtype}: {payload['untraced_critic_updates_per_s']:.1f} critic upd/s untraced -> {out}")
     for pname, proc in summary.items():
         if isinstance(proc, dict) and "top" in proc:
