@@ -34,6 +34,7 @@ import json  # noqa: E402
 import math  # noqa: E402
 import queue  # noqa: E402
 import signal  # noqa: E402
+import socket  # noqa: E402
 import sys  # noqa: E402
 import threading  # noqa: E402
 import time  # noqa: E402
@@ -59,6 +60,7 @@ from symmgrid_mjx.hardware.client import TOKEN_HEADER, impedance_from_serl, impe
 # the closed hand (opening = peg radius, as envs/tasks/peg_insert.py's `finger_opening`).
 SCENES: dict[str, tuple[str, str | None, float]] = {"peg_insert": ("peg_insert", "peg_insert_tool", 0.01)}
 MAX_BODY = 64 * 1024
+LINGER_S, LINGER_BYTES = 0.5, 4 * MAX_BODY  # lingering close after the reply (see _Server)
 WORKSPACE_LOW = (-1.0, -1.0, -0.2)  # /pose targets outside this box (m, base frame) are refused
 WORKSPACE_HIGH = (1.0, 1.0, 1.3)
 JOINT_RESET_S = 1.0
@@ -623,6 +625,20 @@ class _Server(ThreadingHTTPServer):
         super().__init__(addr, _Handler)
         self.robot, self.token = robot, token
         self.routes = _routes(robot, debug)
+
+    def shutdown_request(self, request: Any) -> None:
+        """Lingering close: an early 4xx (405, 401, 413, ...) leaves the body unread, and closing a
+        socket with unread input sends an RST that can destroy the reply before the client reads it.
+        So half-close, then discard what the client still sends (bounded in bytes and time)."""
+        try:
+            request.shutdown(socket.SHUT_WR)
+            request.settimeout(LINGER_S)
+            deadline, left = time.monotonic() + LINGER_S, LINGER_BYTES
+            while left > 0 and time.monotonic() < deadline and (chunk := request.recv(65536)):
+                left -= len(chunk)
+        except OSError:
+            pass
+        self.close_request(request)
 
 
 def serve(robot: FakeRobot, host: str = "127.0.0.1", port: int = 5000, token: str | None = None,

@@ -226,6 +226,15 @@ def _send_fuzz(port: int, method: str, route: str, body: bytes, headers: dict) -
     return int(line.split()[1])
 
 
+def test_early_reject_with_unread_body_is_still_answered(server: ServerProc) -> None:
+    # 405/401/413 are decided before the body is read; closing on unread input would send an RST.
+    big = b'{"a": ' * 10000
+    cases = [("GET", "getimage", big, {}), ("POST", "pose", big, {"X-Symmgrid-Token": "bad"}),
+             ("POST", "pose", big * 2, {})]
+    codes = [_send_fuzz(server.port, *c) for c in cases for _ in range(20)]
+    assert codes == [405] * 20 + [401] * 20 + [413] * 20
+
+
 def test_fuzz_malformed_requests_never_5xx(client: FrankaClient, server: ServerProc) -> None:
     cases = _fuzz_cases(random.Random(0), 600)
     t0 = time.monotonic()
