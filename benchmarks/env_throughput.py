@@ -4,9 +4,11 @@ One env-step = one 10 Hz policy step with all its physics substeps (20 x 5 ms), 
 controller on every substep, the SERL observation, and (with cameras) wrist_1 + wrist_2 rendered by
 `mjx.render`. Actions are random in [-1, 1] so the arm moves. Compile time is reported apart.
 
-Baseline in the same run: the same scene stepped with plain CPU MuJoCo (`mujoco.mj_step`), one world
-in a Python loop, with a NumPy joint-space PD + bias controller (cheaper than ours, so it flatters
-the baseline), without and with `mujoco.Renderer` for the two cameras.
+Each camera row also times the render alone (`render_ms`); `--render-baseline` adds, per camera row,
+the same row with every shading term compiled in (`EnvConfig(prune_render=False)`), for the speed-up of
+the exact render pruning. Baseline in the same run: the same scene stepped with plain CPU MuJoCo
+(`mujoco.mj_step`), one world in a Python loop, with a NumPy joint-space PD + bias controller (cheaper
+than ours, so it flatters the baseline), without and with `mujoco.Renderer` for the two cameras.
 
     python benchmarks/env_throughput.py --worlds 16,64 --res 64,128 --device-tag cpu
 Writes benchmarks/results/env_throughput_<device-tag>.json (atomically).
@@ -28,11 +30,12 @@ RESULTS = Path(__file__).resolve().parent / "results"
 
 
 
-def bench_mjx(nworld: int, cameras: tuple[str, ...], res: int, steps: int) -> dict:
+def bench_mjx(nworld: int, cameras: tuple[str, ...], res: int, steps: int, prune_render: bool = True) -> dict:
     from symmgrid_mjx.envs import BatchedEnv, EnvConfig, make_env
 
     t0 = time.perf_counter()
-    env = make_env(EnvConfig(task="peg_insert", image_size=res or 128, cameras=cameras), num_worlds=nworld)
+    cfg = EnvConfig(task="peg_insert", image_size=res or 128, cameras=cameras, prune_render=prune_render)
+    env = make_env(cfg, num_worlds=nworld)
     be = BatchedEnv(env)
     key = jax.random.PRNGKey(0)
     s = be.reset(key)
@@ -48,7 +51,7 @@ def bench_mjx(nworld: int, cameras: tuple[str, ...], res: int, steps: int) -> di
         s = be.step(s, acts[i % 8], jax.random.fold_in(key, i))
     jax.block_until_ready((s.obs, s.reward))
     dt = time.perf_counter() - t0
-    return {
+    row = {
         "impl": "mjx-warp",
         "nworld": nworld,
         "cameras": len(cameras),
@@ -57,6 +60,18 @@ def bench_mjx(nworld: int, cameras: tuple[str, ...], res: int, steps: int) -> di
         "compile_s": compile_s,
         "steps_timed": steps,
     }
+    if cameras:  # the render alone (refit BVH + render + unpack), same worlds, same state
+        render = jax.jit(env.render_batch)
+        jax.block_until_ready(render(s.pipeline_state))
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            out = render(s.pipeline_state)
+        jax.block_until_ready(out)
+        row["render_ms"] = 1e3 * (time.perf_counter() - t0) / steps
+        row["step_ms"] = 1e3 * dt / steps
+        row["prune_render"] = prune_render
+        row["render_features"] = env.render_features or "all"
+    return row
 
 
 def bench_cpu_mujoco(render: bool, res: int, steps: int) -> dict:
@@ -108,6 +123,8 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=10, help="timed env steps per row")
     ap.add_argument("--baseline-steps", type=int, default=50)
     ap.add_argument("--skip-physics-only", action="store_true")
+    ap.add_argument("--render-baseline", action="store_true",
+                    help="also time each camera row with every shading term compiled in (prune_render=False)")
     ap.add_argument("--append", action="store_true", help="add rows to an existing JSON of the same tag")
     ap.add_argument("--device-tag", default=None, help="file suffix; default from the JAX device")
     ap.add_argument("--gl", default=None, help="MUJOCO_GL for the baseline renderer (osmesa/egl)")
@@ -156,9 +173,14 @@ def main() -> None:
             print(rows[-1], flush=True)
             flush()
         for res in resolutions:
-            rows.append(bench_mjx(n, ("wrist_1", "wrist_2"), res, args.steps))
-            print(rows[-1], flush=True)
-            flush()
+            for prune in (False, True) if args.render_baseline else (True,):
+                rows.append(bench_mjx(n, ("wrist_1", "wrist_2"), res, args.steps, prune_render=prune))
+                print(rows[-1], flush=True)
+                if prune and args.render_baseline:  # against the unpruned row just measured
+                    ref = rows[-2]
+                    rows[-1]["render_speedup_vs_unpruned"] = ref["render_ms"] / rows[-1]["render_ms"]
+                    rows[-1]["step_speedup_vs_unpruned"] = rows[-1]["env_steps_per_s"] / ref["env_steps_per_s"]
+                flush()
     # Renderer baseline last: without a GL backend, mujoco.Renderer can abort the process (GLFW, no DISPLAY).
     if args.baseline_steps > 0:
         for res in resolutions:

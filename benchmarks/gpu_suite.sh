@@ -13,8 +13,8 @@ filt() { grep -v '^Module ' ; }
 [ $# -gt 0 ] || set -- env buffer learner
 for what in "$@"; do
   case $what in
-    env) timeout 170 python benchmarks/env_throughput.py --worlds 8192 --res 64,128 --steps 20 \
-           --baseline-steps 40 --device-tag "$TAG" 2>&1 | filt | tee "$OUT/env.log"
+    env) timeout "${ENV_TIMEOUT:-420}" python benchmarks/env_throughput.py --worlds 8192 --res 64,128 \
+           --steps 20 --baseline-steps 40 --render-baseline --device-tag "$TAG" 2>&1 | filt | tee "$OUT/env.log"
          cp $R/env_throughput_"$TAG".json "$OUT"/ ;;
     buffer) timeout 90 python benchmarks/buffer_throughput.py --iters 50 --capacity 20000 \
            --device-tag "$TAG" 2>&1 | filt | tee "$OUT/buffer.log"

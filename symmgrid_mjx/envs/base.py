@@ -6,7 +6,8 @@ uses, and the observation exactly as SERL's policy sees it (`state` (19,) + uint
 
 Pure and jittable: `Env.reset`, `Env.step` (single world, physics through `mjx.step`, `state` obs);
 `Env.render_batch` renders every world's cameras in one `mjx.render` call (the render context is
-built for exactly `num_worlds` worlds). `BatchedEnv.reset`/`BatchedEnv.step` are jitted: vmapped
+built for exactly `num_worlds` worlds; shading terms that cannot change a pixel of the scene are
+compiled out, see `render_features`). `BatchedEnv.reset`/`BatchedEnv.step` are jitted: vmapped
 physics, then the batched render, in one XLA program. Model ids are cached as NumPy in the
 constructor. brax's own wrappers work on `Env` (state observations); pixels come via `BatchedEnv`.
 
@@ -46,6 +47,23 @@ def _mute_solver_limit_prints(mx: Any) -> Any:
     return mx.replace(opt=mx.opt.replace(_impl=opt.replace(warn_overflow=int(opt.warn_overflow) & ~mask)))
 
 
+def render_features(m: mujoco.MjModel) -> dict[str, bool]:
+    """The shading terms of Warp's render kernel that can change a pixel of `m`.
+
+    Each is a compile-time switch of the megakernel; one that contributes exactly zero here (no
+    textures; no emissive materials; all lights' and the headlight's specular zero; all lights'
+    ambient zero) is compiled out, so the images are bit-identical and the kernel is cheaper.
+    """
+    hl = m.vis.headlight
+    specular = bool(np.any(m.light_specular > 0)) or bool(hl.active and np.any(np.asarray(hl.specular) > 0))
+    return {
+        "use_textures": m.ntex > 0,
+        "enable_emission": bool(m.nmat and np.any(m.mat_emission > 0)),
+        "enable_specular": specular,
+        "enable_per_light_ambient": bool(np.any(m.light_ambient > 0)),
+    }
+
+
 @dataclasses.dataclass(frozen=True)
 class EnvConfig:
     """Simulation settings. `cameras=None` renders the task's SERL cameras; `()` is state only."""
@@ -65,6 +83,9 @@ class EnvConfig:
     # At thousands of worlds that floods the log, so those two prints are off unless this is True.
     # Buffer overflows (contacts, constraints) always print.
     warn_solver_limits: bool = False
+    # Compile out the render kernel's shading terms that cannot change a pixel (`render_features`):
+    # bit-identical images, cheaper kernel. False keeps every term (the benchmarks' baseline).
+    prune_render: bool = True
 
     def __post_init__(self) -> None:
         serl.get_task_params(self.task)  # unknown task: one-line error naming the allowed ones
@@ -159,6 +180,7 @@ class Env(BraxEnv):
         self.cameras = config.camera_names
         self._cam_ids = [m.camera(c).id for c in self.cameras]
         self._rc = None
+        self.render_features = render_features(m) if config.prune_render else {}
         if self.cameras:
             res = config.image_size
             self._rc = mjx.create_render_context(
@@ -170,6 +192,7 @@ class Env(BraxEnv):
                 cam_active=list(self.cameras),
                 use_shadows=False,
                 devices=render_devices,
+                **self.render_features,
             )
             from mujoco.mjx.warp import render_context as _wrc
 

@@ -1,15 +1,20 @@
-"""Peg-insertion env: reset bounds, reward, SERL spec, cameras, expert, retracing, config errors."""
+"""Peg-insertion env: reset bounds, reward, SERL spec, cameras (incl. exact render pruning), expert,
+retracing, config errors."""
 
+import copy
 import os
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 import pytest
+from mujoco import mjx
 from scipy.spatial.transform import Rotation as R
 
 from symmgrid_mjx import serl
 from symmgrid_mjx.envs import EnvConfig, fr3, get_task, make_env
+from symmgrid_mjx.envs.base import render_features
 from symmgrid_mjx.envs.experts import peg_insert_expert
 
 NUM_WORLDS = 4  # matches conftest.NUM_WORLDS
@@ -106,6 +111,31 @@ def test_camera_orientation_matches_mujoco_renderer(peg_env, peg_reset_state):
             err = np.abs(img - ref).mean()
             assert err < 8.0, (cam, err)
             assert err < 0.5 * np.abs(img[::-1] - ref).mean()  # an up/down flip would be far worse
+
+
+def test_pruned_render_features_are_bit_exact(peg_env, peg_reset_state):
+    assert peg_env.render_features == {k: False for k in peg_env.render_features}  # nothing to shade
+    full = copy.copy(peg_env)
+    full._rc = mjx.create_render_context(
+        peg_env.mj_model, nworld=NUM_WORLDS, cam_res=(32, 32), render_rgb=True, render_depth=False,
+        cam_active=list(peg_env.cameras), use_shadows=False,
+    )
+    _, images = jax.jit(full.render_batch)(peg_reset_state.pipeline_state)
+    for cam in peg_env.cameras:
+        np.testing.assert_array_equal(np.asarray(images[cam]), np.asarray(peg_reset_state.obs[cam]))
+
+
+def test_render_features_follow_the_model():
+    xml = """<mujoco><asset><texture name="t" type="2d" builtin="checker" width="8" height="8"/>
+      <material name="m" texture="t" emission="0.3"/></asset><visual><headlight specular="0 0 0"/></visual>
+      <worldbody><light pos="0 0 1" specular="0.2 0.2 0.2" ambient="0.1 0.1 0.1"/>
+      <geom type="box" size="1 1 1" material="m"/></worldbody></mujoco>"""
+    f = render_features(mujoco.MjModel.from_xml_string(xml))
+    assert f == {"use_textures": True, "enable_emission": True, "enable_specular": True,
+                 "enable_per_light_ambient": True}
+    bare = mujoco.MjModel.from_xml_string(xml.replace('specular="0.2 0.2 0.2" ambient="0.1 0.1 0.1"', ""))
+    assert not render_features(bare)["enable_per_light_ambient"]  # MuJoCo's light default: ambient 0
+    assert render_features(bare)["enable_specular"]  # ... but specular 0.3
 
 
 def test_expert_succeeds_on_a_small_batch(peg_batched):
