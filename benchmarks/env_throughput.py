@@ -30,11 +30,13 @@ RESULTS = Path(__file__).resolve().parent / "results"
 
 
 
-def bench_mjx(nworld: int, cameras: tuple[str, ...], res: int, steps: int, prune_render: bool = True) -> dict:
+def bench_mjx(nworld: int, cameras: tuple[str, ...], res: int, steps: int, prune_render: bool = True,
+              physics: tuple[float, int] = (0.005, 20)) -> dict:
     from symmgrid_mjx.envs import BatchedEnv, EnvConfig, make_env
 
     t0 = time.perf_counter()
-    cfg = EnvConfig(task="peg_insert", image_size=res or 128, cameras=cameras, prune_render=prune_render)
+    cfg = EnvConfig(task="peg_insert", image_size=res or 128, cameras=cameras, prune_render=prune_render,
+                    physics_dt=physics[0], substeps=physics[1])
     env = make_env(cfg, num_worlds=nworld)
     be = BatchedEnv(env)
     key = jax.random.PRNGKey(0)
@@ -57,6 +59,8 @@ def bench_mjx(nworld: int, cameras: tuple[str, ...], res: int, steps: int, prune
         "cameras": len(cameras),
         "resolution": res if cameras else 0,
         "env_steps_per_s": nworld * steps / dt,
+        "physics_dt": physics[0],
+        "substeps": physics[1],
         "compile_s": compile_s,
         "steps_timed": steps,
     }
@@ -123,6 +127,9 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=10, help="timed env steps per row")
     ap.add_argument("--baseline-steps", type=int, default=50)
     ap.add_argument("--skip-physics-only", action="store_true")
+    ap.add_argument("--alt-physics", default=None, metavar="DTxN",
+                    help="also time the largest world count at this physics setting, e.g. 0.01x10 "
+                         "(benchmarks/physics_stability.py checks its accuracy); the default is 0.005x20")
     ap.add_argument("--render-baseline", action="store_true",
                     help="also time each camera row with every shading term compiled in (prune_render=False)")
     ap.add_argument("--append", action="store_true", help="add rows to an existing JSON of the same tag")
@@ -181,6 +188,17 @@ def main() -> None:
                     rows[-1]["render_speedup_vs_unpruned"] = ref["render_ms"] / rows[-1]["render_ms"]
                     rows[-1]["step_speedup_vs_unpruned"] = rows[-1]["env_steps_per_s"] / ref["env_steps_per_s"]
                 flush()
+    if args.alt_physics:
+        dt_s, _, n_s = args.alt_physics.partition("x")
+        try:
+            alt = (float(dt_s), int(n_s))
+        except ValueError:
+            raise SystemExit(f"--alt-physics {args.alt_physics!r} is invalid; allowed: DTxN, e.g. 0.01x10") from None
+        for res in ([0] if not args.skip_physics_only else []) + resolutions:
+            cams = ("wrist_1", "wrist_2") if res else ()
+            rows.append(bench_mjx(max(worlds), cams, res, args.steps, physics=alt))
+            print(rows[-1], flush=True)
+            flush()
     # Renderer baseline last: without a GL backend, mujoco.Renderer can abort the process (GLFW, no DISPLAY).
     if args.baseline_steps > 0:
         for res in resolutions:

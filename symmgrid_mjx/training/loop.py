@@ -267,8 +267,9 @@ class Trainer:
 
 
 class MetricsLog:
-    """JSONL (one os.write per line, O_APPEND, flushed) + CSV rewritten atomically; a torn last
-    line (a kill mid-write) is dropped when the log is reopened."""
+    """JSONL (one os.write per line, O_APPEND: in the file as soon as `write` returns, so a killed run
+    keeps every row) + a CSV copy rewritten atomically by `flush` (at each eval and at close; fsync'd
+    then). A torn last line (a kill mid-write) is dropped when the log is reopened."""
 
     def __init__(self, run_dir: Path) -> None:
         self.jsonl = run_dir / "metrics.jsonl"
@@ -285,8 +286,11 @@ class MetricsLog:
     def write(self, row: dict[str, Any]) -> None:
         row = {k: (float(v) if isinstance(v, np.floating | float) else v) for k, v in row.items()}
         os.write(self.fd, (json.dumps(row) + "\n").encode())
-        os.fsync(self.fd)
         self.rows.append(row)
+
+    def flush(self) -> None:
+        """fsync the JSONL and rewrite the CSV (all rows so far) atomically."""
+        os.fsync(self.fd)
         keys = sorted({k for r in self.rows for k in r})
         tmp = self.csv.with_suffix(".csv.tmp")
         with open(tmp, "w", newline="") as f:
@@ -296,6 +300,7 @@ class MetricsLog:
         os.replace(tmp, self.csv)
 
     def close(self) -> None:
+        self.flush()
         os.close(self.fd)
 
 
@@ -432,18 +437,25 @@ def run(
     bar = tqdm(total=cfg.env_steps, initial=steps, disable=not progress, desc="env steps", unit="step")
     eval_key = jax.random.PRNGKey(cfg.seed + 1)
     wall = 0.0
+    learn = False
+    # Seconds this process spent in the jitted calls (first calls include their compile), cumulative.
+    clock = {"eval_s": 0.0, "collect_s": 0.0, "train_s": 0.0}
     try:
         while True:
             steps = int(ts.env_steps[0])
             if steps >= next_eval or steps >= cfg.env_steps:
                 record = steps >= cfg.env_steps or steps == 0
+                t0 = time.perf_counter()
                 sr, ln, frames = evaluate(trainer, ts.agent, jax.random.fold_in(eval_key, steps),
                                           cfg.eval_episodes, record)
+                clock["eval_s"] += time.perf_counter() - t0
                 wall = time.perf_counter() - t_start + wall_offset
                 for i, sd in enumerate(seeds):
                     log_file.write({"seed": sd, "env_steps": steps, "updates": int(ts.updates[i]), "wall_s": wall,
                                     "robot_minutes": steps / 10.0 / 60.0, "eval_success": float(sr[i]),
-                                    "eval_episode_len": float(ln[i]), "eval_episodes": cfg.eval_episodes})
+                                    "eval_episode_len": float(ln[i]), "eval_episodes": cfg.eval_episodes,
+                                    **clock})
+                log_file.flush()
                 plot_curves(run_dir, log_file.rows)
                 if record:
                     _write_eval_gif(run_dir, frames, setup.cameras)
@@ -456,9 +468,12 @@ def run(
                 next_eval = steps + cfg.eval_every
                 if steps >= cfg.env_steps:
                     break
-            learn = int(replay.size(setup.online_spec, _seed_slice(ts.online, 0))) >= cfg.learning_starts
+            # Sizes only (a slice of the whole buffer would copy its frames); once learning, always.
+            learn = learn or int(jax.vmap(partial(replay.size, setup.online_spec))(ts.online)[0]) >= cfg.learning_starts
+            t0 = time.perf_counter()
             ts, info = (trainer.train if learn else trainer.collect)(ts)
             info = jax.device_get(info)
+            clock["train_s" if learn else "collect_s"] += time.perf_counter() - t0
             wall = time.perf_counter() - t_start + wall_offset
             for i, sd in enumerate(seeds):
                 done, succ = np.asarray(info["done"][i]), np.asarray(info["success"][i])
@@ -483,7 +498,7 @@ def run(
         bar.close()
         log_file.close()
     _save(run_dir, ts, spec, wall, cfg)
-    summary.update(run_dir=str(run_dir), trace_counts=dict(trainer.trace_counts), episodes=episodes,
+    summary.update(run_dir=str(run_dir), trace_counts=dict(trainer.trace_counts), episodes=episodes, clock=clock,
                    train_success=[r.value if len(r) else 0.0 for r in recent],
                    random_policy_success=random_phase[0] / random_phase[1] if random_phase[1] else None,
                    random_policy_episodes=random_phase[1])
