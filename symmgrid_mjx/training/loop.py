@@ -12,10 +12,11 @@ changes: env state, agent, online and demo buffers, RNG, counters) and the pure 
   `mjx.render` wants), each with its own RNG stream, so a seed's run does not depend on the others.
 - `train_call`: `iters_per_call` iterations under `lax.scan`; this is what gets jitted and donated.
 - `eval_round`: the deterministic policy (the very `policy_apply` deploy uses) for one episode per
-  world.
+  world, in a `while_loop` that stops once every world's episode has ended.
 
 `Trainer` jits these once each, sharding the seed axis over local devices with `shard_map` when
-`num_devices` > 1. The host loop (`run`) does demos, evaluation scheduling, logging (JSONL + CSV, one
+`num_devices` > 1; `run` compiles `collect` and `train` ahead of time in a background thread
+(`Trainer.precompile`), overlapping demo collection and the first evaluation. The host loop (`run`) does demos, evaluation scheduling, logging (JSONL + CSV, one
 row per seed, flushed per line), learning-curve PNGs, eval GIFs and orbax checkpoints, `--resume`.
 """
 
@@ -200,24 +201,33 @@ def train_call(setup: Setup, ts: TrainState, learn: bool) -> tuple[TrainState, d
 
 def eval_round(setup: Setup, agents: rlpd.RLPDAgent, keys: jax.Array):
     """One episode per world with the deterministic policy (the very `policy_apply` deploy uses):
-    success (S, N), episode length (S, N), and the frames of the first local seed's world 0."""
+    success (S, N), episode length (S, N), and the frames of the first local seed's world 0
+    (zeros after its episode ends). A `while_loop` that stops once every world's episode has ended, so
+    a policy that succeeds early makes evaluation cheap."""
     s, n = keys.shape[0], setup.cfg.num_worlds
     horizon = setup.env.params.max_episode_steps
     ks = jax.vmap(lambda k: jax.random.split(k, horizon + 1))(keys)  # (S, T + 1, 2)
+    step_keys = jnp.moveaxis(ks[:, 1:], 1, 0)  # (T, S, 2)
     s0 = setup.batched.reset_worlds(_world_keys(setup, ks[:, 0]))
+    frames0 = {c: jnp.zeros((horizon,) + s0.obs[c].shape[1:], s0.obs[c].dtype) for c in setup.cameras}
 
-    def body(carry, k):
-        st, finished, succ, length = carry
+    def cond(carry):
+        t, _, finished, _, _, _ = carry
+        return (t < horizon) & ~jnp.all(finished)
+
+    def body(carry):
+        t, st, finished, succ, length, frames = carry
         a = jax.vmap(lambda ag, o: pol.policy_apply(ag, o, deterministic=True))(agents, _by_seed(st.obs, s))
-        st = setup.batched.step_worlds(st, _flat(a), _world_keys(setup, k))
+        st = setup.batched.step_worlds(st, _flat(a), _world_keys(setup, step_keys[t]))
         ends = (st.done > 0) & ~finished
         succ = jnp.where(ends, st.metrics["success"] > 0, succ)
         length = jnp.where(finished, length, length + 1)
-        frames = {c: st.obs[c][0] for c in setup.cameras}  # one world: cheap
-        return (st, finished | ends, succ, length), frames
+        frames = {c: frames[c].at[t].set(jnp.where(finished[0], 0, st.obs[c][0])) for c in setup.cameras}
+        return t + 1, st, finished | ends, succ, length, frames
 
-    init = (s0, jnp.zeros(s * n, bool), jnp.zeros(s * n, bool), jnp.zeros(s * n, jnp.int32))
-    (_, _, succ, length), frames = jax.lax.scan(body, init, jnp.moveaxis(ks[:, 1:], 1, 0))
+    init = (jnp.zeros((), jnp.int32), s0, jnp.zeros(s * n, bool), jnp.zeros(s * n, bool),
+            jnp.zeros(s * n, jnp.int32), frames0)
+    _, _, _, succ, length, frames = jax.lax.while_loop(cond, body, init)
     return succ.reshape(s, n), length.reshape(s, n), jax.tree.map(lambda x: x[None], frames)
 
 
@@ -256,6 +266,25 @@ class Trainer:
                              donate_argnums=0)
         self.evaluate = jax.jit(counted("eval", shard(lambda ag, k: eval_round(setup, ag, k), (seeds,) * 3)))
         self.insert_demos = partial(replay.insert_episodes, setup.demo_spec)
+        self._compiled: dict[bool, Any] = {}  # learn -> future of the AOT-compiled collect / train call
+
+    def precompile(self, ts: TrainState) -> None:
+        """Trace `collect` and `train` for `ts`'s shapes now and compile them in a background thread,
+        so their XLA compile overlaps demo collection and the first evaluation. Idempotent."""
+        if self._compiled:
+            return
+        from concurrent.futures import ThreadPoolExecutor
+
+        lowered = {False: self.collect.lower(ts), True: self.train.lower(ts)}  # tracing stays on this thread
+        pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="xla-compile")
+        self._compiled = {k: pool.submit(lo.compile) for k, lo in lowered.items()}  # collect first
+        pool.shutdown(wait=False)
+
+    def step(self, ts: TrainState, learn: bool) -> tuple[TrainState, dict[str, Any]]:
+        """One `train` (learn) or `collect` call; the precompiled executable when there is one."""
+        if learn in self._compiled:
+            return self._compiled[learn].result()(ts)
+        return (self.train if learn else self.collect)(ts)
 
     def initial_state(self) -> TrainState:
         cfg = self.setup.cfg
@@ -363,7 +392,9 @@ def _write_eval_gif(run_dir: Path, frames: dict[str, Any], cameras: tuple[str, .
     from symmgrid_mjx.render import media
 
     arr = {c: np.asarray(frames[c]) for c in cameras}
-    clip = [media.tile([{c: arr[c][t] for c in cameras}], cameras) for t in range(len(arr[cameras[0]]))]
+    lit = np.flatnonzero(np.any([arr[c].reshape(len(arr[c]), -1).any(1) for c in cameras], 0))
+    n = int(lit[-1]) + 1 if lit.size else 0  # frames after world 0's episode ended are zeros
+    clip = [media.tile([{c: arr[c][t] for c in cameras}], cameras) for t in range(n)]
     media.write_gif(run_dir / "eval.gif", clip, fps=10)
 
 
@@ -412,6 +443,7 @@ def run(
             raise ValueError("trainer was compiled for a different config; allowed: differences in " + ", ".join(loose))
     setup = trainer.setup
     ts = trainer.initial_state()
+    trainer.precompile(ts)
     spec = _policy_spec(setup, jax.device_get(ts.env.obs))  # leading axis: worlds
     wall_offset = 0.0
     if resume:
@@ -471,7 +503,7 @@ def run(
             # Sizes only (a slice of the whole buffer would copy its frames); once learning, always.
             learn = learn or int(jax.vmap(partial(replay.size, setup.online_spec))(ts.online)[0]) >= cfg.learning_starts
             t0 = time.perf_counter()
-            ts, info = (trainer.train if learn else trainer.collect)(ts)
+            ts, info = trainer.step(ts, learn)
             info = jax.device_get(info)
             clock["train_s" if learn else "collect_s"] += time.perf_counter() - t0
             wall = time.perf_counter() - t_start + wall_offset

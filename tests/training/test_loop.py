@@ -70,18 +70,18 @@ def test_resume_continues_counters_and_rng_without_recompiling(tiny_run, tmp_pat
         f.write(b'{"env_steps": 99')
     more = TrainConfig.from_dict({**cfg.to_dict(), "run_dir": str(resumed_dir), "env_steps": cfg.env_steps + 16})
     seen = {}
-    originals = {name: getattr(trainer, name) for name in ("collect", "train")}
-    for name, fn in originals.items():
-        def first_call(ts, fn=fn):
-            seen.setdefault("rng", np.asarray(ts.rng))
-            seen.setdefault("steps", int(ts.env_steps[0]))
-            return fn(ts)
-        setattr(trainer, name, first_call)
+    original = trainer.step
+
+    def first_call(ts, learn):
+        seen.setdefault("rng", np.asarray(ts.rng))
+        seen.setdefault("steps", int(ts.env_steps[0]))
+        return original(ts, learn)
+
+    trainer.step = first_call
     try:
         summary = loop.run(more, resume=True, progress=False, log=lambda *_: None, trainer=trainer)
     finally:
-        for name, fn in originals.items():
-            setattr(trainer, name, fn)
+        del trainer.step
     assert seen["steps"] == meta["step"] == cfg.env_steps
     np.testing.assert_array_equal(seen["rng"], saved_rng)
     assert summary["env_steps"] == cfg.env_steps + 16
@@ -117,6 +117,42 @@ def test_seeds_vmapped_together_equal_seeds_run_alone(tiny_run):
             np.testing.assert_allclose(a[i], b[0], atol=2e-4, rtol=1e-3)
     n = cfg.num_worlds
     assert not np.allclose(together.env.obs["state"][:n], together.env.obs["state"][n:])
+
+
+def _full_horizon_eval(setup, agents, keys):
+    """Reference: every world stepped for the whole horizon under lax.scan (no early exit)."""
+    from symmgrid_mjx import policy as pol
+
+    s, n, horizon = keys.shape[0], setup.cfg.num_worlds, setup.env.params.max_episode_steps
+    ks = jax.vmap(lambda k: jax.random.split(k, horizon + 1))(keys)
+    st = setup.batched.reset_worlds(loop._world_keys(setup, ks[:, 0]))
+
+    def body(carry, k):
+        st, finished, succ, length = carry
+        a = jax.vmap(lambda ag, o: pol.policy_apply(ag, o, deterministic=True))(agents, loop._by_seed(st.obs, s))
+        st = setup.batched.step_worlds(st, loop._flat(a), loop._world_keys(setup, k))
+        ends = (st.done > 0) & ~finished
+        succ = jnp.where(ends, st.metrics["success"] > 0, succ)
+        length = jnp.where(finished, length, length + 1)
+        return (st, finished | ends, succ, length), None
+
+    init = (st, jnp.zeros(s * n, bool), jnp.zeros(s * n, bool), jnp.zeros(s * n, jnp.int32))
+    (_, _, succ, length), _ = jax.lax.scan(body, init, jnp.moveaxis(ks[:, 1:], 1, 0))
+    return succ.reshape(s, n), length.reshape(s, n)
+
+
+def test_early_exit_eval_equals_a_full_horizon_rollout(tiny_run):
+    cfg, _, run_dir, trainer = tiny_run
+    ts = trainer.initial_state()
+    target = {"agent": ts.agent, "rng": ts.rng, "env_steps": ts.env_steps, "updates": ts.updates}
+    agents = ckpt.restore_checkpoint(run_dir, target)[0]["agent"]
+    keys = jax.random.split(jax.random.PRNGKey(3), 1)
+    succ, length, _ = trainer.evaluate(agents, keys)
+    ref_succ, ref_len = jax.jit(lambda a, k: _full_horizon_eval(trainer.setup, a, k))(agents, keys)
+    np.testing.assert_array_equal(np.asarray(succ), np.asarray(ref_succ))
+    np.testing.assert_array_equal(np.asarray(length), np.asarray(ref_len))
+    horizon = trainer.setup.env.params.max_episode_steps
+    assert np.asarray(succ).mean() >= 0.5 and np.asarray(length).max() < horizon  # all ended early: loop exited
 
 
 @pytest.mark.parametrize("argv, needle", [
