@@ -2,7 +2,7 @@
 
 `profile="auto"` picks the settings for the device it runs on and says so in the run's log:
 on a GPU SERL's (128^2 images, batch 256, 200k online buffer), on a CPU a small profile that shows
-a first evaluation within minutes on 2 cores (fewer worlds, 32^2 images, batch 64, 10 eval episodes).
+a first evaluation within minutes on 2 cores (fewer worlds, 32^2 images, batch 64, 8 eval episodes).
 Flags given explicitly always win over the profile.
 """
 
@@ -21,7 +21,7 @@ PROFILES: dict[str, dict[str, Any]] = {
                 eval_episodes=50, eval_every=4096, env_steps=60_000, iters_per_call=8, checkpoint_every=16384,
                 conv_lowering="patches"),
     "cpu": dict(num_worlds=8, image_size=32, batch_size=64, updates_per_iter=4, online_capacity=20_000,
-                eval_episodes=10, eval_every=800, env_steps=4_000, iters_per_call=1, checkpoint_every=1600,
+                eval_episodes=8, eval_every=800, env_steps=4_000, iters_per_call=1, checkpoint_every=1600,
                 conv_lowering="xla"),  # at 32^2, batch 64 on 2 cores: xla 7.9 vs patches 7.3 upd/s, 10 s less compile
 }
 FRAMES = ("relative", "base")
