@@ -36,7 +36,9 @@ def _eval_curves(run_dir: Path, metrics_file: bool = False) -> dict[int, dict[st
             d["steps"].append(r["env_steps"])
             d["wall"].append(r["wall_s"])
             d["success"].append(r["eval_success"])
-    return {s: {k: np.asarray(v, float) for k, v in d.items()} for s, d in out.items()}
+            if "eval_s" in r:  # where the wall-clock went (cumulative; first calls include compile)
+                d.setdefault("clock", {}).update({k: r[k] for k in ("eval_s", "collect_s", "train_s")})
+    return {s: {k: v if k == "clock" else np.asarray(v, float) for k, v in d.items()} for s, d in out.items()}
 
 
 def main() -> None:
@@ -117,6 +119,7 @@ def _k_entry(ev: dict[int, dict[str, np.ndarray]], args: argparse.Namespace, spa
             "final_eval_success": float(c["success"][keep][-1]),
             "curve": {"env_steps": c["steps"].tolist(), "wall_s": c["wall"].tolist(),
                       "eval_success": c["success"].tolist()},
+            **({"clock_at_last_eval_s": c["clock"]} if "clock" in c else {}),
         })
     m, sem = mt.mean_sem([p["nauc"] for p in per_seed])
     return {"seeds": per_seed, "nauc_mean": float(m), "nauc_sem": float(sem), "nauc_span_env_steps": span}
@@ -133,7 +136,8 @@ def from_metrics(pairs: list[str], args: argparse.Namespace, out: Path) -> None:
     for pair in pairs:
         k, path = pair.split("=", 1)
         ev = _eval_curves(Path(path), metrics_file=True)
-        curves[int(k)] = {s: {kk: v[c["steps"] <= args.env_steps] for kk, v in c.items()} for s, c in ev.items()}
+        curves[int(k)] = {s: {kk: v[c["steps"] <= args.env_steps] for kk, v in c.items() if kk != "clock"}
+                          for s, c in ev.items()}
         doc["K"][k] = _k_entry(ev, args, args.env_steps)
 
     def flush() -> None:
