@@ -16,8 +16,9 @@ changes: env state, agent, online and demo buffers, RNG, counters) and the pure 
 
 `Trainer` jits these once each, sharding the seed axis over local devices with `shard_map` when
 `num_devices` > 1; `run` compiles `collect` and `train` ahead of time in a background thread
-(`Trainer.precompile`), overlapping demo collection and the first evaluation. The host loop (`run`) does demos, evaluation scheduling, logging (JSONL + CSV, one
-row per seed, flushed per line), learning-curve PNGs, eval GIFs and orbax checkpoints, `--resume`.
+(`Trainer.precompile`), overlapping demo collection and the first evaluation. The host loop (`run`)
+does demos, evaluation scheduling, logging (JSONL, one row per seed, written per line; CSV at each
+eval), learning-curve PNGs, eval GIFs and orbax checkpoints, `--resume`.
 """
 
 from __future__ import annotations
