@@ -115,7 +115,12 @@ def _compile_cache(choice: str | None) -> str | None:
     os.makedirs(path, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", path)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
-    jax.config.update("jax_compilation_cache_max_size", 2 * 1024**3)  # LRU-evicted beyond 2 GB
+    try:
+        import filelock  # noqa: F401 - JAX needs it for the size cap; without it every cache read warns
+    except ImportError:
+        print("compilation cache: no size cap (pip install filelock to cap it at 2 GB)", flush=True)
+    else:
+        jax.config.update("jax_compilation_cache_max_size", 2 * 1024**3)  # LRU-evicted beyond 2 GB
     return path
 
 

@@ -190,6 +190,7 @@ def test_compile_cache_choice(tmp_path, monkeypatch):
     target = tmp_path / "cache"
     assert cli._compile_cache(str(target)) == str(target) and target.is_dir()
     assert calls["jax_compilation_cache_dir"] == str(target)
+    assert calls["jax_compilation_cache_max_size"] == 2 * 1024**3  # filelock is a dependency: the cap holds
     calls.clear()
     monkeypatch.setenv("HOME", str(tmp_path))
     assert cli._compile_cache("auto") == str(tmp_path / ".cache/symmgrid_mjx/jax")  # this suite runs on CPU
