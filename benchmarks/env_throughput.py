@@ -24,7 +24,7 @@ from pathlib import Path
 
 import jax
 import numpy as np
-from _common import header
+from _common import atomic_write_json, header
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -120,6 +120,20 @@ def bench_cpu_mujoco(render: bool, res: int, steps: int) -> dict:
     }
 
 
+def _physics_setting(text: str) -> tuple[float, int]:
+    """'0.01x10' -> (0.01, 10), checked by EnvConfig before anything runs."""
+    from symmgrid_mjx.envs import EnvConfig
+
+    dt_s, _, n_s = text.partition("x")
+    try:
+        dt, n = float(dt_s), int(n_s)
+        EnvConfig(physics_dt=dt, substeps=n, cameras=())
+    except ValueError as e:
+        allowed = "DTxN with DT*N = 0.1 s, e.g. 0.01x10"
+        raise argparse.ArgumentTypeError(f"{text!r} is invalid ({e}); allowed: {allowed}") from None
+    return dt, n
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--worlds", default="16,64", help="comma-separated world counts")
@@ -127,7 +141,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=10, help="timed env steps per row")
     ap.add_argument("--baseline-steps", type=int, default=50)
     ap.add_argument("--skip-physics-only", action="store_true")
-    ap.add_argument("--alt-physics", default=None, metavar="DTxN",
+    ap.add_argument("--alt-physics", default=None, metavar="DTxN", type=_physics_setting,
                     help="also time the largest world count at this physics setting, e.g. 0.01x10 "
                          "(benchmarks/physics_stability.py checks its accuracy); the default is 0.005x20")
     ap.add_argument("--render-baseline", action="store_true",
@@ -167,9 +181,7 @@ def main() -> None:
                    and b["resolution"] == r["resolution"]]
             if ref and r["impl"] != "mujoco-cpu-1world":
                 r["ratio_vs_cpu_mujoco"] = r["env_steps_per_s"] / ref[0]["env_steps_per_s"]
-        tmp = out.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps(doc, indent=2))
-        os.replace(tmp, out)
+        atomic_write_json(out, doc)
 
     if args.baseline_steps > 0:
         rows.append(bench_cpu_mujoco(False, 0, args.baseline_steps))
@@ -189,14 +201,9 @@ def main() -> None:
                     rows[-1]["step_speedup_vs_unpruned"] = rows[-1]["env_steps_per_s"] / ref["env_steps_per_s"]
                 flush()
     if args.alt_physics:
-        dt_s, _, n_s = args.alt_physics.partition("x")
-        try:
-            alt = (float(dt_s), int(n_s))
-        except ValueError:
-            raise SystemExit(f"--alt-physics {args.alt_physics!r} is invalid; allowed: DTxN, e.g. 0.01x10") from None
         for res in ([0] if not args.skip_physics_only else []) + resolutions:
             cams = ("wrist_1", "wrist_2") if res else ()
-            rows.append(bench_mjx(max(worlds), cams, res, args.steps, physics=alt))
+            rows.append(bench_mjx(max(worlds), cams, res, args.steps, physics=args.alt_physics))
             print(rows[-1], flush=True)
             flush()
     # Renderer baseline last: without a GL backend, mujoco.Renderer can abort the process (GLFW, no DISPLAY).

@@ -31,9 +31,9 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from _common import atomic_write_json, header  # noqa: E402
 
-from symmgrid_mjx.agents import rlpd  # noqa: E402
+from symmgrid_mjx.agents.networks import COMPUTE_DTYPES  # noqa: E402
 from symmgrid_mjx.training import loop  # noqa: E402
-from symmgrid_mjx.training.config import resolve_profile  # noqa: E402
+from symmgrid_mjx.training.config import CONV_LOWERINGS, resolve_profile  # noqa: E402
 
 
 def _timed(fn: Any, calls: int) -> tuple[float, list[float]]:
@@ -85,12 +85,10 @@ def bench(overrides: dict[str, Any], seeds: int, calls: int) -> dict[str, Any]:
 
     def updates_only(ts: loop.TrainState, key: jax.Array):
         def body(agent, k):
-            keys = jax.random.split(k, seeds)
-            batches = jax.vmap(lambda o, d, kk: loop._sample_updates(setup, o, d, kk))(ts.online, ts.demo, keys)
-            agent, info = jax.vmap(rlpd.update)(agent, batches)
+            agent, info = loop.seed_updates(setup, agent, ts.online, ts.demo, jax.random.split(k, seeds))
             return agent, info["critic_loss"]
-        unroll = cfg.iters_per_call if jax.default_backend() == "cpu" else 1  # as loop.train_call does
-        return jax.lax.scan(body, ts.agent, jax.random.split(key, cfg.iters_per_call), unroll=unroll)
+        n = cfg.iters_per_call
+        return jax.lax.scan(body, ts.agent, jax.random.split(key, n), unroll=loop.call_unroll(n))
 
     upd = jax.jit(updates_only)
     keys = iter(jax.random.split(jax.random.PRNGKey(1), calls + 1))
@@ -126,8 +124,8 @@ def main() -> None:
     ap.add_argument("--batch-size", type=int, default=None)
     ap.add_argument("--online-capacity", type=int, default=None)
     ap.add_argument("--K", type=int, default=1)
-    ap.add_argument("--conv-lowering", default=None, choices=("patches", "stem_patches", "xla"))
-    ap.add_argument("--compute-dtype", default=None, choices=("float32", "bfloat16"))
+    ap.add_argument("--conv-lowering", default=None, choices=CONV_LOWERINGS)
+    ap.add_argument("--compute-dtype", default=None, choices=COMPUTE_DTYPES)
     ap.add_argument("--calls", type=int, default=5, help="timed calls of each kind")
     ap.add_argument("--device-tag", default=None, help="file suffix; default from the JAX device")
     args = ap.parse_args()

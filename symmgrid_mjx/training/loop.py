@@ -159,6 +159,19 @@ def _sample_updates(setup: Setup, online: replay.ReplayState, demo: replay.Repla
     return jax.tree.map(lambda x, y: jnp.concatenate([split(x), split(y)], 1), on, de)
 
 
+def seed_updates(setup: Setup, agents: rlpd.RLPDAgent, online: replay.ReplayState, demo: replay.ReplayState,
+                 keys: jax.Array) -> tuple[rlpd.RLPDAgent, dict[str, Any]]:
+    """`updates_per_iter` critic updates per seed (leading axis S everywhere), on fresh 50/50 batches."""
+    batches = jax.vmap(lambda o, d, k: _sample_updates(setup, o, d, k))(online, demo, keys)
+    return jax.vmap(rlpd.update)(agents, batches)
+
+
+def call_unroll(n: int) -> int:
+    """How far to unroll a scan of `n` training iterations: fully on CPU (XLA:CPU runs conv weight
+    gradients ~20x slower inside a loop, see agents.rlpd), not at all elsewhere."""
+    return n if jax.default_backend() == "cpu" else 1
+
+
 def train_iter(setup: Setup, ts: TrainState, learn: bool) -> tuple[TrainState, dict[str, Any]]:
     """One env step of every world of every seed + (if `learn`) `updates_per_iter` critic updates per
     seed. Pure; seeds are a batch axis (per-seed RNG streams, so a seed's run does not depend on the
@@ -184,19 +197,17 @@ def train_iter(setup: Setup, ts: TrainState, learn: bool) -> tuple[TrainState, d
     ts = ts.replace(env=new, online=online, rng=rng, env_steps=ts.env_steps + n)
     info: dict[str, Any] = {"done": _by_seed(new.done, s), "success": success}
     if learn:
-        batches = jax.vmap(lambda o, d, k: _sample_updates(setup, o, d, k))(ts.online, ts.demo, k_samp)
-        agent, upd = jax.vmap(rlpd.update)(ts.agent, batches)
+        agent, upd = seed_updates(setup, ts.agent, ts.online, ts.demo, k_samp)
         ts = ts.replace(agent=agent, updates=ts.updates + setup.cfg.updates_per_iter)
         info.update({k: jnp.mean(v, axis=tuple(range(1, jnp.ndim(v)))) for k, v in upd.items()})
     return ts, info
 
 
 def train_call(setup: Setup, ts: TrainState, learn: bool) -> tuple[TrainState, dict[str, Any]]:
-    """`iters_per_call` iterations under lax.scan; info leaves come back as (S, iters, ...). On CPU the
-    scan is unrolled: XLA:CPU runs conv weight gradients ~20x slower inside a loop (see agents.rlpd)."""
+    """`iters_per_call` iterations under lax.scan (unrolled on CPU, `call_unroll`); info leaves come back
+    as (S, iters, ...)."""
     n = setup.cfg.iters_per_call
-    unroll = n if jax.default_backend() == "cpu" else 1
-    ts, info = jax.lax.scan(lambda t, _: train_iter(setup, t, learn), ts, None, length=n, unroll=unroll)
+    ts, info = jax.lax.scan(lambda t, _: train_iter(setup, t, learn), ts, None, length=n, unroll=call_unroll(n))
     return ts, jax.tree.map(lambda x: jnp.moveaxis(x, 0, 1), info)
 
 
