@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The GPU benchmark suite as run on the offline GPU host (after `source .c2/install.sh`, see
 # ../shared/device/README.md). Results land in benchmarks/results/*_<tag>.json and are copied to $OUT.
-#   bash benchmarks/gpu_suite.sh [env|breakdown|buffer|learner|learner_variants|profile|study|study1|study27 ...]     (default: env buffer learner)
+#   bash benchmarks/gpu_suite.sh [env|breakdown|buffer|learner|learner_variants|profile|study|study1|study27|studypair ...]     (default: env buffer learner)
 set -uo pipefail
 export PYTHONUNBUFFERED=1  # no MUJOCO_GL: the GPU host lacks EGL libs for mujoco.Renderer (baseline renders then error out, recorded)
 TAG=$(nvidia-smi --query-gpu=name --format=csv,noheader | head -1 | grep -o 'H[0-9]\+' | tr 'A-Z' 'a-z')
@@ -35,6 +35,17 @@ for what in "$@"; do
          timeout 120 python benchmarks/profile_update.py --res 64 --dtype float32 --seeds 3 \
            --device-tag "$TAG" --out $R/profile_update_"$TAG"_64_float32_3seeds.json 2>&1 | filt | tee -a "$OUT/profile.log"
          cp $R/profile_update_"$TAG"_*.json "$OUT"/ ;;
+    studypair)  # K=1 and K=27 as two processes sharing the GPU (half its memory each): both curves in one call;
+                # their wall-clock figures are for a shared GPU, not comparable with a study run alone
+         for KV in 1 27; do NAME=peg_insert_study_"$TAG"_K$KV
+           XLA_PYTHON_CLIENT_MEM_FRACTION=0.45 timeout ${STUDY_TIMEOUT:-540} python benchmarks/peg_insert_study.py \
+             --device-tag "$TAG" --K-values $KV --out $R/$NAME.json --runs-dir runs/study_K$KV \
+             ${STUDY_ARGS:---seeds 3 --num-worlds 32 --updates-per-iter 16 --image-size 64 --env-steps 24000 --eval-every 2000} \
+             > "$OUT/study_K$KV.log" 2>&1 &
+         done; wait
+         for KV in 1 27; do cp $R/peg_insert_study_"$TAG"_K$KV.json $R/peg_insert_study_"$TAG"_K${KV}_curves.png "$OUT"/
+           for k in runs/study_K$KV/*/; do cp "$k/metrics.jsonl" "$OUT/metrics_K${KV}_$(basename "$k").jsonl"; done; done
+         tail -n 5 "$OUT"/study_K*.log ;;
     study|study1|study27) KV=${what#study}; KV=${KV:-1,27}; NAME=peg_insert_study_"$TAG"_K${KV/,/_}
          timeout ${STUDY_TIMEOUT:-540} python benchmarks/peg_insert_study.py --device-tag "$TAG" --K-values "$KV" \
            --out $R/$NAME.json --runs-dir runs/study_K${KV/,/_} \

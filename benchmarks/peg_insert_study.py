@@ -43,7 +43,6 @@ def _eval_curves(run_dir: Path, metrics_file: bool = False) -> dict[int, dict[st
 
 def main() -> None:
     from symmgrid_mjx.training import loop
-    from symmgrid_mjx.training.config import resolve_profile
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--K-values", default="1,27")
@@ -87,14 +86,18 @@ def main() -> None:
         os.replace(tmp, out)
 
     curves: dict[int, dict] = {}
-    for K in [int(k) for k in args.K_values.split(",")]:
-        cfg = resolve_profile(dict(
+    try:
+        k_values = [int(k) for k in args.K_values.split(",")]
+    except ValueError:
+        ap.error(f"--K-values {args.K_values!r} is invalid; allowed: comma-separated integers such as 1,27")
+    configs = {K: _config(ap, dict(
             task=args.task, K=K, width=args.width, seed=0, num_seeds=args.seeds, env_steps=args.env_steps,
             eval_every=args.eval_every, eval_episodes=args.eval_episodes, num_worlds=args.num_worlds,
             image_size=args.image_size, updates_per_iter=args.updates_per_iter, batch_size=args.batch_size,
             compute_dtype=args.compute_dtype, run_dir=f"{args.runs_dir}/{args.task}_K{K}",
             checkpoint_every=10**9,
-        ), "gpu")
+        )) for K in k_values}  # all validated before the first K trains
+    for K, cfg in configs.items():
         summary = loop.run(cfg, progress=False, log=lambda m, K=K: print(f"[K={K}] {m}", flush=True))
         ev = _eval_curves(Path(cfg.run_dir))
         curves[K] = ev
@@ -102,6 +105,16 @@ def main() -> None:
                             "total_wall_s": summary["wall_s"]}
         flush()
     _finish(doc, curves, args, out, flush)
+
+
+def _config(ap: argparse.ArgumentParser, fields: dict):
+    """The GPU profile with these fields; a bad value exits 2 with the config's one-line error."""
+    from symmgrid_mjx.training.config import resolve_profile
+
+    try:
+        return resolve_profile(fields, "gpu")
+    except ValueError as e:
+        ap.error(str(e))
 
 
 def _k_entry(ev: dict[int, dict[str, np.ndarray]], args: argparse.Namespace, span: float) -> dict:
