@@ -203,7 +203,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--dtypes", default="float32,bfloat16")
     p.add_argument("--camera-batching", default="per_camera",
                    help="comma list of per_camera | stacked (cameras as one vmapped conv stack)")
-    p.add_argument("--conv-lowering", default="patches",
+    p.add_argument("--conv-lowering", default="xla",
                    help="comma list of stem_patches | patches | xla (how convs are lowered; same function)")
     p.add_argument("--K", type=int, default=27, help="grid size for the sampling rows")
     p.add_argument("--calls", type=int, default=None, help="timed scanned calls per row")

@@ -62,10 +62,11 @@ class NetworkConfig:
     # How convs become XLA ops; the function and params are the same either way. "xla": lax.conv for
     # every layer. "stem_patches": the first (3-channel) layer as patch extraction + one matmul (on an
     # H200, cuDNN ran that layer with generic non-tensor-core kernels plus layout transposes: ~1/3 of an
-    # update, benchmarks/profile_update.py). "patches": every conv of the compact trunk that way (2x
-    # faster updates on CPU; vmapped over seeds it becomes batched GEMMs). The ResNet-10 variant lowers
-    # only its 7x7 stem.
-    conv_lowering: str = "patches"
+    # update, benchmarks/profile_update.py). "patches": every conv of the compact trunk that way; vmapped
+    # over seeds it becomes batched GEMMs instead of grouped convs (faster for seeds trained together, on
+    # an H100 and on CPU; slower for one agent on an H100). The ResNet-10 variant lowers only its 7x7 stem.
+    # TrainConfig's "auto" picks per run (training/config.py: auto_conv_lowering).
+    conv_lowering: str = "xla"
 
     @property
     def dtype(self) -> jnp.dtype:
@@ -151,7 +152,7 @@ class ConvTrunk(nn.Module):
     features: tuple[int, ...]
     strides: tuple[int, ...]
     dtype: Any = jnp.float32
-    lowering: str = "patches"
+    lowering: str = "xla"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -185,7 +186,7 @@ class ResNet10Trunk(nn.Module):
 
     width: int = 64
     dtype: Any = jnp.float32
-    lowering: str = "patches"
+    lowering: str = "xla"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:

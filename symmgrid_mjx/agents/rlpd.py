@@ -57,7 +57,7 @@ class AgentConfig:
     std_max: float = 5.0
     compute_dtype: str = "float32"
     camera_batching: str = "per_camera"  # see NetworkConfig
-    conv_lowering: str = "patches"  # see NetworkConfig
+    conv_lowering: str = "xla"  # see NetworkConfig
     # RLPD
     num_critics: int = 10
     critic_subsample_size: int = 2

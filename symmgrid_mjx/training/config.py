@@ -18,16 +18,24 @@ from symmgrid_mjx import serl
 
 PROFILES: dict[str, dict[str, Any]] = {
     "gpu": dict(num_worlds=64, image_size=128, batch_size=256, updates_per_iter=16, online_capacity=200_000,
-                eval_episodes=50, eval_every=4096, env_steps=60_000, iters_per_call=8, checkpoint_every=16384,
-                conv_lowering="patches"),
+                eval_episodes=50, eval_every=4096, env_steps=60_000, iters_per_call=8, checkpoint_every=16384),
     "cpu": dict(num_worlds=8, image_size=32, batch_size=64, updates_per_iter=4, online_capacity=20_000,
-                eval_episodes=8, eval_every=800, env_steps=4_000, iters_per_call=1, checkpoint_every=1600,
-                conv_lowering="xla"),  # at 32^2, batch 64 on 2 cores: xla 7.9 vs patches 7.3 upd/s, 10 s less compile
+                eval_episodes=8, eval_every=800, env_steps=4_000, iters_per_call=1, checkpoint_every=1600),
 }
 FRAMES = ("relative", "base")
 OUT_OF_BOX = ("keep", "resample")  # the buffer's "mask" needs masked losses, which RLPD lacks
 CAPACITY_UNITS = ("real", "virtual")
 CONV_LOWERINGS = ("patches", "stem_patches", "xla")  # = agents.networks.CONV_LOWERINGS (not imported: no jax here)
+
+
+def auto_conv_lowering(num_seeds: int) -> str:
+    """`conv_lowering="auto"`: `lax.conv` for one agent, patch matmuls for seeds vmapped together.
+
+    Measured (benchmarks/RESULTS.md): one agent on an H100, xla 200 vs patches 183 critic upd/s (fp32,
+    128^2), 293 vs 189 (bf16); on 2 CPU cores about level. Seeds vmapped together turn `lax.conv` into
+    grouped convs: 3 seeds on an H100 trained 2,048 env steps in 20.7 s with patches (sharing the GPU with a
+    second study) against 28.5 s with xla alone; on CPU, patches gained 11% there, xla lost 14%."""
+    return "patches" if num_seeds > 1 else "xla"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -58,7 +66,7 @@ class TrainConfig:
     checkpoint_every: int = 16384
     encoder: str = "conv"
     compute_dtype: str = "float32"
-    conv_lowering: str = "patches"  # how encoder convs are lowered (same function; see agents/networks.py)
+    conv_lowering: str = "auto"  # how encoder convs are lowered (same function; see agents/networks.py)
     state_only: bool = False
     run_dir: str = "runs/default"
     resolved_profile: str = ""  # which profile filled the defaults (informational)
@@ -76,8 +84,8 @@ class TrainConfig:
             raise bad("frame", ", ".join(FRAMES))
         if self.out_of_box not in OUT_OF_BOX:
             raise bad("out_of_box", ", ".join(OUT_OF_BOX))
-        if self.conv_lowering not in CONV_LOWERINGS:
-            raise bad("conv_lowering", ", ".join(CONV_LOWERINGS))
+        if self.conv_lowering not in ("auto", *CONV_LOWERINGS):
+            raise bad("conv_lowering", ", ".join(("auto", *CONV_LOWERINGS)))
         if self.capacity_unit not in CAPACITY_UNITS:
             raise bad("capacity_unit", ", ".join(CAPACITY_UNITS))
         if self.profile not in ("auto", "gpu", "cpu", "none"):
@@ -100,6 +108,8 @@ class TrainConfig:
             raise bad("learning_starts", "a non-negative integer")
         if self.num_demos is not None and (not isinstance(self.num_demos, int) or self.num_demos < 1):
             raise bad("num_demos", "a positive integer")
+        if self.conv_lowering == "auto":  # the resolved value is what config.json records
+            object.__setattr__(self, "conv_lowering", auto_conv_lowering(self.num_seeds))
 
     @property
     def params(self) -> serl.TaskParams:
@@ -145,8 +155,9 @@ def add_train_args(p: argparse.ArgumentParser) -> None:
                    help="online capacity counted in real transitions or virtual entries (x K^2, as the paper)")
     p.add_argument("--encoder", choices=("conv", "resnet10"), default=None)
     p.add_argument("--compute-dtype", choices=("float32", "bfloat16"), default=None)
-    p.add_argument("--conv-lowering", choices=CONV_LOWERINGS, default=None,
-                   help="how encoder convs become XLA ops (same function): patches (GPU default), xla (CPU default)")
+    p.add_argument("--conv-lowering", choices=("auto", *CONV_LOWERINGS), default=None,
+                   help="how encoder convs become XLA ops (same function); auto (default): xla for one seed, "
+                        "patches for seeds vmapped together")
     p.add_argument("--state-only", action="store_true", default=None, help="no cameras (smoke tests)")
     p.add_argument("--run-dir", default=None, help="output folder (default runs/<task>_K<K>_s<seed>)")
     p.add_argument("--resume", default=None, metavar="RUN_DIR", help="continue a run from its last checkpoint")

@@ -441,6 +441,9 @@ def run(
     from tqdm.auto import tqdm
 
     run_dir = Path(cfg.run_dir)
+    if not resume and any((run_dir / f).exists() for f in ("config.json", "metrics.jsonl", ckpt.CKPT_DIR)):
+        raise ValueError(f"run dir {str(run_dir)!r} already holds a run; allowed: a new directory "
+                         f"(--run-dir), or --resume {str(run_dir)!r} to continue that run")
     run_dir.mkdir(parents=True, exist_ok=True)
     tmp = run_dir / ".config.json.tmp"
     tmp.write_text(json.dumps(cfg.to_dict(), indent=2, sort_keys=True))
@@ -558,6 +561,15 @@ def _save(run_dir: Path, ts: TrainState, spec: pol.PolicySpec, wall: float, cfg:
                                               "rng": np.asarray(jax.device_get(ts.rng)).tolist()})
 
 
+def _fresh_dir(base: str) -> str:
+    """`base` if it does not exist yet, else the first free `base_2`, `base_3`, ..."""
+    name, i = base, 1
+    while Path(name).exists():
+        i += 1
+        name = f"{base}_{i}"
+    return name
+
+
 def main(args: argparse.Namespace) -> None:
     """`python -m symmgrid_mjx train ...` (errors surface as one-line ValueErrors; the CLI exits 2)."""
     if args.resume:
@@ -570,8 +582,8 @@ def main(args: argparse.Namespace) -> None:
         over = overrides_from_args(args)
         platform = jax.default_backend()
         cfg = resolve_profile(over, "gpu" if platform == "gpu" else "cpu")
-        if "run_dir" not in over:
-            cfg = dataclasses.replace(cfg, run_dir=f"runs/{cfg.task}_K{cfg.K}_W{cfg.width:g}_s{cfg.seed}")
+        if "run_dir" not in over:  # default name; a second run gets _2, _3, ... instead of mixing with the first
+            cfg = dataclasses.replace(cfg, run_dir=_fresh_dir(f"runs/{cfg.task}_K{cfg.K}_W{cfg.width:g}_s{cfg.seed}"))
         print(f"profile: {cfg.resolved_profile} (backend {platform}): {cfg.num_worlds} worlds, "
               f"{cfg.image_size}^2 images, batch {cfg.batch_size}, {cfg.updates_per_iter} critic updates per "
               f"step of all worlds, {cfg.env_steps} env steps, eval {cfg.eval_episodes} episodes every "

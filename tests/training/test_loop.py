@@ -168,13 +168,32 @@ def test_cli_errors_exit_2_with_one_line(argv, needle, capsys):
     assert needle in err and "\n" not in err and "Traceback" not in err
 
 
+def test_new_run_refuses_a_dir_holding_a_run(tiny_run, tmp_path, monkeypatch, capsys):
+    cfg, _, run_dir, _ = tiny_run
+    before = (run_dir / "metrics.jsonl").read_bytes()
+    with pytest.raises(ValueError, match="already holds a run; allowed: a new directory"):
+        loop.run(cfg, progress=False, log=lambda *_: None)
+    assert (run_dir / "metrics.jsonl").read_bytes() == before  # nothing appended or overwritten
+    assert cli.main(["train", "--task", "peg_reach", "--state-only", "--run-dir", str(run_dir)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "already holds a run" in err and "\n" not in err
+    # Without --run-dir the default name moves on to a free one instead.
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "runs/peg_insert_K27_W0.3_s0").mkdir(parents=True)
+    (tmp_path / "runs/peg_insert_K27_W0.3_s0_2").mkdir()
+    assert loop._fresh_dir("runs/peg_insert_K27_W0.3_s0") == "runs/peg_insert_K27_W0.3_s0_3"
+    assert loop._fresh_dir("runs/other") == "runs/other"
+
+
 def test_profiles_pick_a_conv_lowering_the_agent_knows():
     from symmgrid_mjx.agents import networks as nets
     from symmgrid_mjx.training import config as tc
 
     assert set(tc.CONV_LOWERINGS) == set(nets.CONV_LOWERINGS)
-    assert resolve_profile({}, "cpu").conv_lowering == "xla"
-    assert resolve_profile({}, "gpu").conv_lowering == "patches"
+    for platform in ("cpu", "gpu"):  # auto: lax.conv for one agent, patch matmuls for vmapped seeds
+        assert resolve_profile({}, platform).conv_lowering == "xla"
+        assert resolve_profile({"num_seeds": 3}, platform).conv_lowering == "patches"
+    assert resolve_profile({"num_seeds": 3, "conv_lowering": "xla"}, "gpu").conv_lowering == "xla"
     assert resolve_profile({"conv_lowering": "stem_patches"}, "cpu").conv_lowering == "stem_patches"
     with pytest.raises(ValueError, match="conv_lowering='fft' is invalid"):
         TrainConfig(conv_lowering="fft")
