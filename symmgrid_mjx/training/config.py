@@ -33,8 +33,8 @@ def auto_conv_lowering(num_seeds: int) -> str:
 
     Measured (benchmarks/RESULTS.md): one agent on an H100, xla 200 vs patches 183 critic upd/s (fp32,
     128^2), 293 vs 189 (bf16); on 2 CPU cores about level. Seeds vmapped together turn `lax.conv` into
-    grouped convs: 3 seeds on an H100 trained 2,048 env steps in 20.7 s with patches (sharing the GPU with a
-    second study) against 28.5 s with xla alone; on CPU, patches gained 11% there, xla lost 14%."""
+    grouped convs: 3 seeds on an H100 trained 2,048 env steps in 19.8 s with patches (sharing the GPU with a
+    second study) against 27.9 s with xla alone; on CPU, patches gained 11% there, xla lost 14%."""
     return "patches" if num_seeds > 1 else "xla"
 
 
