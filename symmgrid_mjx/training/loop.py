@@ -12,7 +12,8 @@ changes: env state, agent, online and demo buffers, RNG, counters) and the pure 
   `mjx.render` wants), each with its own RNG stream, so a seed's run does not depend on the others.
 - `train_call`: `iters_per_call` iterations under `lax.scan`; this is what gets jitted and donated.
 - `eval_round`: the deterministic policy (the very `policy_apply` deploy uses) for one episode per
-  world, in a `while_loop` that stops once every world's episode has ended.
+  world of the eval env (its own world count: all `eval_episodes` in one round where they fit), in a
+  `while_loop` that stops once every world's episode has ended.
 
 `Trainer` jits these once each, sharding the seed axis over local devices with `shard_map` when
 `num_devices` > 1; `run` compiles `collect` and `train` ahead of time in a background thread
@@ -61,6 +62,8 @@ class Setup:
     agent_cfg: rlpd.AgentConfig
     cameras: tuple[str, ...]
     seeds_per_device: int
+    eval_batched: BatchedEnv  # `eval_worlds` worlds per seed (the training env itself where they agree)
+    eval_worlds: int
 
 
 class TrainState(struct.PyTreeNode):
@@ -101,6 +104,11 @@ def make_setup(cfg: TrainConfig) -> Setup:
     per_dev = cfg.num_seeds // len(devices)
     env = make_env(env_cfg, cfg.num_worlds * per_dev, render_devices=render_devices)
     batched = BatchedEnv(env)
+    # Evaluation gets its own world count, so that its episodes run in one round where they fit: on a GPU
+    # a round costs about the same at 32 or 50 worlds, and 50 episodes on 32 worlds took two.
+    eval_worlds = eval_world_count(cfg)
+    eval_batched = batched if eval_worlds == cfg.num_worlds else BatchedEnv(
+        make_env(env_cfg, eval_worlds * per_dev, render_devices=render_devices))
     layout = TransitionLayout.create(ego_keys=tuple(c for c in cameras if c.startswith("wrist")), exo={})
     if any(not c.startswith("wrist") for c in cameras):
         raise ValueError(f"task {cfg.task!r} has an exocentric camera; its homography is not wired yet")
@@ -116,7 +124,16 @@ def make_setup(cfg: TrainConfig) -> Setup:
         action_dim=params.action_dim, image_keys=tuple(cameras), encoder=cfg.encoder,
         compute_dtype=cfg.compute_dtype, critic_actor_ratio=cfg.critic_actor_ratio, conv_lowering=cfg.conv_lowering,
     )
-    return Setup(cfg, env, batched, online, demo, agent_cfg, tuple(cameras), per_dev)
+    return Setup(cfg, env, batched, online, demo, agent_cfg, tuple(cameras), per_dev, eval_batched, eval_worlds)
+
+
+MAX_EVAL_WORLDS = 256  # per seed; more episodes than this run in rounds
+
+
+def eval_world_count(cfg: TrainConfig) -> int:
+    """Worlds per seed of the evaluation env: every episode in one round, up to MAX_EVAL_WORLDS (or the
+    training world count, if larger)."""
+    return min(cfg.eval_episodes, max(cfg.num_worlds, MAX_EVAL_WORLDS))
 
 
 def _by_seed(tree: Any, s: int) -> Any:
@@ -128,9 +145,10 @@ def _flat(x: jax.Array) -> jax.Array:
     return x.reshape((-1,) + x.shape[2:])
 
 
-def _world_keys(setup: Setup, keys: jax.Array) -> jax.Array:
-    """One key per seed -> num_worlds keys per seed, flattened seed-major (as a lone seed would split)."""
-    return _flat(jax.vmap(lambda k: jax.random.split(k, setup.cfg.num_worlds))(keys))
+def _world_keys(setup: Setup, keys: jax.Array, n: int | None = None) -> jax.Array:
+    """One key per seed -> n (default num_worlds) keys per seed, flattened seed-major (as a lone seed
+    would split)."""
+    return _flat(jax.vmap(lambda k: jax.random.split(k, n or setup.cfg.num_worlds))(keys))
 
 
 def init_state(setup: Setup, seeds: jax.Array) -> TrainState:
@@ -212,15 +230,15 @@ def train_call(setup: Setup, ts: TrainState, learn: bool) -> tuple[TrainState, d
 
 
 def eval_round(setup: Setup, agents: rlpd.RLPDAgent, keys: jax.Array):
-    """One episode per world with the deterministic policy (the very `policy_apply` deploy uses):
-    success (S, N), episode length (S, N), and the frames of the first local seed's world 0
-    (zeros after its episode ends). A `while_loop` that stops once every world's episode has ended, so
-    a policy that succeeds early makes evaluation cheap."""
-    s, n = keys.shape[0], setup.cfg.num_worlds
+    """One episode per world of the eval env (N = `eval_worlds` per seed) with the deterministic policy
+    (the very `policy_apply` deploy uses): success (S, N), episode length (S, N), and the frames of the
+    first local seed's world 0 (zeros after its episode ends). A `while_loop` that stops once every
+    world's episode has ended, so a policy that succeeds early makes evaluation cheap."""
+    s, n, env = keys.shape[0], setup.eval_worlds, setup.eval_batched
     horizon = setup.env.params.max_episode_steps
     ks = jax.vmap(lambda k: jax.random.split(k, horizon + 1))(keys)  # (S, T + 1, 2)
     step_keys = jnp.moveaxis(ks[:, 1:], 1, 0)  # (T, S, 2)
-    s0 = setup.batched.reset_worlds(_world_keys(setup, ks[:, 0]))
+    s0 = env.reset_worlds(_world_keys(setup, ks[:, 0], n))
     frames0 = {c: jnp.zeros((horizon,) + s0.obs[c].shape[1:], s0.obs[c].dtype) for c in setup.cameras}
 
     def cond(carry):
@@ -230,7 +248,7 @@ def eval_round(setup: Setup, agents: rlpd.RLPDAgent, keys: jax.Array):
     def body(carry):
         t, st, finished, succ, length, frames = carry
         a = jax.vmap(lambda ag, o: pol.policy_apply(ag, o, deterministic=True))(agents, _by_seed(st.obs, s))
-        st = setup.batched.step_worlds(st, _flat(a), _world_keys(setup, step_keys[t]))
+        st = env.step_worlds(st, _flat(a), _world_keys(setup, step_keys[t], n))
         ends = (st.done > 0) & ~finished
         succ = jnp.where(ends, st.metrics["success"] > 0, succ)
         length = jnp.where(finished, length, length + 1)
@@ -386,7 +404,7 @@ def evaluate(trainer: Trainer, agents, key: jax.Array, episodes: int, record: bo
     frames of seed 0, world 0 when `record`."""
     cfg = trainer.setup.cfg
     succ, lens, frames = [], [], None
-    for r in range(-(-episodes // cfg.num_worlds)):
+    for r in range(-(-episodes // trainer.setup.eval_worlds)):
         keys = jax.random.split(jax.random.fold_in(key, r), cfg.num_seeds)
         s, ln, fr = trainer.evaluate(agents, keys)
         if record and r == 0:

@@ -123,14 +123,15 @@ def _full_horizon_eval(setup, agents, keys):
     """Reference: every world stepped for the whole horizon under lax.scan (no early exit)."""
     from symmgrid_mjx import policy as pol
 
-    s, n, horizon = keys.shape[0], setup.cfg.num_worlds, setup.env.params.max_episode_steps
+    s, n, horizon = keys.shape[0], setup.eval_worlds, setup.env.params.max_episode_steps
+    env = setup.eval_batched
     ks = jax.vmap(lambda k: jax.random.split(k, horizon + 1))(keys)
-    st = setup.batched.reset_worlds(loop._world_keys(setup, ks[:, 0]))
+    st = env.reset_worlds(loop._world_keys(setup, ks[:, 0], n))
 
     def body(carry, k):
         st, finished, succ, length = carry
         a = jax.vmap(lambda ag, o: pol.policy_apply(ag, o, deterministic=True))(agents, loop._by_seed(st.obs, s))
-        st = setup.batched.step_worlds(st, loop._flat(a), loop._world_keys(setup, k))
+        st = env.step_worlds(st, loop._flat(a), loop._world_keys(setup, k, n))
         ends = (st.done > 0) & ~finished
         succ = jnp.where(ends, st.metrics["success"] > 0, succ)
         length = jnp.where(finished, length, length + 1)
@@ -153,6 +154,29 @@ def test_early_exit_eval_equals_a_full_horizon_rollout(tiny_run):
     np.testing.assert_array_equal(np.asarray(length), np.asarray(ref_len))
     horizon = trainer.setup.env.params.max_episode_steps
     assert np.asarray(succ).mean() >= 0.5 and np.asarray(length).max() < horizon  # all ended early: loop exited
+
+
+def test_eval_env_runs_all_episodes_in_one_round(tiny_run):
+    cfg, _, run_dir, trainer = tiny_run
+    assert trainer.setup.eval_worlds == cfg.num_worlds and trainer.setup.eval_batched is trainer.setup.batched
+    assert loop.eval_world_count(TrainConfig.from_dict({**cfg.to_dict(), "eval_episodes": 5000})) == 256
+    wide = loop.Trainer(loop.make_setup(TrainConfig.from_dict({**cfg.to_dict(), "eval_episodes": 12})))
+    assert wide.setup.eval_worlds == 12 and wide.setup.batched.env.num_worlds == cfg.num_worlds
+    ts = trainer.initial_state()
+    target = {"agent": ts.agent, "rng": ts.rng, "env_steps": ts.env_steps, "updates": ts.updates}
+    agents = ckpt.restore_checkpoint(run_dir, target)[0]["agent"]
+    calls = []
+    compiled = wide.evaluate
+    wide.evaluate = lambda *a: calls.append(1) or compiled(*a)
+    succ, length, _ = loop.evaluate(wide, agents, jax.random.PRNGKey(4), episodes=12)
+    assert len(calls) == 1 and succ.shape == (1,) and 0.5 <= succ[0] <= 1.0  # 12 episodes, one round
+    assert np.isclose(succ[0] * 12, round(succ[0] * 12))  # a rate over exactly 12 episodes
+    keys = jax.random.split(jax.random.PRNGKey(3), 1)
+    s_wide, l_wide, _ = compiled(agents, keys)
+    ref_succ, ref_len = jax.jit(lambda a, k: _full_horizon_eval(wide.setup, a, k))(agents, keys)
+    np.testing.assert_array_equal(np.asarray(s_wide), np.asarray(ref_succ))
+    np.testing.assert_array_equal(np.asarray(l_wide), np.asarray(ref_len))
+    assert np.asarray(s_wide).shape == (1, 12)
 
 
 @pytest.mark.parametrize("argv, needle", [
