@@ -104,8 +104,8 @@ def make_setup(cfg: TrainConfig) -> Setup:
     per_dev = cfg.num_seeds // len(devices)
     env = make_env(env_cfg, cfg.num_worlds * per_dev, render_devices=render_devices)
     batched = BatchedEnv(env)
-    # Evaluation gets its own world count, so that its episodes run in one round where they fit: on a GPU
-    # a round costs about the same at 32 or 50 worlds, and 50 episodes on 32 worlds took two.
+    # Evaluation gets its own env where its episodes exceed the training worlds, so they run in one round:
+    # on a GPU a round costs about the same at 32 or 50 worlds, and 50 episodes on 32 worlds took two.
     eval_worlds = eval_world_count(cfg)
     eval_batched = batched if eval_worlds == cfg.num_worlds else BatchedEnv(
         make_env(env_cfg, eval_worlds * per_dev, render_devices=render_devices))
@@ -131,9 +131,11 @@ MAX_EVAL_WORLDS = 256  # per seed; more episodes than this run in rounds
 
 
 def eval_world_count(cfg: TrainConfig) -> int:
-    """Worlds per seed of the evaluation env: every episode in one round, up to MAX_EVAL_WORLDS (or the
-    training world count, if larger)."""
-    return min(cfg.eval_episodes, max(cfg.num_worlds, MAX_EVAL_WORLDS))
+    """Worlds per seed of the evaluation env: the training env's where the episodes fit in it (one round,
+    no second env), else one world per episode up to MAX_EVAL_WORLDS."""
+    if cfg.eval_episodes <= cfg.num_worlds or cfg.num_worlds >= MAX_EVAL_WORLDS:
+        return cfg.num_worlds
+    return min(cfg.eval_episodes, MAX_EVAL_WORLDS)
 
 
 def _by_seed(tree: Any, s: int) -> Any:
