@@ -11,6 +11,7 @@ R=benchmarks/results
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
 filt() { grep -v '^Module ' ; }
 [ $# -gt 0 ] || set -- env buffer learner
+STUDY_ARGS=${STUDY_ARGS:---seeds 3 --num-worlds 32 --updates-per-iter 16 --image-size 64 --env-steps 24000 --eval-every 2000}
 for what in "$@"; do
   case $what in
     env) timeout "${ENV_TIMEOUT:-420}" python benchmarks/env_throughput.py --worlds 8192 --res 64,128 \
@@ -40,8 +41,7 @@ for what in "$@"; do
          for KV in 1 27; do NAME=peg_insert_study_"$TAG"_K$KV
            XLA_PYTHON_CLIENT_MEM_FRACTION=0.45 timeout ${STUDY_TIMEOUT:-540} python benchmarks/peg_insert_study.py \
              --device-tag "$TAG" --K-values $KV --out $R/$NAME.json --runs-dir runs/study_K$KV \
-             ${STUDY_ARGS:---seeds 3 --num-worlds 32 --updates-per-iter 16 --image-size 64 --env-steps 24000 --eval-every 2000} \
-             > "$OUT/study_K$KV.log" 2>&1 &
+             $STUDY_ARGS > "$OUT/study_K$KV.log" 2>&1 &
          done; wait
          for KV in 1 27; do cp $R/peg_insert_study_"$TAG"_K$KV.json $R/peg_insert_study_"$TAG"_K${KV}_curves.png "$OUT"/
            for k in runs/study_K$KV/*/; do cp "$k/metrics.jsonl" "$OUT/metrics_K${KV}_$(basename "$k").jsonl"; done; done
@@ -49,7 +49,7 @@ for what in "$@"; do
     study|study1|study27) KV=${what#study}; KV=${KV:-1,27}; NAME=peg_insert_study_"$TAG"_K${KV/,/_}
          timeout ${STUDY_TIMEOUT:-540} python benchmarks/peg_insert_study.py --device-tag "$TAG" --K-values "$KV" \
            --out $R/$NAME.json --runs-dir runs/study_K${KV/,/_} \
-           ${STUDY_ARGS:---seeds 3 --num-worlds 32 --updates-per-iter 16 --image-size 64 --env-steps 24000 --eval-every 3000} \
+           $STUDY_ARGS \
            2>&1 | filt | tee "$OUT/study_K${KV/,/_}.log"
          cp $R/$NAME.json $R/${NAME}_curves.png "$OUT"/
          for k in runs/study_K${KV/,/_}/*/; do cp "$k/metrics.jsonl" "$OUT/metrics_$(basename "$k").jsonl"; done ;;

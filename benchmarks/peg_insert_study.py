@@ -23,6 +23,8 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from symmgrid_mjx.training.config import TrainConfig
+
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
@@ -91,12 +93,11 @@ def main() -> None:
     except ValueError:
         ap.error(f"--K-values {args.K_values!r} is invalid; allowed: comma-separated integers such as 1,27")
     configs = {K: _config(ap, dict(
-            task=args.task, K=K, width=args.width, seed=0, num_seeds=args.seeds, env_steps=args.env_steps,
-            eval_every=args.eval_every, eval_episodes=args.eval_episodes, num_worlds=args.num_worlds,
-            image_size=args.image_size, updates_per_iter=args.updates_per_iter, batch_size=args.batch_size,
-            compute_dtype=args.compute_dtype, run_dir=f"{args.runs_dir}/{args.task}_K{K}",
-            checkpoint_every=10**9,
-        )) for K in k_values}  # all validated before the first K trains
+        task=args.task, K=K, width=args.width, seed=0, num_seeds=args.seeds, env_steps=args.env_steps,
+        eval_every=args.eval_every, eval_episodes=args.eval_episodes, num_worlds=args.num_worlds,
+        image_size=args.image_size, updates_per_iter=args.updates_per_iter, batch_size=args.batch_size,
+        compute_dtype=args.compute_dtype, run_dir=f"{args.runs_dir}/{args.task}_K{K}", checkpoint_every=10**9,
+    )) for K in k_values}  # all validated before the first K trains
     for K, cfg in configs.items():
         summary = loop.run(cfg, progress=False, log=lambda m, K=K: print(f"[K={K}] {m}", flush=True))
         ev = _eval_curves(Path(cfg.run_dir))
@@ -107,7 +108,7 @@ def main() -> None:
     _finish(doc, curves, args, out, flush)
 
 
-def _config(ap: argparse.ArgumentParser, fields: dict):
+def _config(ap: argparse.ArgumentParser, fields: dict) -> TrainConfig:
     """The GPU profile with these fields; a bad value exits 2 with the config's one-line error."""
     from symmgrid_mjx.training.config import resolve_profile
 

@@ -33,7 +33,7 @@ from _common import atomic_write_json, header  # noqa: E402
 
 from symmgrid_mjx.agents.networks import COMPUTE_DTYPES  # noqa: E402
 from symmgrid_mjx.training import loop  # noqa: E402
-from symmgrid_mjx.training.config import CONV_LOWERINGS, resolve_profile  # noqa: E402
+from symmgrid_mjx.training.config import CONV_LOWERINGS, auto_conv_lowering, resolve_profile  # noqa: E402
 
 
 def _timed(fn: Any, calls: int) -> tuple[float, list[float]]:
@@ -124,7 +124,8 @@ def main() -> None:
     ap.add_argument("--batch-size", type=int, default=None)
     ap.add_argument("--online-capacity", type=int, default=None)
     ap.add_argument("--K", type=int, default=1)
-    ap.add_argument("--conv-lowering", default=None, choices=CONV_LOWERINGS)
+    ap.add_argument("--conv-lowering", default=None, choices=("auto", *CONV_LOWERINGS),
+                    help="default auto: the lowering auto picks for the largest seed count, for every row")
     ap.add_argument("--compute-dtype", default=None, choices=COMPUTE_DTYPES)
     ap.add_argument("--calls", type=int, default=5, help="timed calls of each kind")
     ap.add_argument("--device-tag", default=None, help="file suffix; default from the JAX device")
@@ -138,6 +139,8 @@ def main() -> None:
     names = ("num_worlds", "image_size", "updates_per_iter", "iters_per_call", "batch_size", "online_capacity",
              "K", "conv_lowering", "compute_dtype")
     overrides = {n: getattr(args, n) for n in names if getattr(args, n) is not None}
+    if overrides.get("conv_lowering", "auto") == "auto":  # one lowering for every seed count: same program
+        overrides["conv_lowering"] = auto_conv_lowering(max(seed_counts))
     tag = args.device_tag or jax.devices()[0].platform
     out = ROOT / "benchmarks" / "results" / f"train_breakdown_{tag}.json"
     rows: list[dict[str, Any]] = []
