@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The GPU benchmark suite as run on the offline GPU host (after `source .c2/install.sh`, see
 # ../shared/device/README.md). Results land in benchmarks/results/*_<tag>.json and are copied to $OUT.
-#   bash benchmarks/gpu_suite.sh [env|breakdown|buffer|learner|learner_variants|profile|study|study1|study27|studypair ...]     (default: env buffer learner)
+#   bash benchmarks/gpu_suite.sh [env|env_quick|profile_env|breakdown|buffer|learner|learner_variants|profile|study|study1|study27|studypair ...]     (default: env buffer learner)
 set -uo pipefail
 export PYTHONUNBUFFERED=1  # no MUJOCO_GL: the GPU host lacks EGL libs for mujoco.Renderer (baseline renders then error out, recorded)
 TAG=$(nvidia-smi --query-gpu=name --format=csv,noheader | head -1 | grep -o 'H[0-9]\+' | tr 'A-Z' 'a-z')
@@ -17,6 +17,12 @@ for what in "$@"; do
     env) timeout "${ENV_TIMEOUT:-420}" python benchmarks/env_throughput.py --worlds 8192 --res 64,128 \
            --steps 20 --baseline-steps 40 --render-baseline --alt-physics 0.01x10 --device-tag "$TAG" 2>&1 | filt | tee "$OUT/env.log"
          cp $R/env_throughput_"$TAG".json "$OUT"/ ;;
+    env_quick) timeout "${ENV_TIMEOUT:-300}" python benchmarks/env_throughput.py --worlds "${ENV_WORLDS:-8192}" \
+           --res 64,128 --steps 40 --baseline-steps 40 --device-tag "$TAG" 2>&1 | filt | tee "$OUT/env.log"
+         cp $R/env_throughput_"$TAG".json "$OUT"/ ;;
+    profile_env) timeout "${PROFILE_ENV_TIMEOUT:-300}" python benchmarks/profile_env.py --worlds "${ENV_WORLDS:-8192}" \
+           --res 128 --calls 10 --device-tag "$TAG" 2>&1 | filt | tee "$OUT/profile_env.log"
+         cp $R/profile_env_"$TAG".json "$OUT"/ ;;
     breakdown) timeout "${BREAKDOWN_TIMEOUT:-400}" python benchmarks/train_breakdown.py --seeds 1,3 --num-worlds 32 \
            --image-size 64 --calls 5 ${BREAKDOWN_ARGS:-} --device-tag "$TAG" 2>&1 | filt | tee "$OUT/breakdown.log"
          cp $R/train_breakdown_"$TAG".json "$OUT"/ ;;

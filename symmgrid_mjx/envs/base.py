@@ -18,6 +18,7 @@ two) and marks the transition it returns with `info["reset_step"] = 1`; learners
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 from typing import Any
 
@@ -86,6 +87,11 @@ class EnvConfig:
     # Compile out the render kernel's shading terms that cannot change a pixel (`render_features`):
     # bit-identical images, cheaper kernel. False keeps every term (the benchmarks' baseline).
     prune_render: bool = True
+    # Sensors (the flange force/torque) feed nothing back into the dynamics and the observation reads
+    # them after the last substep only, so by default the other substeps run a copy of the model with
+    # sensors disabled (no rne_postconstraint there): the same trajectory and observation. True computes
+    # them on every substep (the benchmarks' baseline).
+    sensors_every_substep: bool = False
 
     def __post_init__(self) -> None:
         serl.get_task_params(self.task)  # unknown task: one-line error naming the allowed ones
@@ -170,6 +176,13 @@ class Env(BraxEnv):
         self.mx = mjx.put_model(m, impl=config.impl)
         if config.impl == "warp" and not config.warn_solver_limits:
             self.mx = _mute_solver_limit_prints(self.mx)
+        self.mx_substep = self.mx  # the model of every substep but the last (see sensors_every_substep)
+        if not config.sensors_every_substep and m.nsensor:
+            m_quiet = copy.deepcopy(m)
+            m_quiet.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
+            self.mx_substep = mjx.put_model(m_quiet, impl=config.impl)
+            if config.impl == "warp" and not config.warn_solver_limits:
+                self.mx_substep = _mute_solver_limit_prints(self.mx_substep)
         kw: dict[str, Any] = {}
         if config.impl == "warp":
             kw = dict(
@@ -262,7 +275,7 @@ class Env(BraxEnv):
             self.task.finger_opening()
         )
         d = self._data0.replace(qpos=qpos, qvel=jnp.zeros_like(self._data0.qvel), ctrl=ctrl)
-        d = mjx.forward(self.mx, d)
+        d = mjx.forward(self.mx_substep, d)  # for qfrc_bias only
         # Hold still under bias compensation, so the reset wrench reads ~0 as on the robot.
         d = mjx.forward(self.mx, d.replace(ctrl=ctrl.at[:7].set(d.qfrc_bias[self.ids.arm_dof])))
         tcp = self.tcp_pose7(d)
@@ -287,17 +300,21 @@ class Env(BraxEnv):
         dt = self.config.physics_dt
         gi = self.ids.gripper_actuator
 
-        def substep(carry, _):
+        def substep(mx, carry):
             d, cs = carry
             q, dq = self._arm(d)
             tau, cs = ctl.control(
                 self.impedance, cs, target[:3], target[3:], q, dq, d.qfrc_bias[self.ids.arm_dof], dt, q_ns
             )
             ctrl = d.ctrl.at[:7].set(tau).at[gi].set(opening)
-            d = mjx.step(self.mx, d.replace(ctrl=ctrl))
-            return (d, cs), None
+            return mjx.step(mx, d.replace(ctrl=ctrl)), cs
 
-        (d, cs), _ = jax.lax.scan(substep, (d, info["controller"]), None, length=self.config.substeps)
+        carry = (d, info["controller"])
+        if self.config.substeps > 1:
+            carry, _ = jax.lax.scan(
+                lambda c, _: (substep(self.mx_substep, c), None), carry, None, length=self.config.substeps - 1
+            )
+        d, cs = substep(self.mx, carry)  # the last substep computes the sensors the observation reads
         info = {k: info[k] for k in _PHYSICS_INFO}
         info.update(controller=cs, gripper_cmd=opening, steps=info["steps"] + 1)
         info["reset_step"] = jnp.zeros((), jnp.float32)

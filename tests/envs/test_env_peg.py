@@ -207,3 +207,25 @@ def test_solver_limit_prints_muted_unless_asked(peg_env):
     assert flags & OverflowType.NARROWPHASE and flags & OverflowType.NEFC
     loud = make_env(EnvConfig(task="peg_insert", cameras=(), warn_solver_limits=True), num_worlds=1)
     assert OverflowType(int(loud.mx.opt._impl.warn_overflow)) & OverflowType.LS_ITERATIONS
+
+
+def test_sensors_on_the_last_substep_only_are_exact(peg_env, peg_batched):
+    """The default (sensors only where the observation reads them) steps and observes exactly as
+    computing them on every substep, through contact (expert insertion: the wrench is non-zero)."""
+    from symmgrid_mjx.envs import BatchedEnv
+
+    assert peg_env.mx_substep is not peg_env.mx
+    every = BatchedEnv(make_env(EnvConfig(task="peg_insert", cameras=(), sensors_every_substep=True),
+                                num_worlds=NUM_WORLDS))
+    assert every.env.mx_substep is every.env.mx
+    expert = jax.jit(jax.vmap(lambda info, k: peg_insert_expert(info, k)))
+    runs = []
+    for be in (peg_batched, every):
+        s, key, states = be.reset(jax.random.PRNGKey(11)), jax.random.PRNGKey(12), []
+        for _ in range(30):
+            key, k1, k2 = jax.random.split(key, 3)
+            s = be.step(s, expert(s.info, jax.random.split(k1, NUM_WORLDS)), k2)
+            states.append(np.asarray(s.obs["state"]))
+        runs.append(np.stack(states))
+    np.testing.assert_array_equal(runs[0], runs[1])
+    assert np.abs(runs[0][..., serl.STATE_SLICES["tcp_force"]]).max() > 0.5  # contact was made

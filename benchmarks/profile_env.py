@@ -1,0 +1,144 @@
+"""Where one batched env-step's time goes: its parts timed apart, plus a profiler trace of whole steps.
+
+Parts, each its own jitted program over the same N worlds (median of `--calls` timed calls):
+  full step      `BatchedEnv.step` (physics + auto-reset + observation + render), the headline
+  no reset       vmapped `Env.step` + render: the full step less the every-world reset computation
+  reset only     vmapped `Env.reset` (IK + two forwards + observation), what `step_or_reset` adds
+  physics        vmapped `Env._physics_step` (substeps with the controller), no observation
+  mjx.step only  the same number of bare `mjx.step` calls, no controller
+  render only    `Env.render_batch` (refit + render + unpack)
+Baseline in the same run: `physics` and `full step` again with `sensors_every_substep=True` (sensors
+on every substep, the pre-2026-12-14 behaviour), for the same-run ratio of that change.
+Then `--trace-calls` full steps under `jax.profiler.trace`; device events grouped by name (GPU kernels
+on a GPU: Warp's kernels and XLA's fusions), as in profile_update.py.
+
+  python benchmarks/profile_env.py --worlds 8192 --res 128 --device-tag h100
+Writes benchmarks/results/profile_env_<tag>.json (atomically).
+"""
+
+from __future__ import annotations
+
+import argparse
+import glob
+import statistics
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+import jax  # noqa: E402
+from _common import atomic_write_json, header  # noqa: E402
+from mujoco import mjx  # noqa: E402
+from profile_update import summarise_trace  # noqa: E402
+
+from symmgrid_mjx.envs import BatchedEnv, EnvConfig, make_env  # noqa: E402
+
+RESULTS = ROOT / "benchmarks" / "results"
+
+
+def _time(fn: Callable[[], Any], calls: int) -> tuple[float, float]:
+    """(compile+first-call s, median ms per call) of a no-argument jitted thunk."""
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn())
+    first = time.perf_counter() - t0
+    jax.block_until_ready(fn())
+    times = []
+    for _ in range(calls):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        times.append(time.perf_counter() - t0)
+    return first, 1e3 * statistics.median(times)
+
+
+def profile_parts(nworld: int, res: int, calls: int, sensors_every_substep: bool,
+                  parts: tuple[str, ...]) -> dict[str, dict[str, float]]:
+    cfg = EnvConfig(task="peg_insert", image_size=res, sensors_every_substep=sensors_every_substep)
+    env = make_env(cfg, num_worlds=nworld)
+    be = BatchedEnv(env)
+    key = jax.random.PRNGKey(0)
+    s0 = be.reset(key)
+    keys = jax.random.split(key, nworld)
+    act = jax.random.uniform(key, (nworld, env.action_size), minval=-1.0, maxval=1.0)
+    d0 = s0.pipeline_state
+    sub = env.config.substeps
+
+    def bare(d):
+        d = jax.lax.fori_loop(0, sub - 1, lambda i, d: mjx.step(env.mx_substep, d), d)
+        return mjx.step(env.mx, d)
+
+    jitted = {
+        "full step": (jax.jit(be.step_worlds), (s0, act, keys)),
+        "no reset": (jax.jit(lambda s, a: be._with_images(jax.vmap(env.step)(
+            s.replace(obs={"state": s.obs["state"]}), a))), (s0, act)),
+        "reset only": (jax.jit(jax.vmap(env.reset)), (keys,)),
+        "physics": (jax.jit(jax.vmap(env._physics_step)), (d0, s0.info, act)),
+        "mjx.step only": (jax.jit(jax.vmap(bare)), (d0,)),
+        "render only": (jax.jit(lambda d: env.render_batch(d)[1]), (d0,)),
+    }
+    out = {}
+    for name in parts:
+        f, args = jitted[name]
+        first, ms = _time(lambda f=f, args=args: f(*args), calls)
+        out[name] = {"ms": ms, "compile_s": first, "env_steps_per_s": nworld / ms * 1e3}
+        print(f"  {name:14s} {ms:8.2f} ms  ({nworld / ms * 1e3:,.0f} env-steps/s; first call {first:.1f} s)",
+              flush=True)
+    if "full step" in parts:
+        out["_batched"] = {"env": env, "be": be, "s0": s0, "keys": keys, "act": act}
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--worlds", type=int, default=64)
+    ap.add_argument("--res", type=int, default=128)
+    ap.add_argument("--calls", type=int, default=10, help="timed calls per part (median)")
+    ap.add_argument("--trace-calls", type=int, default=3, help="full steps traced (0: no trace)")
+    ap.add_argument("--top", type=int, default=40)
+    ap.add_argument("--no-baseline", action="store_true", help="skip the sensors_every_substep=True rows")
+    ap.add_argument("--device-tag", default=None)
+    ap.add_argument("--out", default=None)
+    a = ap.parse_args(argv)
+    if a.worlds < 1 or a.res < 8 or a.calls < 1 or a.trace_calls < 0:
+        ap.error(f"--worlds {a.worlds} / --res {a.res} / --calls {a.calls} / --trace-calls {a.trace_calls}: "
+                 "allowed: worlds >= 1, res >= 8, calls >= 1, trace-calls >= 0")
+    tag = a.device_tag or jax.devices()[0].platform
+    out = Path(a.out) if a.out else RESULTS / f"profile_env_{tag}.json"
+    payload: dict[str, Any] = {**header("profile_env"), "nworld": a.worlds, "resolution": a.res,
+                               "cameras": 2, "calls": a.calls}
+    print(f"default (sensors on the last substep only), {a.worlds} worlds, 2 x {a.res}^2:", flush=True)
+    parts = profile_parts(a.worlds, a.res, a.calls, False,
+                          ("full step", "no reset", "reset only", "physics", "mjx.step only", "render only"))
+    batched = parts.pop("_batched")
+    payload["parts"] = parts
+    atomic_write_json(out, payload)
+    if not a.no_baseline:
+        print("baseline (sensors_every_substep=True), same run:", flush=True)
+        base = profile_parts(a.worlds, a.res, a.calls, True, ("physics", "full step"))
+        base.pop("_batched", None)
+        payload["baseline_sensors_every_substep"] = base
+        payload["speedup_sensors_last_substep"] = {k: base[k]["ms"] / parts[k]["ms"] for k in base}
+        atomic_write_json(out, payload)
+    if a.trace_calls:
+        f = jax.jit(batched["be"].step_worlds)
+        args = (batched["s0"], batched["act"], batched["keys"])
+        jax.block_until_ready(f(*args))
+        logdir = tempfile.mkdtemp(prefix="profile_env_")
+        with jax.profiler.trace(logdir, create_perfetto_trace=True):
+            for _ in range(a.trace_calls):
+                jax.block_until_ready(f(*args))
+        files = glob.glob(f"{logdir}/**/*.trace.json.gz", recursive=True)
+        payload["trace_calls"] = a.trace_calls
+        payload["trace"] = summarise_trace(files[0], a.top) if files else {"error": f"no trace under {logdir}"}
+        atomic_write_json(out, payload)
+    print(f"-> {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
