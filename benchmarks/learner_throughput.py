@@ -204,7 +204,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--camera-batching", default="per_camera",
                    help="comma list of per_camera | stacked (cameras as one vmapped conv stack)")
     p.add_argument("--conv-lowering", default="xla",
-                   help="comma list of stem_patches | patches | xla (how convs are lowered; same function)")
+                   help="comma list of s2d_stem | stem_patches | patches | xla (how convs are lowered; same function)")
     p.add_argument("--K", type=int, default=27, help="grid size for the sampling rows")
     p.add_argument("--calls", type=int, default=None, help="timed scanned calls per row")
     p.add_argument("--modes", default=None,

@@ -50,6 +50,7 @@ def main() -> None:
     ap.add_argument("--K-values", default="1,27")
     ap.add_argument("--width", type=float, default=0.3)
     ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--seed", type=int, default=0, help="first seed (seeds are seed .. seed + seeds - 1)")
     ap.add_argument("--env-steps", type=int, default=60_000)
     ap.add_argument("--eval-every", type=int, default=4096)
     ap.add_argument("--eval-episodes", type=int, default=50)
@@ -93,7 +94,7 @@ def main() -> None:
     except ValueError:
         ap.error(f"--K-values {args.K_values!r} is invalid; allowed: comma-separated integers such as 1,27")
     configs = {K: _config(ap, dict(
-        task=args.task, K=K, width=args.width, seed=0, num_seeds=args.seeds, env_steps=args.env_steps,
+        task=args.task, K=K, width=args.width, seed=args.seed, num_seeds=args.seeds, env_steps=args.env_steps,
         eval_every=args.eval_every, eval_episodes=args.eval_episodes, num_worlds=args.num_worlds,
         image_size=args.image_size, updates_per_iter=args.updates_per_iter, batch_size=args.batch_size,
         compute_dtype=args.compute_dtype, run_dir=f"{args.runs_dir}/{args.task}_K{K}", checkpoint_every=10**9,

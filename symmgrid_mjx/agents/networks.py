@@ -31,7 +31,7 @@ Params = Any  # a nested dict of arrays
 
 ENCODERS = ("conv", "resnet10")
 CAMERA_BATCHING = ("stacked", "per_camera")
-CONV_LOWERINGS = ("stem_patches", "patches", "xla")
+CONV_LOWERINGS = ("s2d_stem", "stem_patches", "patches", "xla")
 COMPUTE_DTYPES = ("float32", "bfloat16")
 _IMAGENET_MEAN = (0.485, 0.456, 0.406)
 _IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -64,7 +64,12 @@ class NetworkConfig:
     # H200, cuDNN ran that layer with generic non-tensor-core kernels plus layout transposes: ~1/3 of an
     # update, benchmarks/profile_update.py). "patches": every conv of the compact trunk that way; vmapped
     # over seeds it becomes batched GEMMs instead of grouped convs (faster for seeds trained together, on
-    # an H100 and on CPU; slower for one agent on an H100). The ResNet-10 variant lowers only its 7x7 stem.
+    # an H100 and on CPU; slower for one agent on an H100). "s2d_stem": the first layer as space-to-depth
+    # (2x2 pixel blocks -> 12 channels) + a stride-1 2x2 lax.conv whose kernel is built from the same 3x3
+    # param (S2DConv): a 12-channel cuDNN conv instead of a 3-channel one; other layers stay nn.Conv. A stem
+    # whose stride is not 2 stays nn.Conv; odd H/W are handled exactly (S2DConv pads one row/col of zeros).
+    # The ResNet-10 variant lowers only its 7x7 stem: PatchConv under "stem_patches"/"patches", S2DConv
+    # (a 4x4 block kernel) under "s2d_stem".
     # TrainConfig's "auto" picks per run (training/config.py: auto_conv_lowering).
     conv_lowering: str = "xla"
 
@@ -142,8 +147,66 @@ class PatchConv(nn.Module):
         return y
 
 
-def _conv(patches: bool, *args: Any, **kw: Any) -> nn.Module:
-    return (PatchConv if patches else nn.Conv)(*args, **kw)
+class S2DConv(nn.Module):
+    """A stride-2 nn.Conv (same param names, shapes and init) lowered as space-to-depth + a stride-1 conv.
+
+    Output pixel i of a k-tap stride-2 conv reads padded input rows 2i .. 2i+k-1, i.e. 2x2 blocks
+    i .. i+b-1 with b = ceil(k/2) (for odd k only the first row of the last block). So the input becomes
+    (B, H/2, W/2, 4*Cin) blocks, channels in (row, col, channel) order, and one lax.conv with a
+    (b, b, 4*Cin, Cout) kernel and stride 1 computes the same output. That kernel is built here from
+    the (k, k, Cin, Cout) param `kernel`: zero-filled to (2b, 2b), taps split into (block, offset). The
+    zero padding goes to the conv in whole blocks; only a leftover odd row/col (odd pad_lo, odd H + pad)
+    is padded onto the input. For a 3x3 SAME stem on an even image that is no input pad at all and a
+    2x2 conv with padding ((0, 1), (0, 1)): a 12-channel cuDNN conv instead of a 3-channel one.
+    """
+
+    features: int
+    kernel_size: tuple[int, int]
+    strides: tuple[int, int] = (2, 2)
+    padding: Any = "SAME"  # "SAME" | "VALID" | ((lo, hi), (lo, hi))
+    use_bias: bool = True
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        if tuple(self.strides) != (2, 2):
+            raise ValueError(f"S2DConv needs strides (2, 2), got {self.strides}")
+        kh, kw = self.kernel_size
+        _, h, w, cin = x.shape
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (kh, kw, cin, self.features))
+        if self.padding == "SAME":
+            pads = (_same_pads(h, kh, 2), _same_pads(w, kw, 2))
+        elif self.padding == "VALID":
+            pads = ((0, 0), (0, 0))
+        else:
+            pads = tuple(tuple(p) for p in self.padding)
+        in_pad, conv_pad, blocks = [], [], []
+        for size, k, (lo, hi) in zip((h, w), (kh, kw), pads, strict=True):
+            out, b = (size + lo + hi - k) // 2 + 1, -(-k // 2)
+            extra = 2 * (out + b - 1) - size - lo  # rows after the input that the last output's blocks span
+            in_pad.append((lo % 2, extra % 2 if extra >= 0 else extra, 0))  # negative: crop unread rows
+            conv_pad.append((lo // 2, max(extra, 0) // 2))
+            blocks.append(b)
+        (bh, bw), dt = blocks, self.dtype
+        x = jax.lax.pad(x.astype(dt), jnp.zeros((), dt), ((0, 0, 0), *in_pad, (0, 0, 0)))
+        n, h2, w2, _ = x.shape
+        x = x.reshape(n, h2 // 2, 2, w2 // 2, 2, cin).transpose(0, 1, 3, 2, 4, 5).reshape(n, h2 // 2, w2 // 2, 4 * cin)
+        k2 = jnp.pad(kernel.astype(dt), ((0, 2 * bh - kh), (0, 2 * bw - kw), (0, 0), (0, 0)))
+        k2 = k2.reshape(bh, 2, bw, 2, cin, self.features).transpose(0, 2, 1, 3, 4, 5)
+        k2 = k2.reshape(bh, bw, 4 * cin, self.features)
+        y = jax.lax.conv_general_dilated(x, k2, (1, 1), conv_pad, dimension_numbers=("NHWC", "HWIO", "NHWC"))
+        if self.use_bias:
+            y = y + self.param("bias", nn.initializers.zeros_init(), (self.features,)).astype(dt)
+        return y
+
+
+def _conv(lowering: str, features: int, kernel_size: tuple[int, int], strides: tuple[int, int],
+          **kw: Any) -> nn.Module:
+    """One conv layer's module: "patches" -> PatchConv, "s2d" -> S2DConv if the stride is 2 (else
+    nn.Conv), anything else -> nn.Conv. All have the same params and compute the same function."""
+    if lowering == "s2d" and tuple(strides) == (2, 2):
+        return S2DConv(features, kernel_size, strides, **kw)
+    return (PatchConv if lowering == "patches" else nn.Conv)(features, kernel_size, strides, **kw)
 
 
 class ConvTrunk(nn.Module):
@@ -157,8 +220,9 @@ class ConvTrunk(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         for i, (f, s) in enumerate(zip(self.features, self.strides, strict=True)):
-            patches = self.lowering == "patches" or (self.lowering == "stem_patches" and i == 0)
-            x = _conv(patches, f, (3, 3), (s, s), padding="SAME", dtype=self.dtype, name=f"conv{i}")(x)
+            low = {"patches": "patches", "stem_patches": "patches" if i == 0 else "xla",
+                   "s2d_stem": "s2d" if i == 0 else "xla"}.get(self.lowering, "xla")
+            x = _conv(low, f, (3, 3), (s, s), padding="SAME", dtype=self.dtype, name=f"conv{i}")(x)
             x = nn.relu(x)
         return x
 
@@ -191,7 +255,8 @@ class ResNet10Trunk(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         x = (x - jnp.asarray(_IMAGENET_MEAN, x.dtype)) / jnp.asarray(_IMAGENET_STD, x.dtype)
-        x = _conv(self.lowering != "xla", self.width, (7, 7), (2, 2), padding=((3, 3), (3, 3)), use_bias=False,
+        low = {"xla": "xla", "s2d_stem": "s2d"}.get(self.lowering, "patches")  # only the 7x7 stem is lowered
+        x = _conv(low, self.width, (7, 7), (2, 2), padding=((3, 3), (3, 3)), use_bias=False,
                   dtype=self.dtype, name="conv_init")(x)
         x = nn.relu(nn.GroupNorm(num_groups=4, epsilon=1e-5, dtype=self.dtype, name="norm_init")(x))
         x = nn.max_pool(x, (3, 3), (2, 2), padding="SAME")

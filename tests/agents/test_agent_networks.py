@@ -1,5 +1,5 @@
-"""Encoders: ResNet-10 variant forward, stacked = per-camera encoding, patch-lowered convs = lax convs,
-weights file save/load round trip, shape-mismatch refusal."""
+"""Encoders: ResNet-10 variant forward, stacked = per-camera encoding, patch- and space-to-depth-lowered convs =
+lax convs, weights file save/load round trip, shape-mismatch refusal."""
 
 from __future__ import annotations
 
@@ -103,18 +103,66 @@ def test_patch_conv_equals_lax_conv(size: int, k: int, stride: int, padding: obj
     np.testing.assert_allclose(got, want, atol=1e-5)
 
 
-@pytest.mark.parametrize("encoder", ["conv", "resnet10"])
-def test_conv_lowerings_are_the_same_encoder(encoder: str) -> None:
+@pytest.mark.parametrize("size,k,padding", [
+    (16, 3, "SAME"), (15, 3, "SAME"), (8, 2, "VALID"), (17, 7, ((3, 3), (3, 3))), (12, 7, ((3, 3), (3, 3))),
+    (9, 5, ((1, 0), (2, 1))),
+])
+def test_s2d_conv_equals_lax_conv(size: int, k: int, padding: object) -> None:
+    """S2DConv is a stride-2 nn.Conv lowered as space-to-depth + a stride-1 conv: same params, outputs and
+    kernel/bias gradients, for even and odd sizes (odd: one padded row/col) and any padding."""
+    x = jnp.asarray(np.random.default_rng(0).normal(size=(2, size, size + 1, 3)), jnp.float32)
+    conv = nn.Conv(5, (k, k), (2, 2), padding=padding)
+    s2d = nets.S2DConv(5, (k, k), (2, 2), padding=padding)
+    p = conv.init(jax.random.PRNGKey(1), x)
+    p2 = s2d.init(jax.random.PRNGKey(1), x)
+    assert jax.tree.structure(p) == jax.tree.structure(p2)
+    for a, b in zip(jax.tree.leaves(p), jax.tree.leaves(p2), strict=True):
+        np.testing.assert_array_equal(a, b)
+    p = jax.tree.map(lambda v: v + 0.1, p)  # non-zero bias too
+    want = conv.apply(p, x)
+    got = s2d.apply(p, x)
+    assert got.shape == want.shape
+    np.testing.assert_allclose(got, want, atol=2e-5)
+    w = jnp.cos(want)  # a fixed, non-uniform cotangent
+    g_want = jax.grad(lambda q: jnp.sum(conv.apply(q, x) * w))(p)
+    g_got = jax.grad(lambda q: jnp.sum(s2d.apply(q, x) * w))(p)
+    for a, b in zip(jax.tree.leaves(g_want), jax.tree.leaves(g_got), strict=True):
+        np.testing.assert_allclose(b, a, rtol=1e-5, atol=2e-5)
+
+
+def test_s2d_lowering_keeps_nn_conv_where_the_stride_is_not_2() -> None:
+    assert isinstance(nets._conv("s2d", 4, (3, 3), (2, 2)), nets.S2DConv)
+    assert type(nets._conv("s2d", 4, (3, 3), (1, 1))) is nn.Conv
+    assert type(nets._conv("xla", 4, (3, 3), (2, 2))) is nn.Conv
+
+
+@pytest.mark.parametrize("encoder,size,strides", [("conv", 16, (2, 1)), ("conv", 15, (2, 1)), ("conv", 16, (1, 2)),
+                                                  ("resnet10", 17, (2, 1))])
+def test_conv_lowerings_are_the_same_encoder(encoder: str, size: int, strides: tuple[int, int]) -> None:
+    """Every lowering: the same param tree, embedding and encoder gradients as lax.conv ("xla")."""
     import dataclasses
 
     r = np.random.default_rng(1)
-    obs = {"wrist_1": r.integers(0, 256, (2, 17, 17, 3), dtype=np.uint8), "state": r.normal(size=(2, 19))}
+    obs = {"wrist_1": r.integers(0, 256, (2, size, size, 3), dtype=np.uint8), "state": r.normal(size=(2, 19))}
     base = nets.NetworkConfig(image_keys=("wrist_1",), encoder=encoder, resnet_width=8, conv_features=(8, 8),
-                              conv_strides=(2, 1), bottleneck_dim=16, proprio_latent_dim=8, conv_lowering="xla")
-    params = nets.ObservationEncoder(base).init(jax.random.PRNGKey(0), obs)
-    want = nets.encode(base, params, obs)
+                              conv_strides=strides, bottleneck_dim=16, proprio_latent_dim=8, conv_lowering="xla")
+    shapes = jax.eval_shape(lambda: nets.ObservationEncoder(base).init(jax.random.PRNGKey(0), obs))
+    params = jax.tree.map(lambda s: (0.1 * r.normal(size=s.shape)).astype(s.dtype), shapes)  # no compiled init
+
+    def grads(cfg: nets.NetworkConfig):  # jitted: op by op, the ResNet's gradients take seconds per lowering
+        def f(p):
+            emb = nets.encode(cfg, p, obs)
+            return jnp.sum(emb * jnp.arange(24.0)), emb
+
+        (_, emb), g = jax.jit(jax.value_and_grad(f, has_aux=True))(params)
+        return emb, g
+
+    want, g_want = grads(base)
     for low in nets.CONV_LOWERINGS:
         cfg = dataclasses.replace(base, conv_lowering=low)
-        init = nets.ObservationEncoder(cfg).init(jax.random.PRNGKey(0), obs)
-        assert jax.tree.structure(init) == jax.tree.structure(params)
-        np.testing.assert_allclose(nets.encode(cfg, params, obs), want, atol=2e-5)
+        init = jax.eval_shape(nets.ObservationEncoder(cfg).init, jax.random.PRNGKey(0), obs)
+        assert init == shapes  # same param names, shapes and dtypes
+        got, g_got = grads(cfg)
+        np.testing.assert_allclose(got, want, atol=2e-5)
+        for a, b in zip(jax.tree.leaves(g_want), jax.tree.leaves(g_got), strict=True):
+            np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-4 * float(np.abs(a).max()) + 1e-6)
