@@ -9,6 +9,7 @@ Parts, each its own jitted program over the same N worlds (median of `--calls` t
   render only    `Env.render_batch` (refit + render + unpack)
 Baseline in the same run: `physics` and `full step` again with `sensors_every_substep=True` (sensors
 on every substep, the pre-2026-12-14 behaviour), for the same-run ratio of that change.
+`--unrolled` adds the same two parts with `unroll_substeps=True`.
 Then `--trace-calls` full steps under `jax.profiler.trace`; device events grouped by name (GPU kernels
 on a GPU: Warp's kernels and XLA's fusions), as in profile_update.py.
 
@@ -56,9 +57,9 @@ def _time(fn: Callable[[], Any], calls: int) -> tuple[float, float]:
     return first, 1e3 * statistics.median(times)
 
 
-def profile_parts(nworld: int, res: int, calls: int, sensors_every_substep: bool,
-                  parts: tuple[str, ...]) -> dict[str, dict[str, float]]:
-    cfg = EnvConfig(task="peg_insert", image_size=res, sensors_every_substep=sensors_every_substep)
+def profile_parts(nworld: int, res: int, calls: int, parts: tuple[str, ...],
+                  **env_kw: Any) -> dict[str, dict[str, float]]:
+    cfg = EnvConfig(task="peg_insert", image_size=res, **env_kw)
     env = make_env(cfg, num_worlds=nworld)
     be = BatchedEnv(env)
     key = jax.random.PRNGKey(0)
@@ -101,6 +102,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--trace-calls", type=int, default=3, help="full steps traced (0: no trace)")
     ap.add_argument("--top", type=int, default=40)
     ap.add_argument("--no-baseline", action="store_true", help="skip the sensors_every_substep=True rows")
+    ap.add_argument("--unrolled", action="store_true", help="also time unroll_substeps=True (physics, full step)")
     ap.add_argument("--device-tag", default=None)
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
@@ -112,17 +114,24 @@ def main(argv: list[str] | None = None) -> int:
     payload: dict[str, Any] = {**header("profile_env"), "nworld": a.worlds, "resolution": a.res,
                                "cameras": 2, "calls": a.calls}
     print(f"default (sensors on the last substep only), {a.worlds} worlds, 2 x {a.res}^2:", flush=True)
-    parts = profile_parts(a.worlds, a.res, a.calls, False,
+    parts = profile_parts(a.worlds, a.res, a.calls,
                           ("full step", "no reset", "reset only", "physics", "mjx.step only", "render only"))
     batched = parts.pop("_batched")
     payload["parts"] = parts
     atomic_write_json(out, payload)
     if not a.no_baseline:
         print("baseline (sensors_every_substep=True), same run:", flush=True)
-        base = profile_parts(a.worlds, a.res, a.calls, True, ("physics", "full step"))
+        base = profile_parts(a.worlds, a.res, a.calls, ("physics", "full step"), sensors_every_substep=True)
         base.pop("_batched", None)
         payload["baseline_sensors_every_substep"] = base
         payload["speedup_sensors_last_substep"] = {k: base[k]["ms"] / parts[k]["ms"] for k in base}
+        atomic_write_json(out, payload)
+    if a.unrolled:
+        print("variant (unroll_substeps=True), same run:", flush=True)
+        var = profile_parts(a.worlds, a.res, a.calls, ("physics", "full step"), unroll_substeps=True)
+        var.pop("_batched", None)
+        payload["variant_unroll_substeps"] = var
+        payload["speedup_unroll_substeps"] = {k: parts[k]["ms"] / var[k]["ms"] for k in var}
         atomic_write_json(out, payload)
     if a.trace_calls:
         f = jax.jit(batched["be"].step_worlds)

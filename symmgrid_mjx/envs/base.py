@@ -92,6 +92,9 @@ class EnvConfig:
     # sensors disabled (no rne_postconstraint there): the same trajectory and observation. True computes
     # them on every substep (the benchmarks' baseline).
     sensors_every_substep: bool = False
+    # Unroll the substep loop in the XLA program (no while loop: no per-iteration predicate read-back,
+    # controller fusions across substeps; a longer compile). Same trajectory.
+    unroll_substeps: bool = False
 
     def __post_init__(self) -> None:
         serl.get_task_params(self.task)  # unknown task: one-line error naming the allowed ones
@@ -312,7 +315,8 @@ class Env(BraxEnv):
         carry = (d, info["controller"])
         if self.config.substeps > 1:
             carry, _ = jax.lax.scan(
-                lambda c, _: (substep(self.mx_substep, c), None), carry, None, length=self.config.substeps - 1
+                lambda c, _: (substep(self.mx_substep, c), None), carry, None, length=self.config.substeps - 1,
+                unroll=self.config.unroll_substeps,
             )
         d, cs = substep(self.mx, carry)  # the last substep computes the sensors the observation reads
         info = {k: info[k] for k in _PHYSICS_INFO}
