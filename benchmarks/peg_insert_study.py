@@ -104,7 +104,7 @@ def main() -> None:
         ev = _eval_curves(Path(cfg.run_dir))
         curves[K] = ev
         doc["K"][str(K)] = {"config": dataclasses.asdict(cfg), **_k_entry(ev, args, args.env_steps),
-                            "total_wall_s": summary["wall_s"]}
+                            "total_wall_s": summary["wall_s"], "startup_s": summary.get("startup")}
         flush()
     _finish(doc, curves, args, out, flush)
 

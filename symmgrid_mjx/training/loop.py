@@ -301,15 +301,20 @@ class Trainer:
         self._compiled: dict[bool, Any] = {}  # learn -> future of the AOT-compiled collect / train call
 
     def precompile(self, ts: TrainState) -> None:
-        """Trace `collect` and `train` for `ts`'s shapes now and compile them in a background thread,
-        so their XLA compile overlaps demo collection and the first evaluation. Idempotent."""
+        """Trace `evaluate`, `collect` and `train` for `ts`'s shapes now and compile them in background
+        threads (evaluation first: the run starts with one), so their XLA compiles overlap each other,
+        demo collection and the start of the run. Idempotent."""
         if self._compiled:
             return
         from concurrent.futures import ThreadPoolExecutor
 
-        lowered = {False: self.collect.lower(ts), True: self.train.lower(ts)}  # tracing stays on this thread
-        pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="xla-compile")
-        self._compiled = {k: pool.submit(lo.compile) for k, lo in lowered.items()}  # collect first
+        keys = jax.random.split(jax.random.PRNGKey(0), self.setup.cfg.num_seeds)
+        # Tracing stays on this thread; dicts keep this order: eval, collect, train.
+        lowered = {"eval": self.evaluate.lower(ts.agent, keys), False: self.collect.lower(ts),
+                   True: self.train.lower(ts)}
+        workers = 3 if (os.cpu_count() or 1) >= 8 else 2
+        pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="xla-compile")
+        self._compiled = {k: pool.submit(lo.compile) for k, lo in lowered.items()}
         pool.shutdown(wait=False)
 
     def step(self, ts: TrainState, learn: bool) -> tuple[TrainState, dict[str, Any]]:
@@ -317,6 +322,12 @@ class Trainer:
         if learn in self._compiled:
             return self._compiled[learn].result()(ts)
         return (self.train if learn else self.collect)(ts)
+
+    def eval_call(self, agents: rlpd.RLPDAgent, keys: jax.Array):
+        """One `eval_round`; the precompiled executable when there is one."""
+        if "eval" in self._compiled:
+            return self._compiled["eval"].result()(agents, keys)
+        return self.evaluate(agents, keys)
 
     def initial_state(self) -> TrainState:
         cfg = self.setup.cfg
@@ -408,7 +419,7 @@ def evaluate(trainer: Trainer, agents, key: jax.Array, episodes: int, record: bo
     succ, lens, frames = [], [], None
     for r in range(-(-episodes // trainer.setup.eval_worlds)):
         keys = jax.random.split(jax.random.fold_in(key, r), cfg.num_seeds)
-        s, ln, fr = trainer.evaluate(agents, keys)
+        s, ln, fr = trainer.eval_call(agents, keys)
         if record and r == 0:
             frames = jax.tree.map(lambda x: np.asarray(x[0]), fr)
         succ.append(np.asarray(s))
@@ -477,8 +488,12 @@ def run(
         if strip(trainer.setup.cfg) != strip(cfg):
             raise ValueError("trainer was compiled for a different config; allowed: differences in " + ", ".join(loose))
     setup = trainer.setup
+    startup = {"setup_s": time.perf_counter() - t_start}  # where the time before the first eval goes
     ts = trainer.initial_state()
+    jax.block_until_ready(ts.env_steps)
+    startup["init_s"] = time.perf_counter() - t_start - sum(startup.values())
     trainer.precompile(ts)
+    startup["trace_s"] = time.perf_counter() - t_start - sum(startup.values())
     spec = _policy_spec(setup, jax.device_get(ts.env.obs))  # leading axis: worlds
     wall_offset = 0.0
     if resume:
@@ -491,6 +506,7 @@ def run(
         log(f"resumed from step {int(ts.env_steps[0])} (buffers refill from scratch; see README)")
     eps = _demos(setup, run_dir, cfg.seed, progress)
     demo = trainer.insert_demos(_seed_slice(ts.demo, 0), eps)  # the same demos for every seed
+    startup["demos_s"] = time.perf_counter() - t_start - sum(startup.values())
     ts = ts.replace(demo=jax.tree.map(lambda x: jnp.broadcast_to(x, (cfg.num_seeds,) + x.shape), demo))
     log_file = MetricsLog(run_dir)
     seeds = list(range(cfg.seed, cfg.seed + cfg.num_seeds))
@@ -517,6 +533,9 @@ def run(
                                           cfg.eval_episodes, record)
                 clock["eval_s"] += time.perf_counter() - t0
                 wall = time.perf_counter() - t_start + wall_offset
+                if "first_eval_s" not in startup:
+                    startup["first_eval_s"] = time.perf_counter() - t0
+                    log("startup: " + ", ".join(f"{k} {v:.1f}" for k, v in startup.items()))
                 for i, sd in enumerate(seeds):
                     log_file.write({"seed": sd, "env_steps": steps, "updates": int(ts.updates[i]), "wall_s": wall,
                                     "robot_minutes": steps / 10.0 / 60.0, "eval_success": float(sr[i]),
@@ -565,7 +584,8 @@ def run(
         bar.close()
         log_file.close()
     _save(run_dir, ts, spec, wall, cfg)
-    summary.update(run_dir=str(run_dir), trace_counts=dict(trainer.trace_counts), episodes=episodes, clock=clock,
+    summary.update(startup=startup, run_dir=str(run_dir), trace_counts=dict(trainer.trace_counts), episodes=episodes,
+                   clock=clock,
                    train_success=[r.value if len(r) else 0.0 for r in recent],
                    random_policy_success=random_phase[0] / random_phase[1] if random_phase[1] else None,
                    random_policy_episodes=random_phase[1])
