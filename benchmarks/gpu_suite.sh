@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The GPU benchmark suite as run on the offline GPU host (after `source .c2/install.sh`, see
 # ../shared/device/README.md). Results land in benchmarks/results/*_<tag>.json and are copied to $OUT.
-#   bash benchmarks/gpu_suite.sh [env|env_quick|profile_env|breakdown|buffer|learner|learner_variants|profile|study|study1|study27|studypair ...]     (default: env buffer learner)
+#   bash benchmarks/gpu_suite.sh [env|env_quick|profile_env|solo|breakdown|buffer|learner|learner_variants|profile|study|study1|study27|studypair ...]     (default: env buffer learner)
 set -uo pipefail
 export PYTHONUNBUFFERED=1  # no MUJOCO_GL: the GPU host lacks EGL libs for mujoco.Renderer (baseline renders then error out, recorded)
 TAG=$(nvidia-smi --query-gpu=name --format=csv,noheader | head -1 | grep -o 'H[0-9]\+' | tr 'A-Z' 'a-z')
@@ -52,6 +52,13 @@ for what in "$@"; do
          for KV in 1 27; do cp $R/peg_insert_study_"$TAG"_K$KV.json $R/peg_insert_study_"$TAG"_K${KV}_curves.png "$OUT"/
            for k in runs/study_K$KV/*/; do cp "$k/metrics.jsonl" "$OUT/metrics_K${KV}_$(basename "$k").jsonl"; done; done
          tail -n 5 "$OUT"/study_K*.log ;;
+    solo)  # single-seed runs one after another, alone on the GPU: SOLO="27:0 1:0 27:1" (K:seed pairs)
+         SOLO_ARGS=${SOLO_ARGS:---num-worlds 32 --updates-per-iter 16 --image-size 64 --env-steps 18432 --eval-every 2048}
+         for KS in ${SOLO:-27:0 1:0}; do KV=${KS%:*}; SD=${KS#*:}; NAME=peg_insert_study_"$TAG"_1seed_K${KV}_seed$SD
+           timeout ${STUDY_TIMEOUT:-200} python benchmarks/peg_insert_study.py --device-tag "$TAG" --K-values $KV \
+             --seeds 1 --seed $SD --out $R/$NAME.json --runs-dir runs/solo_K${KV}_s$SD $SOLO_ARGS > "$OUT/$NAME.log" 2>&1
+           cp $R/$NAME.json "$OUT"/; cp runs/solo_K${KV}_s$SD/*/metrics.jsonl "$OUT/${NAME}_metrics.jsonl"
+           grep -h "startup\|eval @" "$OUT/$NAME.log" | tail -12; done ;;
     study|study1|study27) KV=${what#study}; KV=${KV:-1,27}; NAME=peg_insert_study_"$TAG"_K${KV/,/_}
          timeout ${STUDY_TIMEOUT:-540} python benchmarks/peg_insert_study.py --device-tag "$TAG" --K-values "$KV" \
            --out $R/$NAME.json --runs-dir runs/study_K${KV/,/_} \
