@@ -96,6 +96,20 @@ def cmd_demos(args: argparse.Namespace) -> None:
 DEFAULT_COMPILE_CACHE = "~/.cache/symmgrid_mjx/jax"
 
 
+def _drop_orphan_cache_entries(path: str) -> list[str]:
+    """Delete cache entries that lack their `-atime` file (a process killed between the two writes);
+    with one present, JAX's size-capped cache fails every later write with a FileNotFoundError warning."""
+    dropped = []
+    for name in os.listdir(path):
+        if name.endswith("-cache") and not os.path.exists(os.path.join(path, name[: -len("-cache")] + "-atime")):
+            try:
+                os.remove(os.path.join(path, name))
+                dropped.append(name)
+            except OSError:
+                pass
+    return dropped
+
+
 def _compile_cache(choice: str | None) -> str | None:
     """Turn on JAX's persistent compilation cache; returns the folder used (None: off).
 
@@ -113,6 +127,7 @@ def _compile_cache(choice: str | None) -> str | None:
         choice = DEFAULT_COMPILE_CACHE
     path = os.path.expanduser(choice)
     os.makedirs(path, exist_ok=True)
+    _drop_orphan_cache_entries(path)
     jax.config.update("jax_compilation_cache_dir", path)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
     try:

@@ -240,3 +240,11 @@ def test_compile_cache_choice(tmp_path, monkeypatch):
     monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", "/elsewhere")
     calls.clear()
     assert cli._compile_cache(str(target)) == "/elsewhere" and not calls  # the user's setting wins
+
+
+def test_compile_cache_drops_entries_without_atime(tmp_path):
+    (tmp_path / "jit_a-1-cache").write_bytes(b"x")
+    (tmp_path / "jit_a-1-atime").write_bytes(b"t")
+    (tmp_path / "jit_b-2-cache").write_bytes(b"y")  # its -atime was never written (killed run)
+    assert cli._drop_orphan_cache_entries(str(tmp_path)) == ["jit_b-2-cache"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["jit_a-1-atime", "jit_a-1-cache"]
