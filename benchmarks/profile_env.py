@@ -58,7 +58,8 @@ def _time(fn: Callable[[], Any], calls: int) -> tuple[float, float]:
 
 
 def profile_parts(nworld: int, res: int, calls: int, parts: tuple[str, ...],
-                  **env_kw: Any) -> dict[str, dict[str, float]]:
+                  **env_kw: Any) -> tuple[dict[str, dict[str, float]], tuple]:
+    """Timings of `parts` for an env with `env_kw`, and (the jitted full step, its args) for tracing."""
     cfg = EnvConfig(task="peg_insert", image_size=res, **env_kw)
     env = make_env(cfg, num_worlds=nworld)
     be = BatchedEnv(env)
@@ -89,9 +90,7 @@ def profile_parts(nworld: int, res: int, calls: int, parts: tuple[str, ...],
         out[name] = {"ms": ms, "compile_s": first, "env_steps_per_s": nworld / ms * 1e3}
         print(f"  {name:14s} {ms:8.2f} ms  ({nworld / ms * 1e3:,.0f} env-steps/s; first call {first:.1f} s)",
               flush=True)
-    if "full step" in parts:
-        out["_batched"] = {"env": env, "be": be, "s0": s0, "keys": keys, "act": act}
-    return out
+    return out, jitted["full step"]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -114,28 +113,26 @@ def main(argv: list[str] | None = None) -> int:
     payload: dict[str, Any] = {**header("profile_env"), "nworld": a.worlds, "resolution": a.res,
                                "cameras": 2, "calls": a.calls}
     print(f"default (sensors on the last substep only), {a.worlds} worlds, 2 x {a.res}^2:", flush=True)
-    parts = profile_parts(a.worlds, a.res, a.calls,
-                          ("full step", "no reset", "reset only", "physics", "mjx.step only", "render only"))
-    batched = parts.pop("_batched")
+    parts, (full_step, full_args) = profile_parts(
+        a.worlds, a.res, a.calls, ("full step", "no reset", "reset only", "physics", "mjx.step only", "render only"))
     payload["parts"] = parts
     atomic_write_json(out, payload)
+    # (JSON key, env setting, speed-up key, True where the setting is the old behaviour the default replaces)
+    others = []
     if not a.no_baseline:
-        print("baseline (sensors_every_substep=True), same run:", flush=True)
-        base = profile_parts(a.worlds, a.res, a.calls, ("physics", "full step"), sensors_every_substep=True)
-        base.pop("_batched", None)
-        payload["baseline_sensors_every_substep"] = base
-        payload["speedup_sensors_last_substep"] = {k: base[k]["ms"] / parts[k]["ms"] for k in base}
-        atomic_write_json(out, payload)
+        others.append(("baseline_sensors_every_substep", {"sensors_every_substep": True},
+                       "speedup_sensors_last_substep", True))
     if a.unrolled:
-        print("variant (unroll_substeps=True), same run:", flush=True)
-        var = profile_parts(a.worlds, a.res, a.calls, ("physics", "full step"), unroll_substeps=True)
-        var.pop("_batched", None)
-        payload["variant_unroll_substeps"] = var
-        payload["speedup_unroll_substeps"] = {k: parts[k]["ms"] / var[k]["ms"] for k in var}
+        others.append(("variant_unroll_substeps", {"unroll_substeps": True}, "speedup_unroll_substeps", False))
+    for key, env_kw, speedup_key, is_baseline in others:
+        print(f"{key.split('_', 1)[0]} ({env_kw}), same run:", flush=True)
+        other, _ = profile_parts(a.worlds, a.res, a.calls, ("physics", "full step"), **env_kw)
+        payload[key] = other
+        payload[speedup_key] = {k: (other[k]["ms"] / parts[k]["ms"]) if is_baseline else
+                                (parts[k]["ms"] / other[k]["ms"]) for k in other}
         atomic_write_json(out, payload)
     if a.trace_calls:
-        f = jax.jit(batched["be"].step_worlds)
-        args = (batched["s0"], batched["act"], batched["keys"])
+        f, args = full_step, full_args
         jax.block_until_ready(f(*args))
         logdir = tempfile.mkdtemp(prefix="profile_env_")
         with jax.profiler.trace(logdir, create_perfetto_trace=True):

@@ -176,16 +176,16 @@ class Env(BraxEnv):
         self.task = task_cls(m, self.params)
         self.ids = fr3.ModelIds.from_model(m)
         self.impedance = CONTROLLERS[config.controller]
-        self.mx = mjx.put_model(m, impl=config.impl)
-        if config.impl == "warp" and not config.warn_solver_limits:
-            self.mx = _mute_solver_limit_prints(self.mx)
+        def put(mm: mujoco.MjModel) -> Any:
+            mx = mjx.put_model(mm, impl=config.impl)
+            return _mute_solver_limit_prints(mx) if config.impl == "warp" and not config.warn_solver_limits else mx
+
+        self.mx = put(m)
         self.mx_substep = self.mx  # the model of every substep but the last (see sensors_every_substep)
         if not config.sensors_every_substep and m.nsensor:
             m_quiet = copy.deepcopy(m)
             m_quiet.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
-            self.mx_substep = mjx.put_model(m_quiet, impl=config.impl)
-            if config.impl == "warp" and not config.warn_solver_limits:
-                self.mx_substep = _mute_solver_limit_prints(self.mx_substep)
+            self.mx_substep = put(m_quiet)
         kw: dict[str, Any] = {}
         if config.impl == "warp":
             kw = dict(

@@ -298,7 +298,7 @@ class Trainer:
                              donate_argnums=0)
         self.evaluate = jax.jit(counted("eval", shard(lambda ag, k: eval_round(setup, ag, k), (seeds,) * 3)))
         self.insert_demos = partial(replay.insert_episodes, setup.demo_spec)
-        self._compiled: dict[bool, Any] = {}  # learn -> future of the AOT-compiled collect / train call
+        self._compiled: dict[Any, Any] = {}  # "eval" / learn -> future of the AOT-compiled eval / collect / train
 
     def precompile(self, ts: TrainState) -> None:
         """Trace `evaluate`, `collect` and `train` for `ts`'s shapes now and compile them in background
@@ -488,12 +488,17 @@ def run(
         if strip(trainer.setup.cfg) != strip(cfg):
             raise ValueError("trainer was compiled for a different config; allowed: differences in " + ", ".join(loose))
     setup = trainer.setup
-    startup = {"setup_s": time.perf_counter() - t_start}  # where the time before the first eval goes
+    startup: dict[str, float] = {}  # where the time before the first eval goes
+
+    def lap(name: str) -> None:
+        startup[name] = time.perf_counter() - t_start - sum(startup.values())
+
+    lap("setup_s")
     ts = trainer.initial_state()
     jax.block_until_ready(ts.env_steps)
-    startup["init_s"] = time.perf_counter() - t_start - sum(startup.values())
+    lap("init_s")
     trainer.precompile(ts)
-    startup["trace_s"] = time.perf_counter() - t_start - sum(startup.values())
+    lap("trace_s")
     spec = _policy_spec(setup, jax.device_get(ts.env.obs))  # leading axis: worlds
     wall_offset = 0.0
     if resume:
@@ -506,7 +511,7 @@ def run(
         log(f"resumed from step {int(ts.env_steps[0])} (buffers refill from scratch; see README)")
     eps = _demos(setup, run_dir, cfg.seed, progress)
     demo = trainer.insert_demos(_seed_slice(ts.demo, 0), eps)  # the same demos for every seed
-    startup["demos_s"] = time.perf_counter() - t_start - sum(startup.values())
+    lap("demos_s")
     ts = ts.replace(demo=jax.tree.map(lambda x: jnp.broadcast_to(x, (cfg.num_seeds,) + x.shape), demo))
     log_file = MetricsLog(run_dir)
     seeds = list(range(cfg.seed, cfg.seed + cfg.num_seeds))

@@ -86,21 +86,28 @@ def test_stacked_camera_batching_is_the_same_function() -> None:
         np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-4 * float(np.abs(a).max()) + 1e-6)
 
 
+def _same_params_and_outputs(conv: nn.Module, other: nn.Module, x: jax.Array, atol: float):
+    """`other` (a lowering of `conv`) has the same params (tree, names, shapes, init) and, with non-zero
+    params, the same outputs; returns those params and conv's output."""
+    p = conv.init(jax.random.PRNGKey(1), x)
+    p2 = other.init(jax.random.PRNGKey(1), x)
+    assert jax.tree.structure(p) == jax.tree.structure(p2)
+    for a, b in zip(jax.tree.leaves(p), jax.tree.leaves(p2), strict=True):
+        np.testing.assert_array_equal(a, b)
+    p = jax.tree.map(lambda v: v + 0.1, p)  # non-zero bias too
+    want = conv.apply(p, x)
+    got = other.apply(p, x)
+    assert got.shape == want.shape
+    np.testing.assert_allclose(got, want, atol=atol)
+    return p, want
+
+
 @pytest.mark.parametrize("size,k,stride,padding", [(9, 3, 2, "SAME"), (8, 3, 1, "SAME"), (11, 7, 2, ((3, 3), (3, 3)))])
 def test_patch_conv_equals_lax_conv(size: int, k: int, stride: int, padding: object) -> None:
     """PatchConv is nn.Conv lowered differently: same params (names, shapes, init) and same outputs."""
     x = jnp.asarray(np.random.default_rng(0).normal(size=(2, size, size, 3)), jnp.float32)
     conv = nn.Conv(5, (k, k), (stride, stride), padding=padding)
-    pconv = nets.PatchConv(5, (k, k), (stride, stride), padding=padding)
-    p = conv.init(jax.random.PRNGKey(1), x)
-    p2 = pconv.init(jax.random.PRNGKey(1), x)
-    for a, b in zip(jax.tree.leaves(p), jax.tree.leaves(p2), strict=True):
-        np.testing.assert_array_equal(a, b)
-    p = jax.tree.map(lambda v: v + 0.1, p)  # non-zero bias too
-    want = conv.apply(p, x)
-    got = pconv.apply(p, x)
-    assert got.shape == want.shape
-    np.testing.assert_allclose(got, want, atol=1e-5)
+    _same_params_and_outputs(conv, nets.PatchConv(5, (k, k), (stride, stride), padding=padding), x, atol=1e-5)
 
 
 @pytest.mark.parametrize("size,k,padding", [
@@ -113,16 +120,7 @@ def test_s2d_conv_equals_lax_conv(size: int, k: int, padding: object) -> None:
     x = jnp.asarray(np.random.default_rng(0).normal(size=(2, size, size + 1, 3)), jnp.float32)
     conv = nn.Conv(5, (k, k), (2, 2), padding=padding)
     s2d = nets.S2DConv(5, (k, k), (2, 2), padding=padding)
-    p = conv.init(jax.random.PRNGKey(1), x)
-    p2 = s2d.init(jax.random.PRNGKey(1), x)
-    assert jax.tree.structure(p) == jax.tree.structure(p2)
-    for a, b in zip(jax.tree.leaves(p), jax.tree.leaves(p2), strict=True):
-        np.testing.assert_array_equal(a, b)
-    p = jax.tree.map(lambda v: v + 0.1, p)  # non-zero bias too
-    want = conv.apply(p, x)
-    got = s2d.apply(p, x)
-    assert got.shape == want.shape
-    np.testing.assert_allclose(got, want, atol=2e-5)
+    p, want = _same_params_and_outputs(conv, s2d, x, atol=2e-5)
     w = jnp.cos(want)  # a fixed, non-uniform cotangent
     g_want = jax.grad(lambda q: jnp.sum(conv.apply(q, x) * w))(p)
     g_got = jax.grad(lambda q: jnp.sum(s2d.apply(q, x) * w))(p)
