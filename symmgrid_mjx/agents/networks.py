@@ -31,7 +31,7 @@ Params = Any  # a nested dict of arrays
 
 ENCODERS = ("conv", "resnet10")
 CAMERA_BATCHING = ("stacked", "per_camera")
-CONV_LOWERINGS = ("s2d_stem", "stem_patches", "patches", "xla")
+CONV_LOWERINGS = ("pad_stem", "s2d_stem", "stem_patches", "patches", "xla")
 COMPUTE_DTYPES = ("float32", "bfloat16")
 _IMAGENET_MEAN = (0.485, 0.456, 0.406)
 _IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -68,8 +68,12 @@ class NetworkConfig:
     # (2x2 pixel blocks -> 12 channels) + a stride-1 2x2 lax.conv whose kernel is built from the same 3x3
     # param (S2DConv): a 12-channel cuDNN conv instead of a 3-channel one; other layers stay nn.Conv. A stem
     # whose stride is not 2 stays nn.Conv; odd H/W are handled exactly (S2DConv pads one row/col of zeros).
+    # "pad_stem": the first layer's input channels (3) zero-padded to 8, with the kernel zero-padded to
+    # match (PadConv): cuDNN gets a tensor-core shape instead of its generic 3-channel kernel (on an H200
+    # that kernel plus its layout transposes were ~1/3 of a bf16 update); XLA pads only when that grows the
+    # tensor by < 35%, so it does not do this itself.
     # The ResNet-10 variant lowers only its 7x7 stem: PatchConv under "stem_patches"/"patches", S2DConv
-    # (a 4x4 block kernel) under "s2d_stem".
+    # (a 4x4 block kernel) under "s2d_stem", PadConv under "pad_stem".
     # TrainConfig's "auto" picks per run (training/config.py: auto_conv_lowering).
     conv_lowering: str = "xla"
 
@@ -200,12 +204,43 @@ class S2DConv(nn.Module):
         return y
 
 
+class PadConv(nn.Module):
+    """nn.Conv (same param names, shapes and init) with the input channels zero-padded to a multiple of
+    `multiple`, and the kernel's input axis zero-padded to match: the padded taps multiply zeros, so the
+    function is the same; only the conv's shape changes (a tensor-core shape for cuDNN)."""
+
+    features: int
+    kernel_size: tuple[int, int]
+    strides: tuple[int, int] = (1, 1)
+    padding: Any = "SAME"  # "SAME" | "VALID" | ((lo, hi), (lo, hi))
+    use_bias: bool = True
+    dtype: Any = jnp.float32
+    multiple: int = 8
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        cin = x.shape[-1]
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (*self.kernel_size, cin, self.features))
+        extra = -cin % self.multiple
+        x = jnp.pad(x.astype(self.dtype), ((0, 0), (0, 0), (0, 0), (0, extra)))
+        k = jnp.pad(kernel.astype(self.dtype), ((0, 0), (0, 0), (0, extra), (0, 0)))
+        pad = self.padding if isinstance(self.padding, str) else tuple(tuple(p) for p in self.padding)
+        y = jax.lax.conv_general_dilated(x, k, tuple(self.strides), pad,
+                                         dimension_numbers=("NHWC", "HWIO", "NHWC"))
+        if self.use_bias:
+            y = y + self.param("bias", nn.initializers.zeros_init(), (self.features,)).astype(self.dtype)
+        return y
+
+
 def _conv(lowering: str, features: int, kernel_size: tuple[int, int], strides: tuple[int, int],
           **kw: Any) -> nn.Module:
     """One conv layer's module: "patches" -> PatchConv, "s2d" -> S2DConv if the stride is 2 (else
-    nn.Conv), anything else -> nn.Conv. All have the same params and compute the same function."""
+    nn.Conv), "pad" -> PadConv, anything else -> nn.Conv. All have the same params and compute the same
+    function."""
     if lowering == "s2d" and tuple(strides) == (2, 2):
         return S2DConv(features, kernel_size, strides, **kw)
+    if lowering == "pad":
+        return PadConv(features, kernel_size, strides, **kw)
     return (PatchConv if lowering == "patches" else nn.Conv)(features, kernel_size, strides, **kw)
 
 
@@ -221,7 +256,8 @@ class ConvTrunk(nn.Module):
     def __call__(self, x: jax.Array) -> jax.Array:
         for i, (f, s) in enumerate(zip(self.features, self.strides, strict=True)):
             low = {"patches": "patches", "stem_patches": "patches" if i == 0 else "xla",
-                   "s2d_stem": "s2d" if i == 0 else "xla"}.get(self.lowering, "xla")
+                   "s2d_stem": "s2d" if i == 0 else "xla", "pad_stem": "pad" if i == 0 else "xla",
+                   }.get(self.lowering, "xla")
             x = _conv(low, f, (3, 3), (s, s), padding="SAME", dtype=self.dtype, name=f"conv{i}")(x)
             x = nn.relu(x)
         return x
@@ -255,7 +291,7 @@ class ResNet10Trunk(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         x = (x - jnp.asarray(_IMAGENET_MEAN, x.dtype)) / jnp.asarray(_IMAGENET_STD, x.dtype)
-        low = {"xla": "xla", "s2d_stem": "s2d"}.get(self.lowering, "patches")  # only the 7x7 stem is lowered
+        low = {"xla": "xla", "s2d_stem": "s2d", "pad_stem": "pad"}.get(self.lowering, "patches")  # 7x7 stem only
         x = _conv(low, self.width, (7, 7), (2, 2), padding=((3, 3), (3, 3)), use_bias=False,
                   dtype=self.dtype, name="conv_init")(x)
         x = nn.relu(nn.GroupNorm(num_groups=4, epsilon=1e-5, dtype=self.dtype, name="norm_init")(x))

@@ -26,7 +26,7 @@ FRAMES = ("relative", "base")
 OUT_OF_BOX = ("keep", "resample")  # the buffer's "mask" needs masked losses, which RLPD lacks
 CAPACITY_UNITS = ("real", "virtual")
 CONV_LOWERINGS = (  # = agents.networks.CONV_LOWERINGS (not imported: no jax here)
-    "patches", "stem_patches", "s2d_stem", "xla")
+    "patches", "stem_patches", "s2d_stem", "pad_stem", "xla")
 
 
 def auto_conv_lowering(num_seeds: int) -> str:

@@ -128,10 +128,26 @@ def test_s2d_conv_equals_lax_conv(size: int, k: int, padding: object) -> None:
         np.testing.assert_allclose(b, a, rtol=1e-5, atol=2e-5)
 
 
+@pytest.mark.parametrize("cin,k,stride,padding", [(3, 3, 2, "SAME"), (3, 7, 2, ((3, 3), (3, 3))), (5, 3, 1, "VALID"),
+                                                  (8, 3, 2, "SAME")])
+def test_pad_conv_equals_lax_conv(cin: int, k: int, stride: int, padding: object) -> None:
+    """PadConv (input channels zero-padded to a multiple of 8): same params, outputs and gradients."""
+    x = jnp.asarray(np.random.default_rng(0).normal(size=(2, 13, 12, cin)), jnp.float32)
+    conv = nn.Conv(5, (k, k), (stride, stride), padding=padding)
+    pad = nets.PadConv(5, (k, k), (stride, stride), padding=padding)
+    p, want = _same_params_and_outputs(conv, pad, x, atol=1e-5)
+    w = jnp.cos(want)
+    g_want = jax.grad(lambda q: jnp.sum(conv.apply(q, x) * w))(p)
+    g_got = jax.grad(lambda q: jnp.sum(pad.apply(q, x) * w))(p)
+    for a, b in zip(jax.tree.leaves(g_want), jax.tree.leaves(g_got), strict=True):
+        np.testing.assert_allclose(b, a, rtol=1e-5, atol=2e-5)
+
+
 def test_s2d_lowering_keeps_nn_conv_where_the_stride_is_not_2() -> None:
     assert isinstance(nets._conv("s2d", 4, (3, 3), (2, 2)), nets.S2DConv)
     assert type(nets._conv("s2d", 4, (3, 3), (1, 1))) is nn.Conv
     assert type(nets._conv("xla", 4, (3, 3), (2, 2))) is nn.Conv
+    assert type(nets._conv("pad", 4, (3, 3), (1, 1))) is nets.PadConv
 
 
 @pytest.mark.parametrize("encoder,size,strides", [("conv", 16, (2, 1)), ("conv", 15, (2, 1)), ("conv", 16, (1, 2)),

@@ -148,7 +148,7 @@ def test_bf16_compute_keeps_fp32_params_and_close_outputs() -> None:
         ("compute_dtype", "float16", "float32 | bfloat16"),
         ("update_loop", "while", "auto | scan | unroll"),
         ("camera_batching", "fused", "stacked | per_camera"),
-        ("conv_lowering", "fft", "s2d_stem | stem_patches | patches | xla"),
+        ("conv_lowering", "fft", "pad_stem | s2d_stem | stem_patches | patches | xla"),
         ("conv_strides", (2,), "as many as conv_features"),
     ],
 )
