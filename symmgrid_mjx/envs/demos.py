@@ -2,8 +2,9 @@
 
 Owns the demo file format (versioned `.npz`, written atomically: a killed run leaves no half file)
 and its loader, which returns episodes in exactly the layout `buffer.insert_episodes` consumes.
-Collection runs the jitted `BatchedEnv.step` and a jitted, vmapped expert; the host loop only
-assembles episodes.
+Collection is `expert_rollout`: one expert episode per world, the whole episode in one jitted call on
+the device (a while_loop of `BatchedEnv.step_worlds` and the vmapped expert); the host only slices the
+successful episodes out of the returned arrays.
 
 File layout (format "symmgrid_mjx.demos", version 1): per camera `frames/<cam>` (sum_i (T_i + 1), H,
 W, 3) uint8 with each episode's T_i + 1 observation frames stored once; `state` (sum_i (T_i + 1), 19);
@@ -15,10 +16,12 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from symmgrid_mjx.envs.base import BatchedEnv, EnvConfig
@@ -30,90 +33,116 @@ VERSION = 1
 Episode = dict[str, Any]
 
 
+def expert_rollout(batched: BatchedEnv, key: jax.Array, noise: float = 0.05) -> dict[str, Any]:
+    """Pure and jittable: one expert episode in every world of `batched`, from a fresh reset, on the device.
+
+    A `while_loop` over at most `max_episode_steps` steps that stops once every world's episode has ended
+    (the delayed auto-reset restarts a world after its end; those steps are never read). Returns, with
+    T = max_episode_steps and N worlds: `obs` {key: (T + 1, N, ...)} (index 0 the reset observation, t + 1
+    the one after step t), `actions` (T, N, A), `rewards`, `dones`, `success` (T, N), `ends` (N,) the
+    step index at which each world's episode ended, and `reset_pose` (N, 7)."""
+    rec = get_task(batched.env.config.task)
+    horizon, n = rec.params.max_episode_steps, batched.num_worlds
+    k0, k_steps = jax.random.split(key)
+    step_keys = jax.random.split(k_steps, (horizon, 2))
+    s0 = batched.reset_worlds(jax.random.split(k0, n))
+    expert = jax.vmap(lambda info, k: rec.expert(info, k, noise))
+    a_dim = batched.env.action_size
+    buf = {
+        "obs": {k: jnp.zeros((horizon + 1,) + v.shape, v.dtype).at[0].set(v) for k, v in s0.obs.items()},
+        "actions": jnp.zeros((horizon, n, a_dim), jnp.float32),
+        "rewards": jnp.zeros((horizon, n), jnp.float32),
+        "dones": jnp.zeros((horizon, n), bool),
+        "success": jnp.zeros((horizon, n), bool),
+    }
+
+    def cond(carry):
+        t, _, ended, _, _ = carry
+        return (t < horizon) & ~jnp.all(ended)
+
+    def body(carry):
+        t, st, ended, ends, b = carry
+        a = expert(st.info, jax.random.split(step_keys[t, 0], n))
+        st = batched.step_worlds(st, a, jax.random.split(step_keys[t, 1], n))
+        done = st.done > 0
+        b = {"obs": {k: b["obs"][k].at[t + 1].set(v) for k, v in st.obs.items()},
+             "actions": b["actions"].at[t].set(a.astype(jnp.float32)),
+             "rewards": b["rewards"].at[t].set(st.reward.astype(jnp.float32)),
+             "dones": b["dones"].at[t].set(done),
+             "success": b["success"].at[t].set(st.metrics["success"] > 0)}
+        ends = jnp.where(done & ~ended, t, ends)
+        return t + 1, st, ended | done, ends, b
+
+    init = (jnp.zeros((), jnp.int32), s0, jnp.zeros(n, bool), jnp.full(n, horizon - 1, jnp.int32), buf)
+    _, _, _, ends, b = jax.lax.while_loop(cond, body, init)
+    return {**b, "ends": ends, "reset_pose": s0.info["reset_pose"]}
+
+
+def rollout_episodes(rollout: dict[str, Any]) -> tuple[list[Episode], list[bool]]:
+    """Host side of `expert_rollout`: every world's episode (world order) and whether it succeeded."""
+    r = jax.device_get(rollout)
+    eps, succ = [], []
+    for w, e in enumerate(np.asarray(r["ends"]).tolist()):
+        frames = {k: np.asarray(v[: e + 2, w]) for k, v in r["obs"].items()}
+        t = e + 1
+        eps.append({
+            "observations": {k: v[:-1] for k, v in frames.items()},
+            "next_observations": {k: v[1:] for k, v in frames.items()},
+            "actions": np.asarray(r["actions"][:t, w], np.float32),
+            "rewards": np.asarray(r["rewards"][:t, w], np.float32),
+            "masks": np.where(r["success"][:t, w], 0.0, 1.0).astype(np.float32),  # time-limit ends bootstrap
+            "dones": np.asarray(r["dones"][:t, w], bool),
+            "reset_pose": np.tile(np.asarray(r["reset_pose"][w], np.float32), (t, 1)),
+        })
+        succ.append(bool(r["success"][e, w]))
+    return eps, succ
+
+
 def collect_demos(
     config: EnvConfig,
     num_episodes: int | None = None,
     seed: int = 0,
     num_worlds: int = 8,
     noise: float = 0.05,
-    max_env_steps: int | None = None,
+    max_rounds: int = 20,
     progress: bool = True,
     batched: BatchedEnv | None = None,
+    rollout: Callable[[jax.Array], dict[str, Any]] | None = None,
 ) -> tuple[list[Episode], dict[str, Any]]:
     """Successful expert episodes (observations, actions, rewards, masks, dones, next_observations,
-    reset_pose; leaves with a leading time axis) and collection stats. `batched`: reuse a compiled env
-    (its worlds and config win over `num_worlds`/`config`)."""
+    reset_pose; leaves with a leading time axis) and collection stats.
+
+    Rounds of `expert_rollout` (one episode per world, all on the device, one call per round) until
+    `num_episodes` have succeeded; the first successes in (round, world) order are kept. `batched`: reuse
+    a built env (its worlds and config win over `num_worlds`/`config`); `rollout`: an already compiled
+    `key -> expert_rollout(batched, key, noise)` (the trainer's, compiled in the background)."""
     rec = get_task(config.task)
     n_eps = rec.params.num_demos if num_episodes is None else num_episodes
     if not isinstance(n_eps, int) or n_eps < 1:
         raise ValueError(f"num_episodes={num_episodes!r} is invalid; allowed: a positive integer")
-    be = batched if batched is not None else BatchedEnv(make_env(config, num_worlds))
-    num_worlds = be.num_worlds
-    expert = jax.jit(jax.vmap(lambda info, k: rec.expert(info, k, noise)))
-    key = jax.random.PRNGKey(seed)
-    key, k0 = jax.random.split(key)
-    s = be.reset(k0)
-    cur: list[dict[str, list]] = [_new_ep(s, w) for w in range(num_worlds)]
+    if rollout is None:
+        be = batched if batched is not None else BatchedEnv(make_env(config, num_worlds))
+        num_worlds = be.num_worlds
+        rollout = jax.jit(lambda k: expert_rollout(be, k, noise))
     done_eps: list[Episode] = []
-    attempts = successes = 0
-    limit = max_env_steps or 20 * n_eps * rec.params.max_episode_steps
+    attempts = successes = steps = rounds = 0
     bar = _bar(n_eps, progress, "demos")
-    steps = 0
-    while len(done_eps) < n_eps and steps < limit:
-        key, ka, ks = jax.random.split(key, 3)
-        a = expert(s.info, jax.random.split(ka, num_worlds))
-        s = be.step(s, a, ks)
-        steps += 1
-        host = jax.device_get({"obs": s.obs, "r": s.reward, "d": s.done, "fresh": s.info["reset_step"],
-                               "succ": s.metrics["success"], "trunc": s.info["truncation"]})
-        a = np.asarray(a)
-        for w in range(num_worlds):
-            if host["fresh"][w] > 0:  # this world was reset in this step: a new episode starts here
-                cur[w] = _new_ep_host(host["obs"], w, np.asarray(s.info["reset_pose"][w]))
-                continue
-            ep = cur[w]
-            ep["actions"].append(a[w])
-            ep["rewards"].append(float(host["r"][w]))
-            ep["dones"].append(bool(host["d"][w] > 0))
-            ep["masks"].append(0.0 if host["succ"][w] > 0 else 1.0)  # time-limit ends keep bootstrapping
-            ep["frames"].append({k: np.asarray(v[w]) for k, v in host["obs"].items()})
-            if host["d"][w] > 0:
-                attempts += 1
-                if host["succ"][w] > 0 and len(done_eps) < n_eps:
-                    successes += 1
-                    done_eps.append(_finish(ep))
-                    bar.update(1)
-                elif host["succ"][w] > 0:
-                    successes += 1
+    while len(done_eps) < n_eps and rounds < max_rounds:
+        eps, succ = rollout_episodes(rollout(jax.random.fold_in(jax.random.PRNGKey(seed), rounds)))
+        rounds += 1
+        attempts += len(eps)
+        successes += sum(succ)
+        steps += max(len(e["actions"]) for e in eps)
+        keep = [e for e, ok in zip(eps, succ, strict=True) if ok][: n_eps - len(done_eps)]
+        done_eps += keep
+        bar.update(len(keep))
     bar.close()
     if len(done_eps) < n_eps:
-        raise RuntimeError(f"expert produced {len(done_eps)} of {n_eps} successful demos in {steps} steps")
-    stats = {"attempts": attempts, "successes": successes, "env_steps": steps, "num_worlds": num_worlds}
+        raise RuntimeError(f"expert produced {len(done_eps)} of {n_eps} successful demos in {rounds} rounds "
+                           f"of {len(eps)} episodes")
+    stats = {"attempts": attempts, "successes": successes, "env_steps": steps, "rounds": rounds,
+             "num_worlds": len(eps)}
     return done_eps, stats
-
-
-def _new_ep(s, w: int) -> dict[str, list]:
-    host = jax.device_get(s.obs)
-    return _new_ep_host(host, w, np.asarray(s.info["reset_pose"][w]))
-
-
-def _new_ep_host(obs: dict, w: int, reset_pose: np.ndarray) -> dict[str, Any]:
-    return {"frames": [{k: np.asarray(v[w]) for k, v in obs.items()}], "actions": [], "rewards": [],
-            "masks": [], "dones": [], "reset_pose": reset_pose}
-
-
-def _finish(ep: dict[str, Any]) -> Episode:
-    frames = {k: np.stack([f[k] for f in ep["frames"]]) for k in ep["frames"][0]}
-    t = len(ep["actions"])
-    return {
-        "observations": {k: v[:-1] for k, v in frames.items()},
-        "next_observations": {k: v[1:] for k, v in frames.items()},
-        "actions": np.stack(ep["actions"]).astype(np.float32),
-        "rewards": np.asarray(ep["rewards"], np.float32),
-        "masks": np.asarray(ep["masks"], np.float32),
-        "dones": np.asarray(ep["dones"], bool),
-        "reset_pose": np.tile(np.asarray(ep["reset_pose"], np.float32), (t, 1)),
-    }
 
 
 def save_demos(path: str | os.PathLike, episodes: list[Episode], meta: dict[str, Any]) -> Path:

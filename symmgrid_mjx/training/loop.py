@@ -16,8 +16,9 @@ changes: env state, agent, online and demo buffers, RNG, counters) and the pure 
   `while_loop` that stops once every world's episode has ended.
 
 `Trainer` jits these once each, sharding the seed axis over local devices with `shard_map` when
-`num_devices` > 1; `run` compiles `collect` and `train` ahead of time in a background thread
-(`Trainer.precompile`), overlapping demo collection and the first evaluation. The host loop (`run`)
+`num_devices` > 1, plus the demo rollout (`envs.demos.expert_rollout` on the eval env: one expert
+episode per world per call); `run` compiles all four ahead of time in background threads, in the order
+it needs them (`Trainer.precompile`), so their compiles overlap each other. The host loop (`run`)
 does demos, evaluation scheduling, logging (JSONL, one row per seed, written per line; CSV at each
 eval), learning-curve PNGs, eval GIFs and orbax checkpoints, `--resume`.
 """
@@ -44,6 +45,7 @@ from symmgrid_mjx import policy as pol
 from symmgrid_mjx.agents import rlpd
 from symmgrid_mjx.buffer import replay
 from symmgrid_mjx.envs import BatchedEnv, EnvConfig, get_task, make_env
+from symmgrid_mjx.envs import demos as dm
 from symmgrid_mjx.symmetry import SymmetryConfig, TransitionLayout
 from symmgrid_mjx.training import checkpoint as ckpt
 from symmgrid_mjx.training import metrics as mt
@@ -298,21 +300,25 @@ class Trainer:
                              donate_argnums=0)
         self.evaluate = jax.jit(counted("eval", shard(lambda ag, k: eval_round(setup, ag, k), (seeds,) * 3)))
         self.insert_demos = partial(replay.insert_episodes, setup.demo_spec)
-        self._compiled: dict[Any, Any] = {}  # "eval" / learn -> future of the AOT-compiled eval / collect / train
+        # Demos: one expert episode per eval-env world per call (one device; sharded envs collect on a fresh one).
+        self.demo_rollout = None if len(self.devices) > 1 else jax.jit(
+            counted("demos", lambda k: dm.expert_rollout(setup.eval_batched, k)))
+        self._compiled: dict[Any, Any] = {}  # "demos" / "eval" / learn -> future of the AOT-compiled program
 
     def precompile(self, ts: TrainState) -> None:
-        """Trace `evaluate`, `collect` and `train` for `ts`'s shapes now and compile them in background
-        threads (evaluation first: the run starts with one), so their XLA compiles overlap each other,
-        demo collection and the start of the run. Idempotent."""
+        """Trace the demo rollout, `evaluate`, `collect` and `train` for `ts`'s shapes now and compile them
+        in background threads, in the order the run needs them (demos, then the first evaluation), so their
+        XLA compiles overlap each other and the start of the run. Idempotent."""
         if self._compiled:
             return
         from concurrent.futures import ThreadPoolExecutor
 
         keys = jax.random.split(jax.random.PRNGKey(0), self.setup.cfg.num_seeds)
-        # Tracing stays on this thread; dicts keep this order: eval, collect, train.
-        lowered = {"eval": self.evaluate.lower(ts.agent, keys), False: self.collect.lower(ts),
-                   True: self.train.lower(ts)}
-        workers = 3 if (os.cpu_count() or 1) >= 8 else 2
+        # Tracing stays on this thread; dicts keep this order: demos, eval, collect, train.
+        lowered = {"demos": self.demo_rollout.lower(jax.random.PRNGKey(0))} if self.demo_rollout else {}
+        lowered.update({"eval": self.evaluate.lower(ts.agent, keys), False: self.collect.lower(ts),
+                        True: self.train.lower(ts)})
+        workers = len(lowered) if (os.cpu_count() or 1) >= 8 else 2
         pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="xla-compile")
         self._compiled = {k: pool.submit(lo.compile) for k, lo in lowered.items()}
         pool.shutdown(wait=False)
@@ -322,6 +328,12 @@ class Trainer:
         if learn in self._compiled:
             return self._compiled[learn].result()(ts)
         return (self.train if learn else self.collect)(ts)
+
+    def demo_call(self, key: jax.Array) -> dict[str, Any]:
+        """One `expert_rollout` on the eval env; the precompiled executable when there is one."""
+        if "demos" in self._compiled:
+            return self._compiled["demos"].result()(key)
+        return self.demo_rollout(key)
 
     def eval_call(self, agents: rlpd.RLPDAgent, keys: jax.Array):
         """One `eval_round`; the precompiled executable when there is one."""
@@ -441,13 +453,19 @@ def _write_eval_gif(run_dir: Path, frames: dict[str, Any], cameras: tuple[str, .
     media.write_gif(run_dir / "eval.gif", clip, fps=10)
 
 
-def _demos(setup: Setup, run_dir: Path, seed: int, progress: bool) -> list[dict[str, Any]]:
-    from symmgrid_mjx.envs import demos as dm
-
+def _demos(trainer: Trainer, run_dir: Path, seed: int, progress: bool) -> list[dict[str, Any]]:
     path = run_dir / "demos.npz"
     if path.is_file():
         eps, _ = dm.load_demos(path)
         return eps
+    setup = trainer.setup
+    cfg = setup.cfg
+    n_demos = cfg.num_demos or setup.env.params.num_demos
+    rollout = trainer.demo_call if trainer.demo_rollout is not None else None
+    eps, stats = dm.collect_demos(setup.env.config, n_demos, seed=seed + 10_000, num_worlds=cfg.num_worlds,
+                                  progress=progress, rollout=rollout)
+    dm.save_demos(path, eps, {"task": cfg.task, "image_size": cfg.image_size, **stats})
+    return eps
     cfg = setup.cfg
     n_demos = cfg.num_demos or setup.env.params.num_demos
     # The run's env renders num_seeds x num_worlds worlds at once; single-seed runs can reuse it.
@@ -509,7 +527,7 @@ def run(
         ts = ts.replace(**restored)
         wall_offset = float(meta["metadata"].get("wall_s", 0.0))
         log(f"resumed from step {int(ts.env_steps[0])} (buffers refill from scratch; see README)")
-    eps = _demos(setup, run_dir, cfg.seed, progress)
+    eps = _demos(trainer, run_dir, cfg.seed, progress)
     demo = trainer.insert_demos(_seed_slice(ts.demo, 0), eps)  # the same demos for every seed
     lap("demos_s")
     ts = ts.replace(demo=jax.tree.map(lambda x: jnp.broadcast_to(x, (cfg.num_seeds,) + x.shape), demo))

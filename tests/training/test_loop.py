@@ -37,7 +37,7 @@ def test_tiny_reach_run_beats_random_policy(tiny_run):
 
 def test_each_jitted_function_traced_once(tiny_run):
     _, summary, _, _ = tiny_run
-    assert summary["trace_counts"] == {"init": 1, "collect": 1, "train": 1, "eval": 1}
+    assert summary["trace_counts"] == {"init": 1, "demos": 1, "collect": 1, "train": 1, "eval": 1}
 
 
 def test_run_dir_contents(tiny_run):
@@ -87,7 +87,7 @@ def test_resume_continues_counters_and_rng_without_recompiling(tiny_run, tmp_pat
     assert summary["env_steps"] == cfg.env_steps + 16
     rows = [json.loads(line) for line in (resumed_dir / "metrics.jsonl").read_text().splitlines()]
     assert rows[-1]["env_steps"] == cfg.env_steps + 16  # every line parses: the torn one was dropped
-    assert summary["trace_counts"] == {"init": 1, "collect": 1, "train": 1, "eval": 1}  # nothing retraced
+    assert summary["trace_counts"] == {"init": 1, "demos": 1, "collect": 1, "train": 1, "eval": 1}  # nothing retraced
 
 
 def test_seeds_vmapped_together_equal_seeds_run_alone(tiny_run):
