@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The GPU benchmark suite as run on the offline GPU host (after `source .c2/install.sh`, see
 # ../shared/device/README.md). Results land in benchmarks/results/*_<tag>.json and are copied to $OUT.
-#   bash benchmarks/gpu_suite.sh [env|env_quick|profile_env|solo|breakdown|buffer|learner|learner_variants|profile|study|study1|study27|studypair ...]     (default: env buffer learner)
+#   bash benchmarks/gpu_suite.sh [env|env_quick|profile_env|warm|solo|breakdown|buffer|learner|learner_variants|profile|study|study1|study27|studypair ...]     (default: env buffer learner)
 set -uo pipefail
 export PYTHONUNBUFFERED=1  # no MUJOCO_GL: the GPU host lacks EGL libs for mujoco.Renderer (baseline renders then error out, recorded)
 TAG=$(nvidia-smi --query-gpu=name --format=csv,noheader | head -1 | grep -o 'H[0-9]\+' | tr 'A-Z' 'a-z')
@@ -32,8 +32,12 @@ for what in "$@"; do
     learner) timeout 150 python benchmarks/learner_throughput.py --device-tag "$TAG" --utd 8 \
            --modes scan,naive,sampling --calls 20 2>&1 | filt | tee "$OUT/learner.log"
          cp $R/learner_throughput_"$TAG".json "$OUT"/ ;;
-    learner_variants) timeout 240 python benchmarks/learner_throughput.py --device-tag "$TAG" --utd 8 \
+    warm) # builds Warp's kernels for the study's env (32 worlds, 64^2) so later runs find them cached
+         timeout 300 python benchmarks/env_throughput.py --worlds 32 --res 64 --steps 2 --baseline-steps 0 \
+           --skip-physics-only --device-tag warm > "$OUT/warm.log" 2>&1 ;;
+    learner_variants) timeout ${LEARNER_TIMEOUT:-240} python benchmarks/learner_throughput.py --device-tag "$TAG" --utd 8 \
            --modes scan --calls 20 --camera-batching ${CB:-per_camera} --conv-lowering ${LOW:-xla,stem_patches,patches} \
+           --trunks ${TRUNKS:-default} --resolutions ${RES:-128,64} \
            --out $R/learner_variants_"$TAG".json \
            2>&1 | filt | tee "$OUT/learner_variants.log"
          cp $R/learner_variants_"$TAG".json "$OUT"/ ;;
@@ -55,6 +59,7 @@ for what in "$@"; do
     solo)  # single-seed runs one after another, alone on the GPU: SOLO="27:0 1:0 27:1" (K:seed pairs)
          SOLO_ARGS=${SOLO_ARGS:---num-worlds 32 --updates-per-iter 16 --image-size 64 --env-steps 18432 --eval-every 2048}
          for KS in ${SOLO:-27:0 1:0}; do KV=${KS%:*}; SD=${KS#*:}; NAME=peg_insert_study_"$TAG"_1seed_K${KV}_seed$SD
+           rm -rf runs/solo_K${KV}_s$SD  # a run dir left by an earlier call on this machine would be refused
            timeout ${STUDY_TIMEOUT:-200} python benchmarks/peg_insert_study.py --device-tag "$TAG" --K-values $KV \
              --seeds 1 --seed $SD --out $R/$NAME.json --runs-dir runs/solo_K${KV}_s$SD $SOLO_ARGS > "$OUT/$NAME.log" 2>&1
            cp $R/$NAME.json "$OUT"/; cp runs/solo_K${KV}_s$SD/*/metrics.jsonl "$OUT/${NAME}_metrics.jsonl"

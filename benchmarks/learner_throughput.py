@@ -48,6 +48,13 @@ except ImportError as e:  # e.g. no cv2 on the host
 else:
     _BUFFER_ERR = None
 
+# Conv-trunk variants (AgentConfig overrides); "default" is the default encoder. "patch4": a 4x4/4 patchify
+# stem, then 3x3 convs with strides 2, 2, 1: the default's final map size (8x8 at 128^2) from a stem output
+# a quarter the size.
+TRUNKS: dict[str, dict[str, Any]] = {
+    "default": {},
+    "patch4": {"conv_kernel_sizes": (4, 3, 3, 3), "conv_strides": (4, 2, 2, 1)},
+}
 CAMERAS = ("wrist_1", "wrist_2")
 STATE_DIM, ACTION_DIM = 19, 6
 
@@ -204,7 +211,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--camera-batching", default="per_camera",
                    help="comma list of per_camera | stacked (cameras as one vmapped conv stack)")
     p.add_argument("--conv-lowering", default="xla",
-                   help="comma list of s2d_stem | stem_patches | patches | xla (how convs are lowered; same function)")
+                   help="comma list of pad_stem | s2d_stem | stem_patches | patches | xla (how convs are lowered; "
+                        "same function)")
+    p.add_argument("--trunks", default="default", help=f"comma list of conv-trunk variants: {', '.join(TRUNKS)}")
     p.add_argument("--K", type=int, default=27, help="grid size for the sampling rows")
     p.add_argument("--calls", type=int, default=None, help="timed scanned calls per row")
     p.add_argument("--modes", default=None,
@@ -214,6 +223,9 @@ def main(argv: list[str] | None = None) -> int:
                         "sampling (K x K buffer sampling inside the call)")
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
+    bad = [t for t in a.trunks.split(",") if t not in TRUNKS]
+    if bad:
+        p.error(f"--trunks {','.join(bad)} unknown; allowed: {', '.join(TRUNKS)}")
     tag = a.device_tag or device_tag()
     quick_cpu = a.quick
     calls = a.calls or (1 if quick_cpu else 50)
@@ -230,11 +242,13 @@ def main(argv: list[str] | None = None) -> int:
           flush=True)
     for res in (int(r) for r in a.resolutions.split(",")):
         batches = random_batches(a.utd, a.batch, res)
-        variants = [(d, c, lw) for d in a.dtypes.split(",") for c in a.camera_batching.split(",")
-                    for lw in a.conv_lowering.split(",")]
-        for dtype, cb, low in variants:
+        variants = [(d, c, lw, tr) for d in a.dtypes.split(",") for tr in a.trunks.split(",")
+                    for c in a.camera_batching.split(",") for lw in a.conv_lowering.split(",")]
+        for dtype, cb, low, trunk in variants:
             base = {"batch": a.batch, "cameras": len(CAMERAS), "resolution": res, "dtype": dtype,
-                    "num_critics": 10, "encoder": "conv", "utd": a.utd, "camera_batching": cb, "conv_lowering": low}
+                    "num_critics": 10, "encoder": "conv", "trunk": trunk,
+                    "trunk_overrides": {k: list(v) for k, v in TRUNKS[trunk].items()}, "utd": a.utd,
+                    "camera_batching": cb, "conv_lowering": low}
             best: dict[str, float] = {}
             for mode in modes:
                 if (mode == "sampling" and not sampling) or (quick_cpu and not a.modes and dtype != "float32"
@@ -243,7 +257,7 @@ def main(argv: list[str] | None = None) -> int:
                 # sampling rows reuse the faster of scan / unrolled measured just before
                 faster_unrolled = best.get("unrolled", 0.0) > best.get("scan", 0.0)
                 unroll = mode == "unrolled" or (mode == "sampling" and faster_unrolled)
-                agent = make_agent(res, dtype, a.utd, unroll, camera_batching=cb, conv_lowering=low)
+                agent = make_agent(res, dtype, a.utd, unroll, camera_batching=cb, conv_lowering=low, **TRUNKS[trunk])
                 k = a.K if mode == "sampling" else None
                 if mode == "sampling":
                     m = bench_scan_sampling(agent, res, a.batch, a.utd, a.K, calls, warmup, worlds, lane)
@@ -255,7 +269,7 @@ def main(argv: list[str] | None = None) -> int:
                 r = {**base, "mode": mode, "update_loop": "unroll" if unroll else "scan", "K": k,
                      "sampling_included": k is not None, **m}
                 rows.append(r)
-                print(f"  {res:>3}^2 {dtype:<8} {cb:<10} {low:<12} {mode:<5} K={k!s:<4} "
+                print(f"  {res:>3}^2 {dtype:<8} {trunk:<8} {cb:<10} {low:<12} {mode:<5} K={k!s:<4} "
                       f"{r['updates_per_s']:9.2f} critic upd/s"
                       f"  (compile {r['compile_s']:.1f} s, timed {r['timed_s']:.2f} s)", flush=True)
                 _write(rows)  # after every row: a run cut short keeps what it measured

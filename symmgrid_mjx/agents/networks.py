@@ -46,6 +46,9 @@ class NetworkConfig:
     encoder: str = "conv"  # "conv" (compact, trained from scratch) | "resnet10"
     conv_features: tuple[int, ...] = (32, 32, 32, 32)
     conv_strides: tuple[int, ...] = (2, 2, 2, 2)
+    # Square kernel size per conv layer: one value for every layer, or one per layer. E.g. a patchify stem,
+    # (4, 3, 3, 3) with strides (4, 2, 2, 1): the same 8x8 map at 128^2 from a quarter of the stem's pixels.
+    conv_kernel_sizes: tuple[int, ...] = (3,)
     resnet_width: int = 64
     freeze_trunk: bool = False  # stop gradients below the spatial embeddings (SERL freezes its ResNet)
     num_spatial_blocks: int = 8
@@ -245,20 +248,22 @@ def _conv(lowering: str, features: int, kernel_size: tuple[int, int], strides: t
 
 
 class ConvTrunk(nn.Module):
-    """Compact from-scratch encoder: 3x3 convs (stride 2 by default) with ReLU."""
+    """Compact from-scratch encoder: convs (3x3, stride 2 by default) with ReLU."""
 
     features: tuple[int, ...]
     strides: tuple[int, ...]
     dtype: Any = jnp.float32
     lowering: str = "xla"
+    kernel_sizes: tuple[int, ...] = (3,)  # one for every layer, or one per layer
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        for i, (f, s) in enumerate(zip(self.features, self.strides, strict=True)):
+        ks = self.kernel_sizes * len(self.features) if len(self.kernel_sizes) == 1 else self.kernel_sizes
+        for i, (f, s, k) in enumerate(zip(self.features, self.strides, ks, strict=True)):
             low = {"patches": "patches", "stem_patches": "patches" if i == 0 else "xla",
                    "s2d_stem": "s2d" if i == 0 else "xla", "pad_stem": "pad" if i == 0 else "xla",
                    }.get(self.lowering, "xla")
-            x = _conv(low, f, (3, 3), (s, s), padding="SAME", dtype=self.dtype, name=f"conv{i}")(x)
+            x = _conv(low, f, (k, k), (s, s), padding="SAME", dtype=self.dtype, name=f"conv{i}")(x)
             x = nn.relu(x)
         return x
 
@@ -311,7 +316,8 @@ class PixelEncoder(nn.Module):
         cfg, dt = self.cfg, self.cfg.dtype
         x = images.astype(dt) / jnp.asarray(255.0, dt)
         if cfg.encoder == "conv":
-            x = ConvTrunk(cfg.conv_features, cfg.conv_strides, dt, cfg.conv_lowering, name="trunk")(x)
+            x = ConvTrunk(cfg.conv_features, cfg.conv_strides, dt, cfg.conv_lowering, cfg.conv_kernel_sizes,
+                          name="trunk")(x)
         else:
             x = ResNet10Trunk(cfg.resnet_width, dt, cfg.conv_lowering, name="trunk")(x)
         if cfg.freeze_trunk:

@@ -46,6 +46,7 @@ class AgentConfig:
     encoder: str = "conv"
     conv_features: tuple[int, ...] = (32, 32, 32, 32)
     conv_strides: tuple[int, ...] = (2, 2, 2, 2)
+    conv_kernel_sizes: tuple[int, ...] = (3,)  # see NetworkConfig
     resnet_width: int = 64
     freeze_trunk: bool = False
     num_spatial_blocks: int = 8
@@ -78,7 +79,7 @@ class AgentConfig:
     update_loop: str = "auto"
 
     def __post_init__(self) -> None:
-        for name in ("image_keys", "conv_features", "conv_strides", "hidden_dims"):
+        for name in ("image_keys", "conv_features", "conv_strides", "conv_kernel_sizes", "hidden_dims"):
             object.__setattr__(self, name, tuple(getattr(self, name)))
 
         def check(name: str, ok: bool, allowed: str) -> None:
@@ -97,6 +98,9 @@ class AgentConfig:
               "one or more ints >= 1")
         check("conv_strides", len(self.conv_strides) == len(self.conv_features)
               and all(s >= 1 for s in self.conv_strides), "ints >= 1, as many as conv_features")
+        check("conv_kernel_sizes", len(self.conv_kernel_sizes) in (1, len(self.conv_features))
+              and all(isinstance(k, int) and k >= 1 for k in self.conv_kernel_sizes),
+              "ints >= 1: one for every layer, or as many as conv_features")
         check("resnet_width", self.resnet_width >= 4 and self.resnet_width % 4 == 0,
               "multiple of 4 (GroupNorm with 4 groups)")
         check("num_spatial_blocks", self.num_spatial_blocks >= 1, "int >= 1")

@@ -305,22 +305,36 @@ class Trainer:
             counted("demos", lambda k: dm.expert_rollout(setup.eval_batched, k)))
         self._compiled: dict[Any, Any] = {}  # "demos" / "eval" / learn -> future of the AOT-compiled program
 
-    def precompile(self, ts: TrainState) -> None:
-        """Trace the demo rollout, `evaluate`, `collect` and `train` for `ts`'s shapes now and compile them
-        in background threads, in the order the run needs them (demos, then the first evaluation), so their
-        XLA compiles overlap each other and the start of the run. Idempotent."""
+    def precompile(self, ts: TrainState | None = None) -> None:
+        """Trace `init`, the demo rollout, `evaluate`, `collect` and `train` now and compile them ahead of
+        time in background threads, each as soon as it is traced, so the compiles overlap each other and the
+        start of the run. Without `ts`, the others are traced against `init`'s abstract output, so nothing
+        waits for `init` to compile or run (one device; with a sharded seed axis pass the real state).
+        On many cores the slowest compile (`train`) goes first; on few, the order the run needs them.
+        Idempotent."""
         if self._compiled:
             return
         from concurrent.futures import ThreadPoolExecutor
 
+        many = (os.cpu_count() or 1) >= 8
+        pool = ThreadPoolExecutor(max_workers=6 if many else 2, thread_name_prefix="xla-compile")
         keys = jax.random.split(jax.random.PRNGKey(0), self.setup.cfg.num_seeds)
-        # Tracing stays on this thread; dicts keep this order: demos, eval, collect, train.
-        lowered = {"demos": self.demo_rollout.lower(jax.random.PRNGKey(0))} if self.demo_rollout else {}
-        lowered.update({"eval": self.evaluate.lower(ts.agent, keys), False: self.collect.lower(ts),
-                        True: self.train.lower(ts)})
-        workers = len(lowered) if (os.cpu_count() or 1) >= 8 else 2
-        pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="xla-compile")
-        self._compiled = {k: pool.submit(lo.compile) for k, lo in lowered.items()}
+        if ts is None:
+            if len(self.devices) > 1:
+                raise ValueError("precompile() needs the real TrainState when the seed axis is sharded")
+            lo = self.init.lower(self._seeds())
+            self._compiled["init"] = pool.submit(lo.compile)
+            ts = lo.out_info
+        lowerers = {  # tracing stays on this thread
+            "demos": (lambda: self.demo_rollout.lower(jax.random.PRNGKey(0))) if self.demo_rollout else None,
+            "eval": lambda: self.evaluate.lower(ts.agent, keys),
+            False: lambda: self.collect.lower(ts),
+            True: lambda: self.train.lower(ts),
+        }
+        order = (True, False, "demos", "eval") if many else ("demos", "eval", False, True)
+        for k in order:
+            if lowerers[k] is not None:
+                self._compiled[k] = pool.submit(lowerers[k]().compile)
         pool.shutdown(wait=False)
 
     def step(self, ts: TrainState, learn: bool) -> tuple[TrainState, dict[str, Any]]:
@@ -341,9 +355,15 @@ class Trainer:
             return self._compiled["eval"].result()(agents, keys)
         return self.evaluate(agents, keys)
 
-    def initial_state(self) -> TrainState:
+    def _seeds(self) -> jax.Array:
         cfg = self.setup.cfg
-        return self.init(jnp.arange(cfg.seed, cfg.seed + cfg.num_seeds))
+        return jnp.arange(cfg.seed, cfg.seed + cfg.num_seeds)
+
+    def initial_state(self) -> TrainState:
+        """`init` for the config's seeds; the precompiled executable when there is one."""
+        if "init" in self._compiled:
+            return self._compiled["init"].result()(self._seeds())
+        return self.init(self._seeds())
 
 
 # ----------------------------------------------------------------------------------------------
@@ -512,11 +532,15 @@ def run(
         startup[name] = time.perf_counter() - t_start - sum(startup.values())
 
     lap("setup_s")
+    if len(trainer.devices) == 1:
+        trainer.precompile()  # traced against init's abstract output: every compile starts now
+        lap("trace_s")
     ts = trainer.initial_state()
     jax.block_until_ready(ts.env_steps)
     lap("init_s")
-    trainer.precompile(ts)
-    lap("trace_s")
+    if len(trainer.devices) > 1:
+        trainer.precompile(ts)
+        lap("trace_s")
     spec = _policy_spec(setup, jax.device_get(ts.env.obs))  # leading axis: worlds
     wall_offset = 0.0
     if resume:

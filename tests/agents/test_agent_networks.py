@@ -180,3 +180,26 @@ def test_conv_lowerings_are_the_same_encoder(encoder: str, size: int, strides: t
         np.testing.assert_allclose(got, want, atol=2e-5)
         for a, b in zip(jax.tree.leaves(g_want), jax.tree.leaves(g_got), strict=True):
             np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-4 * float(np.abs(a).max()) + 1e-6)
+
+
+def test_patchify_stem_keeps_the_map_size_and_its_lowerings_agree() -> None:
+    """conv_kernel_sizes (4, 3, 3, 3) with strides (4, 2, 2, 1): the default trunk's final map size from a
+    4x4/4 patch stem (checked through the spatial-embedding kernel's shape); `stem_patches` lowers that
+    stem to one matmul over 4x4 patches and gives the same embedding."""
+    import dataclasses
+
+    r = np.random.default_rng(2)
+    obs = {"wrist_1": r.integers(0, 256, (2, 32, 32, 3), dtype=np.uint8), "state": r.normal(size=(2, 19))}
+    base = nets.NetworkConfig(image_keys=("wrist_1",), conv_features=(8, 8, 8, 8), bottleneck_dim=16,
+                              proprio_latent_dim=8)
+    patch = dataclasses.replace(base, conv_kernel_sizes=(4, 3, 3, 3), conv_strides=(4, 2, 2, 1))
+    spatial = lambda cfg: jax.eval_shape(  # noqa: E731
+        nets.ObservationEncoder(cfg).init, jax.random.PRNGKey(0), obs)["params"]["image_wrist_1"]["spatial"]
+    assert spatial(patch)["kernel"].shape == spatial(base)["kernel"].shape == (2, 2, 8, 8)
+    trunk = jax.eval_shape(nets.ObservationEncoder(patch).init, jax.random.PRNGKey(0), obs)
+    assert trunk["params"]["image_wrist_1"]["trunk"]["conv0"]["kernel"].shape == (4, 4, 3, 8)
+    params = nets.ObservationEncoder(patch).init(jax.random.PRNGKey(0), obs)
+    want = nets.encode(patch, params, obs)
+    for low in ("stem_patches", "patches"):
+        got = nets.encode(dataclasses.replace(patch, conv_lowering=low), params, obs)
+        np.testing.assert_allclose(got, want, atol=2e-5)

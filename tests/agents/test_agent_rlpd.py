@@ -150,6 +150,7 @@ def test_bf16_compute_keeps_fp32_params_and_close_outputs() -> None:
         ("camera_batching", "fused", "stacked | per_camera"),
         ("conv_lowering", "fft", "pad_stem | s2d_stem | stem_patches | patches | xla"),
         ("conv_strides", (2,), "as many as conv_features"),
+        ("conv_kernel_sizes", (3, 3), "one for every layer, or as many as conv_features"),
     ],
 )
 def test_bad_config_one_line_error(field: str, value: object, allowed: str) -> None:
