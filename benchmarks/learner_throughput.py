@@ -38,6 +38,7 @@ import numpy as np  # noqa: E402
 from _common import atomic_write_json  # noqa: E402
 
 from symmgrid_mjx.agents import AgentConfig, RLPDAgent, update, update_actor, update_critic  # noqa: E402
+from symmgrid_mjx.agents import networks as nets  # noqa: E402
 
 try:  # another engineer's module; optional here
     from symmgrid_mjx import buffer as _buffer
@@ -48,13 +49,7 @@ except ImportError as e:  # e.g. no cv2 on the host
 else:
     _BUFFER_ERR = None
 
-# Conv-trunk variants (AgentConfig overrides); "default" is the default encoder. "patch4": a 4x4/4 patchify
-# stem, then 3x3 convs with strides 2, 2, 1: the default's final map size (8x8 at 128^2) from a stem output
-# a quarter the size.
-TRUNKS: dict[str, dict[str, Any]] = {
-    "default": {},
-    "patch4": {"conv_kernel_sizes": (4, 3, 3, 3), "conv_strides": (4, 2, 2, 1)},
-}
+TRUNKS = nets.CONV_TRUNKS  # conv-trunk variants (AgentConfig overrides); "default" is the default encoder
 CAMERAS = ("wrist_1", "wrist_2")
 STATE_DIM, ACTION_DIM = 19, 6
 

@@ -33,6 +33,13 @@ ENCODERS = ("conv", "resnet10")
 CAMERA_BATCHING = ("stacked", "per_camera")
 CONV_LOWERINGS = ("pad_stem", "s2d_stem", "stem_patches", "patches", "xla")
 COMPUTE_DTYPES = ("float32", "bfloat16")
+# Named variants of the compact conv trunk: NetworkConfig / AgentConfig field overrides ("default": none).
+# "patch4": a 4x4/4 patchify stem, then 3x3 convs with strides 2, 2, 1: the default's final map size (8x8
+# at 128^2) from a stem output a quarter the size.
+CONV_TRUNKS: dict[str, dict[str, tuple[int, ...]]] = {
+    "default": {},
+    "patch4": {"conv_kernel_sizes": (4, 3, 3, 3), "conv_strides": (4, 2, 2, 1)},
+}
 _IMAGENET_MEAN = (0.485, 0.456, 0.406)
 _IMAGENET_STD = (0.229, 0.224, 0.225)
 

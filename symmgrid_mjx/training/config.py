@@ -27,6 +27,7 @@ OUT_OF_BOX = ("keep", "resample")  # the buffer's "mask" needs masked losses, wh
 CAPACITY_UNITS = ("real", "virtual")
 CONV_LOWERINGS = (  # = agents.networks.CONV_LOWERINGS (not imported: no jax here)
     "patches", "stem_patches", "s2d_stem", "pad_stem", "xla")
+CONV_TRUNKS = ("default", "patch4")  # = the names of agents.networks.CONV_TRUNKS
 
 
 def auto_conv_lowering(num_seeds: int) -> str:
@@ -66,6 +67,7 @@ class TrainConfig:
     iters_per_call: int = 8
     checkpoint_every: int = 16384
     encoder: str = "conv"
+    conv_trunk: str = "default"  # a named variant of the conv encoder's trunk (agents.networks.CONV_TRUNKS)
     compute_dtype: str = "float32"
     conv_lowering: str = "auto"  # how encoder convs are lowered (same function; see agents/networks.py)
     state_only: bool = False
@@ -87,6 +89,8 @@ class TrainConfig:
             raise bad("out_of_box", ", ".join(OUT_OF_BOX))
         if self.conv_lowering not in ("auto", *CONV_LOWERINGS):
             raise bad("conv_lowering", ", ".join(("auto", *CONV_LOWERINGS)))
+        if self.conv_trunk not in CONV_TRUNKS:
+            raise bad("conv_trunk", ", ".join(CONV_TRUNKS))
         if self.capacity_unit not in CAPACITY_UNITS:
             raise bad("capacity_unit", ", ".join(CAPACITY_UNITS))
         if self.profile not in ("auto", "gpu", "cpu", "none"):
@@ -155,6 +159,8 @@ def add_train_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--capacity-unit", choices=CAPACITY_UNITS, default=None,
                    help="online capacity counted in real transitions or virtual entries (x K^2, as the paper)")
     p.add_argument("--encoder", choices=("conv", "resnet10"), default=None)
+    p.add_argument("--conv-trunk", choices=CONV_TRUNKS, default=None,
+                   help="conv encoder trunk: default (3x3 convs, stride 2) or patch4 (a 4x4/4 patchify stem)")
     p.add_argument("--compute-dtype", choices=("float32", "bfloat16"), default=None)
     p.add_argument("--conv-lowering", choices=("auto", *CONV_LOWERINGS), default=None,
                    help="how encoder convs become XLA ops (same function); auto (default): xla for one seed, "

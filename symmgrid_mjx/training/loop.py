@@ -42,6 +42,7 @@ import numpy as np
 from flax import struct
 
 from symmgrid_mjx import policy as pol
+from symmgrid_mjx.agents import networks as nets
 from symmgrid_mjx.agents import rlpd
 from symmgrid_mjx.buffer import replay
 from symmgrid_mjx.envs import BatchedEnv, EnvConfig, get_task, make_env
@@ -125,6 +126,7 @@ def make_setup(cfg: TrainConfig) -> Setup:
     agent_cfg = rlpd.AgentConfig(
         action_dim=params.action_dim, image_keys=tuple(cameras), encoder=cfg.encoder,
         compute_dtype=cfg.compute_dtype, critic_actor_ratio=cfg.critic_actor_ratio, conv_lowering=cfg.conv_lowering,
+        **nets.CONV_TRUNKS[cfg.conv_trunk],
     )
     return Setup(cfg, env, batched, online, demo, agent_cfg, tuple(cameras), per_dev, eval_batched, eval_worlds)
 
