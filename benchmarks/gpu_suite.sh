@@ -56,13 +56,14 @@ for what in "$@"; do
          for KV in 1 27; do cp $R/peg_insert_study_"$TAG"_K$KV.json $R/peg_insert_study_"$TAG"_K${KV}_curves.png "$OUT"/
            for k in runs/study_K$KV/*/; do cp "$k/metrics.jsonl" "$OUT/metrics_K${KV}_$(basename "$k").jsonl"; done; done
          tail -n 5 "$OUT"/study_K*.log ;;
-    solo)  # single-seed runs one after another, alone on the GPU: SOLO="27:0 1:0 27:1" (K:seed pairs)
+    solo)  # single-seed runs one after another, alone on the GPU: SOLO="27:0 1:0 27:1" (K:seed pairs);
+           # SOLO_TAG="_patch4" SOLO_ARGS="... --conv-trunk patch4" keeps a variant's files apart
          SOLO_ARGS=${SOLO_ARGS:---num-worlds 32 --updates-per-iter 16 --image-size 64 --env-steps 18432 --eval-every 2048}
-         for KS in ${SOLO:-27:0 1:0}; do KV=${KS%:*}; SD=${KS#*:}; NAME=peg_insert_study_"$TAG"_1seed_K${KV}_seed$SD
-           rm -rf runs/solo_K${KV}_s$SD  # a run dir left by an earlier call on this machine would be refused
+         for KS in ${SOLO:-27:0 1:0}; do KV=${KS%:*}; SD=${KS#*:}; NAME=peg_insert_study_"$TAG"_1seed_K${KV}_seed$SD${SOLO_TAG:-}
+           RD=runs/solo_K${KV}_s$SD${SOLO_TAG:-}; rm -rf $RD  # a run dir left by an earlier call on this machine would be refused
            timeout ${STUDY_TIMEOUT:-200} python benchmarks/peg_insert_study.py --device-tag "$TAG" --K-values $KV \
-             --seeds 1 --seed $SD --out $R/$NAME.json --runs-dir runs/solo_K${KV}_s$SD $SOLO_ARGS > "$OUT/$NAME.log" 2>&1
-           cp $R/$NAME.json "$OUT"/; cp runs/solo_K${KV}_s$SD/*/metrics.jsonl "$OUT/${NAME}_metrics.jsonl"
+             --seeds 1 --seed $SD --out $R/$NAME.json --runs-dir $RD $SOLO_ARGS > "$OUT/$NAME.log" 2>&1
+           cp $R/$NAME.json "$OUT"/; cp $RD/*/metrics.jsonl "$OUT/${NAME}_metrics.jsonl"
            grep -h "startup\|eval @" "$OUT/$NAME.log" | tail -12; done ;;
     study|study1|study27) KV=${what#study}; KV=${KV:-1,27}; NAME=peg_insert_study_"$TAG"_K${KV/,/_}
          timeout ${STUDY_TIMEOUT:-540} python benchmarks/peg_insert_study.py --device-tag "$TAG" --K-values "$KV" \
