@@ -16,9 +16,9 @@ changes: env state, agent, online and demo buffers, RNG, counters) and the pure 
   `while_loop` that stops once every world's episode has ended.
 
 `Trainer` jits these once each, sharding the seed axis over local devices with `shard_map` when
-`num_devices` > 1, plus the demo rollout (`envs.demos.expert_rollout` on the eval env: one expert
-episode per world per call); `run` compiles all four ahead of time in background threads, in the order
-it needs them (`Trainer.precompile`), so their compiles overlap each other. The host loop (`run`)
+`num_devices` > 1, plus `init` and the demo rollout (`envs.demos.expert_rollout` on the eval env: one
+expert episode per world per call); `run` traces all five first and compiles them ahead of time in
+parallel background threads (`Trainer.precompile`). The host loop (`run`)
 does demos, evaluation scheduling, logging (JSONL, one row per seed, written per line; CSV at each
 eval), learning-curve PNGs, eval GIFs and orbax checkpoints, `--resume`.
 """
@@ -486,14 +486,6 @@ def _demos(trainer: Trainer, run_dir: Path, seed: int, progress: bool) -> list[d
     rollout = trainer.demo_call if trainer.demo_rollout is not None else None
     eps, stats = dm.collect_demos(setup.env.config, n_demos, seed=seed + 10_000, num_worlds=cfg.num_worlds,
                                   progress=progress, rollout=rollout)
-    dm.save_demos(path, eps, {"task": cfg.task, "image_size": cfg.image_size, **stats})
-    return eps
-    cfg = setup.cfg
-    n_demos = cfg.num_demos or setup.env.params.num_demos
-    # The run's env renders num_seeds x num_worlds worlds at once; single-seed runs can reuse it.
-    batched = setup.batched if cfg.num_seeds == 1 else None
-    eps, stats = dm.collect_demos(setup.env.config, n_demos, seed=seed + 10_000, num_worlds=cfg.num_worlds,
-                                  progress=progress, batched=batched)
     dm.save_demos(path, eps, {"task": cfg.task, "image_size": cfg.image_size, **stats})
     return eps
 
