@@ -33,23 +33,28 @@ VERSION = 1
 Episode = dict[str, Any]
 
 
-def expert_rollout(batched: BatchedEnv, key: jax.Array, noise: float = 0.05) -> dict[str, Any]:
+def expert_rollout(
+    batched: BatchedEnv, key: jax.Array, noise: float = 0.05, record: int | None = None
+) -> dict[str, Any]:
     """Pure and jittable: one expert episode in every world of `batched`, from a fresh reset, on the device.
 
     A `while_loop` over at most `max_episode_steps` steps that stops once every world's episode has ended
     (the delayed auto-reset restarts a world after its end; those steps are never read). Returns, with
-    T = max_episode_steps and N worlds: `obs` {key: (T + 1, N, ...)} (index 0 the reset observation, t + 1
-    the one after step t), `actions` (T, N, A), `rewards`, `dones`, `success` (T, N), `ends` (N,) the
-    step index at which each world's episode ended, and `reset_pose` (N, 7)."""
+    T = max_episode_steps and N = `record` worlds (the first ones; default all): `obs` {key: (T + 1, N, ...)}
+    (index 0 the reset observation, t + 1 the one after step t), `actions` (T, N, A), `rewards`, `dones`,
+    `success` (T, N), `ends` (N,) the step index at which each world's episode ended, and `reset_pose`
+    (N, 7). All worlds are stepped; `record` only bounds the buffers (a big eval env at 128^2 would
+    otherwise hold GBs of frames)."""
     rec = get_task(batched.env.config.task)
-    horizon, n = rec.params.max_episode_steps, batched.num_worlds
+    horizon, n_all = rec.params.max_episode_steps, batched.num_worlds
+    n = n_all if record is None else max(1, min(int(record), n_all))
     k0, k_steps = jax.random.split(key)
     step_keys = jax.random.split(k_steps, (horizon, 2))
-    s0 = batched.reset_worlds(jax.random.split(k0, n))
+    s0 = batched.reset_worlds(jax.random.split(k0, n_all))
     expert = jax.vmap(lambda info, k: rec.expert(info, k, noise))
     a_dim = batched.env.action_size
     buf = {
-        "obs": {k: jnp.zeros((horizon + 1,) + v.shape, v.dtype).at[0].set(v) for k, v in s0.obs.items()},
+        "obs": {k: jnp.zeros((horizon + 1, n) + v.shape[1:], v.dtype).at[0].set(v[:n]) for k, v in s0.obs.items()},
         "actions": jnp.zeros((horizon, n, a_dim), jnp.float32),
         "rewards": jnp.zeros((horizon, n), jnp.float32),
         "dones": jnp.zeros((horizon, n), bool),
@@ -62,20 +67,20 @@ def expert_rollout(batched: BatchedEnv, key: jax.Array, noise: float = 0.05) -> 
 
     def body(carry):
         t, st, ended, ends, b = carry
-        a = expert(st.info, jax.random.split(step_keys[t, 0], n))
-        st = batched.step_worlds(st, a, jax.random.split(step_keys[t, 1], n))
-        done = st.done > 0
-        b = {"obs": {k: b["obs"][k].at[t + 1].set(v) for k, v in st.obs.items()},
-             "actions": b["actions"].at[t].set(a.astype(jnp.float32)),
-             "rewards": b["rewards"].at[t].set(st.reward.astype(jnp.float32)),
+        a = expert(st.info, jax.random.split(step_keys[t, 0], n_all))
+        st = batched.step_worlds(st, a, jax.random.split(step_keys[t, 1], n_all))
+        done = (st.done > 0)[:n]
+        b = {"obs": {k: b["obs"][k].at[t + 1].set(v[:n]) for k, v in st.obs.items()},
+             "actions": b["actions"].at[t].set(a[:n].astype(jnp.float32)),
+             "rewards": b["rewards"].at[t].set(st.reward[:n].astype(jnp.float32)),
              "dones": b["dones"].at[t].set(done),
-             "success": b["success"].at[t].set(st.metrics["success"] > 0)}
+             "success": b["success"].at[t].set(st.metrics["success"][:n] > 0)}
         ends = jnp.where(done & ~ended, t, ends)
         return t + 1, st, ended | done, ends, b
 
     init = (jnp.zeros((), jnp.int32), s0, jnp.zeros(n, bool), jnp.full(n, horizon - 1, jnp.int32), buf)
     _, _, _, ends, b = jax.lax.while_loop(cond, body, init)
-    return {**b, "ends": ends, "reset_pose": s0.info["reset_pose"]}
+    return {**b, "ends": ends, "reset_pose": s0.info["reset_pose"][:n]}
 
 
 def rollout_episodes(rollout: dict[str, Any]) -> tuple[list[Episode], list[bool]]:
@@ -122,7 +127,6 @@ def collect_demos(
         raise ValueError(f"num_episodes={num_episodes!r} is invalid; allowed: a positive integer")
     if rollout is None:
         be = batched if batched is not None else BatchedEnv(make_env(config, num_worlds))
-        num_worlds = be.num_worlds
         rollout = jax.jit(lambda k: expert_rollout(be, k, noise))
     done_eps: list[Episode] = []
     attempts = successes = steps = rounds = 0

@@ -303,8 +303,9 @@ class Trainer:
         self.evaluate = jax.jit(counted("eval", shard(lambda ag, k: eval_round(setup, ag, k), (seeds,) * 3)))
         self.insert_demos = partial(replay.insert_episodes, setup.demo_spec)
         # Demos: one expert episode per eval-env world per call (one device; sharded envs collect on a fresh one).
-        self.demo_rollout = None if len(self.devices) > 1 else jax.jit(
-            counted("demos", lambda k: dm.expert_rollout(setup.eval_batched, k)))
+        n_demos = setup.cfg.num_demos or setup.env.params.num_demos
+        self.demo_rollout = None if len(self.devices) > 1 else jax.jit(counted("demos", lambda k: dm.expert_rollout(
+            setup.eval_batched, k, record=2 * n_demos)))  # frames of 2x the demos needed: one round, bounded memory
         self._compiled: dict[Any, Any] = {}  # "demos" / "eval" / learn -> future of the AOT-compiled program
 
     def precompile(self, ts: TrainState | None = None) -> None:

@@ -12,7 +12,7 @@ from symmgrid_mjx.symmetry import SymmetryConfig, TransitionLayout
 
 @pytest.fixture(scope="module")
 def rollout(peg_batched):
-    return jax.jit(lambda k: dm.expert_rollout(peg_batched, k))
+    return jax.jit(lambda k: dm.expert_rollout(peg_batched, k, record=3))  # 3 of the 4 worlds recorded
 
 
 @pytest.fixture(scope="module")
@@ -23,31 +23,33 @@ def collected(peg_batched, rollout):
 
 def test_expert_rollout_is_the_env_stepped_by_hand(peg_batched, rollout):
     """The on-device rollout records exactly what stepping the batched env with the expert gives: frame
-    t + 1 is the observation after action t, from the same keys (no off-by-one in the buffers)."""
+    t + 1 is the observation after action t, from the same keys (no off-by-one in the buffers), for the
+    first `record` worlds."""
     from symmgrid_mjx.envs import get_task
 
-    key, n = jax.random.PRNGKey(5), peg_batched.num_worlds
+    key, n, m = jax.random.PRNGKey(5), peg_batched.num_worlds, 3
     r = jax.device_get(rollout(key))
+    assert r["obs"]["wrist_1"].shape[1] == r["actions"].shape[1] == r["ends"].shape[0] == m
     k0, k_steps = jax.random.split(key)
     step_keys = jax.random.split(k_steps, (get_task("peg_insert").params.max_episode_steps, 2))
     expert = jax.jit(jax.vmap(lambda info, k: get_task("peg_insert").expert(info, k, 0.05)))
     s = peg_batched.reset(k0)
-    np.testing.assert_array_equal(r["obs"]["wrist_1"][0], np.asarray(s.obs["wrist_1"]))
+    np.testing.assert_array_equal(r["obs"]["wrist_1"][0], np.asarray(s.obs["wrist_1"])[:m])
     for t in range(3):
         a = expert(s.info, jax.random.split(step_keys[t, 0], n))
-        np.testing.assert_allclose(r["actions"][t], np.asarray(a), atol=1e-5)
+        np.testing.assert_allclose(r["actions"][t], np.asarray(a)[:m], atol=1e-5)
         s = peg_batched.step(s, a, step_keys[t, 1])
-        np.testing.assert_allclose(r["obs"]["state"][t + 1], np.asarray(s.obs["state"]), atol=1e-4)
-        diff = np.abs(r["obs"]["wrist_2"][t + 1].astype(int) - np.asarray(s.obs["wrist_2"]).astype(int))
+        np.testing.assert_allclose(r["obs"]["state"][t + 1], np.asarray(s.obs["state"])[:m], atol=1e-4)
+        diff = np.abs(r["obs"]["wrist_2"][t + 1].astype(int) - np.asarray(s.obs["wrist_2"])[:m].astype(int))
         assert diff.mean() < 0.5, diff.mean()
     assert not np.array_equal(r["obs"]["wrist_2"][1], r["obs"]["wrist_2"][3])  # the frames do move
     ends = r["ends"]
-    assert np.all(r["dones"][ends, np.arange(n)]) and not np.any(r["dones"][np.arange(100)[:, None] < ends])
+    assert np.all(r["dones"][ends, np.arange(m)]) and not np.any(r["dones"][np.arange(100)[:, None] < ends])
 
 
 def test_demos_are_successful_consistent_episodes(collected):
     eps, stats = collected
-    assert len(eps) == 3 and stats["successes"] >= 3 and stats["attempts"] == 4 * stats["rounds"]
+    assert len(eps) == 3 and stats["successes"] >= 3 and stats["attempts"] == 3 * stats["rounds"]
     for ep in eps:
         t = len(ep["actions"])
         assert ep["observations"]["state"].shape == (t, 19) and ep["observations"]["wrist_1"].shape == (t, 32, 32, 3)
