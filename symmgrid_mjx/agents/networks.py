@@ -242,6 +242,11 @@ class PadConv(nn.Module):
         return y
 
 
+# The first layer's module under each `conv_lowering` (the compact trunk and the ResNet stem alike); the
+# compact trunk's other layers are "patches" under "patches" and "xla" otherwise.
+_STEM_LOWERING = {"patches": "patches", "stem_patches": "patches", "s2d_stem": "s2d", "pad_stem": "pad"}
+
+
 def _conv(lowering: str, features: int, kernel_size: tuple[int, int], strides: tuple[int, int],
           **kw: Any) -> nn.Module:
     """One conv layer's module: "patches" -> PatchConv, "s2d" -> S2DConv if the stride is 2 (else
@@ -267,9 +272,8 @@ class ConvTrunk(nn.Module):
     def __call__(self, x: jax.Array) -> jax.Array:
         ks = self.kernel_sizes * len(self.features) if len(self.kernel_sizes) == 1 else self.kernel_sizes
         for i, (f, s, k) in enumerate(zip(self.features, self.strides, ks, strict=True)):
-            low = {"patches": "patches", "stem_patches": "patches" if i == 0 else "xla",
-                   "s2d_stem": "s2d" if i == 0 else "xla", "pad_stem": "pad" if i == 0 else "xla",
-                   }.get(self.lowering, "xla")
+            low = _STEM_LOWERING.get(self.lowering, "xla") if i == 0 else (
+                "patches" if self.lowering == "patches" else "xla")
             x = _conv(low, f, (k, k), (s, s), padding="SAME", dtype=self.dtype, name=f"conv{i}")(x)
             x = nn.relu(x)
         return x
@@ -303,7 +307,7 @@ class ResNet10Trunk(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         x = (x - jnp.asarray(_IMAGENET_MEAN, x.dtype)) / jnp.asarray(_IMAGENET_STD, x.dtype)
-        low = {"xla": "xla", "s2d_stem": "s2d", "pad_stem": "pad"}.get(self.lowering, "patches")  # 7x7 stem only
+        low = _STEM_LOWERING.get(self.lowering, "xla")  # only the 7x7 stem is lowered
         x = _conv(low, self.width, (7, 7), (2, 2), padding=((3, 3), (3, 3)), use_bias=False,
                   dtype=self.dtype, name="conv_init")(x)
         x = nn.relu(nn.GroupNorm(num_groups=4, epsilon=1e-5, dtype=self.dtype, name="norm_init")(x))

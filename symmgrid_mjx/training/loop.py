@@ -303,18 +303,18 @@ class Trainer:
         self.evaluate = jax.jit(counted("eval", shard(lambda ag, k: eval_round(setup, ag, k), (seeds,) * 3)))
         self.insert_demos = partial(replay.insert_episodes, setup.demo_spec)
         # Demos: one expert episode per eval-env world per call (one device; sharded envs collect on a fresh one).
-        n_demos = setup.cfg.num_demos or setup.env.params.num_demos
+        self.num_demos = setup.cfg.num_demos or setup.env.params.num_demos
         self.demo_rollout = None if len(self.devices) > 1 else jax.jit(counted("demos", lambda k: dm.expert_rollout(
-            setup.eval_batched, k, record=2 * n_demos)))  # frames of 2x the demos needed: one round, bounded memory
+            setup.eval_batched, k, record=2 * self.num_demos)))  # 2x the demos needed: one round, bounded memory
         self._compiled: dict[Any, Any] = {}  # "demos" / "eval" / learn -> future of the AOT-compiled program
 
-    def precompile(self, ts: TrainState | None = None) -> None:
+    def precompile(self, ts: TrainState | None = None, demos: bool = True) -> None:
         """Trace `init`, the demo rollout, `evaluate`, `collect` and `train` now and compile them ahead of
         time in background threads, each as soon as it is traced, so the compiles overlap each other and the
         start of the run. Without `ts`, the others are traced against `init`'s abstract output, so nothing
         waits for `init` to compile or run (one device; with a sharded seed axis pass the real state).
         On many cores the slowest compile (`train`) goes first; on few, the order the run needs them.
-        Idempotent."""
+        `demos=False` (a run whose demo file exists) skips the demo rollout. Idempotent."""
         if self._compiled:
             return
         from concurrent.futures import ThreadPoolExecutor
@@ -329,7 +329,7 @@ class Trainer:
             self._compiled["init"] = pool.submit(lo.compile)
             ts = lo.out_info
         lowerers = {  # tracing stays on this thread
-            "demos": (lambda: self.demo_rollout.lower(jax.random.PRNGKey(0))) if self.demo_rollout else None,
+            "demos": (lambda: self.demo_rollout.lower(jax.random.PRNGKey(0))) if demos and self.demo_rollout else None,
             "eval": lambda: self.evaluate.lower(ts.agent, keys),
             False: lambda: self.collect.lower(ts),
             True: lambda: self.train.lower(ts),
@@ -483,9 +483,8 @@ def _demos(trainer: Trainer, run_dir: Path, seed: int, progress: bool) -> list[d
         return eps
     setup = trainer.setup
     cfg = setup.cfg
-    n_demos = cfg.num_demos or setup.env.params.num_demos
     rollout = trainer.demo_call if trainer.demo_rollout is not None else None
-    eps, stats = dm.collect_demos(setup.env.config, n_demos, seed=seed + 10_000, num_worlds=cfg.num_worlds,
+    eps, stats = dm.collect_demos(setup.env.config, trainer.num_demos, seed=seed + 10_000, num_worlds=cfg.num_worlds,
                                   progress=progress, rollout=rollout)
     dm.save_demos(path, eps, {"task": cfg.task, "image_size": cfg.image_size, **stats})
     return eps
@@ -527,14 +526,15 @@ def run(
         startup[name] = time.perf_counter() - t_start - sum(startup.values())
 
     lap("setup_s")
+    need_demos = not (run_dir / "demos.npz").is_file()  # a resumed run reloads its demos
     if len(trainer.devices) == 1:
-        trainer.precompile()  # traced against init's abstract output: every compile starts now
+        trainer.precompile(demos=need_demos)  # traced against init's abstract output: every compile starts now
         lap("trace_s")
     ts = trainer.initial_state()
     jax.block_until_ready(ts.env_steps)
     lap("init_s")
     if len(trainer.devices) > 1:
-        trainer.precompile(ts)
+        trainer.precompile(ts, demos=need_demos)
         lap("trace_s")
     spec = _policy_spec(setup, jax.device_get(ts.env.obs))  # leading axis: worlds
     wall_offset = 0.0
