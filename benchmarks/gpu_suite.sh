@@ -20,8 +20,8 @@ for what in "$@"; do
     env_quick) timeout "${ENV_TIMEOUT:-300}" python benchmarks/env_throughput.py --worlds "${ENV_WORLDS:-8192}" \
            --res 64,128 --steps 40 --baseline-steps 40 --device-tag "$TAG" 2>&1 | filt | tee "$OUT/env.log"
          cp $R/env_throughput_"$TAG".json "$OUT"/ ;;
-    profile_env) timeout "${PROFILE_ENV_TIMEOUT:-300}" python benchmarks/profile_env.py --worlds "${ENV_WORLDS:-8192}" \
-           --res 128 --calls 10 --unrolled --device-tag "$TAG" 2>&1 | filt | tee "$OUT/profile_env.log"
+    profile_env) timeout "${PROFILE_ENV_TIMEOUT:-420}" python benchmarks/profile_env.py --worlds "${ENV_WORLDS:-8192}" \
+           --res 128 --calls 10 --unrolled --baseline-controller --device-tag "$TAG" 2>&1 | filt | tee "$OUT/profile_env.log"
          cp $R/profile_env_"$TAG".json "$OUT"/ ;;
     breakdown) timeout "${BREAKDOWN_TIMEOUT:-400}" python benchmarks/train_breakdown.py --seeds 1,3 --num-worlds 32 \
            --image-size 64 --calls 5 ${BREAKDOWN_ARGS:-} --device-tag "$TAG" 2>&1 | filt | tee "$OUT/breakdown.log"

@@ -9,7 +9,10 @@ Parts, each its own jitted program over the same N worlds (median of `--calls` t
   render only    `Env.render_batch` (refit + render + unpack)
 Baseline in the same run: `physics` and `full step` again with `sensors_every_substep=True` (sensors
 on every substep, the pre-2026-12-14 behaviour), for the same-run ratio of that change.
-`--unrolled` adds the same two parts with `unroll_substeps=True`.
+`--baseline-controller` adds the same two parts with `controller_solve="lapack"` (the controller's
+earlier `@`/`jnp.linalg.solve` formulation: cuBLAS getrf/trsm and small dots on every substep), for
+the same-run ratio of the fused controller (`speedup_controller`). `--unrolled` adds the same two
+parts with `unroll_substeps=True`.
 Then `--trace-calls` full steps under `jax.profiler.trace`; device events grouped by name (GPU kernels
 on a GPU: Warp's kernels and XLA's fusions), as in profile_update.py.
 
@@ -101,6 +104,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--trace-calls", type=int, default=3, help="full steps traced (0: no trace)")
     ap.add_argument("--top", type=int, default=40)
     ap.add_argument("--no-baseline", action="store_true", help="skip the sensors_every_substep=True rows")
+    ap.add_argument("--baseline-controller", action="store_true",
+                    help="also time controller_solve='lapack', the earlier controller (physics, full step)")
     ap.add_argument("--unrolled", action="store_true", help="also time unroll_substeps=True (physics, full step)")
     ap.add_argument("--device-tag", default=None)
     ap.add_argument("--out", default=None)
@@ -122,6 +127,8 @@ def main(argv: list[str] | None = None) -> int:
     if not a.no_baseline:
         others.append(("baseline_sensors_every_substep", {"sensors_every_substep": True},
                        "speedup_sensors_last_substep", True))
+    if a.baseline_controller:
+        others.append(("baseline_controller_lapack", {"controller_solve": "lapack"}, "speedup_controller", True))
     if a.unrolled:
         others.append(("variant_unroll_substeps", {"unroll_substeps": True}, "speedup_unroll_substeps", False))
     for key, env_kw, speedup_key, is_baseline in others:

@@ -95,6 +95,10 @@ class EnvConfig:
     # Unroll the substep loop in the XLA program (no while loop: no per-iteration predicate read-back,
     # controller fusions across substeps; a longer compile). Same trajectory.
     unroll_substeps: bool = False
+    # The controller's small linear algebra on every substep: "unrolled" (elementwise ops XLA fuses, no
+    # cuBLAS/LAPACK solve; `envs/controller.py`) or "lapack" (the earlier `@` and `jnp.linalg.solve`
+    # formulation, the benchmarks' same-run baseline). The same torques to float32 rounding.
+    controller_solve: str = "unrolled"
 
     def __post_init__(self) -> None:
         serl.get_task_params(self.task)  # unknown task: one-line error naming the allowed ones
@@ -113,6 +117,10 @@ class EnvConfig:
             )
         if self.controller not in CONTROLLERS:
             raise ValueError(f"controller={self.controller!r} is invalid; allowed: {', '.join(CONTROLLERS)}")
+        if self.controller_solve not in ctl.SOLVES:
+            raise ValueError(
+                f"controller_solve={self.controller_solve!r} is invalid; allowed: {', '.join(ctl.SOLVES)}"
+            )
         allowed = ("wrist_1", "wrist_2", "front")
         for c in self.cameras or ():
             if c not in allowed:
@@ -307,7 +315,8 @@ class Env(BraxEnv):
             d, cs = carry
             q, dq = self._arm(d)
             tau, cs = ctl.control(
-                self.impedance, cs, target[:3], target[3:], q, dq, d.qfrc_bias[self.ids.arm_dof], dt, q_ns
+                self.impedance, cs, target[:3], target[3:], q, dq, d.qfrc_bias[self.ids.arm_dof], dt, q_ns,
+                solve=self.config.controller_solve,
             )
             ctrl = d.ctrl.at[:7].set(tau).at[gi].set(opening)
             return mjx.step(mx, d.replace(ctrl=ctrl)), cs

@@ -10,6 +10,11 @@ clipped to its range; the equilibrium pose low-pass filtered towards the command
 0.005 per 1 kHz cycle, scaled here to the substep); the torque rate limited (1 Nm per 1 ms) and
 saturated at the FR3's torque limits. The integral terms (Ki) are kept as parameters; with SERL's
 defaults they are 0 for COMPLIANCE. PRECISION's small Ki is applied to a leaky error integral.
+
+`solve="unrolled"` (the default) computes it with `fr3.small_matmul`/`fr3.spd_solve`: elementwise ops
+only, so the whole cycle fuses into few XLA kernels (no `dot`, no LAPACK/cuBLAS solve). `"lapack"`
+is the earlier formulation (`@` matmuls, `jnp.linalg.solve`, the 7x7 nullspace projector formed),
+kept as the benchmarks' same-run baseline; both give the same torques to float32 rounding.
 """
 
 from __future__ import annotations
@@ -21,6 +26,8 @@ from flax import struct
 
 from symmgrid_mjx import serl
 from symmgrid_mjx.envs import fr3
+
+SOLVES = ("unrolled", "lapack")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -94,11 +101,21 @@ def _quat_mul(a: jnp.ndarray, b: jnp.ndarray) -> jnp.ndarray:
     ])
 
 
-def _slerp_toward(q: jnp.ndarray, q_target: jnp.ndarray, alpha: float) -> jnp.ndarray:
+def _slerp_toward(q: jnp.ndarray, q_target: jnp.ndarray, alpha: float, matmul: fr3.Matmul) -> jnp.ndarray:
     """Normalised lerp with sign alignment (what SERL's Eigen slerp amounts to for small steps)."""
-    q_target = jnp.where(jnp.dot(q, q_target) < 0, -q_target, q_target)
+    q_target = jnp.where(matmul(q, q_target) < 0, -q_target, q_target)
     out = (1 - alpha) * q + alpha * q_target
-    return out / jnp.linalg.norm(out)
+    return out / jnp.sqrt(matmul(out, out))
+
+
+def _nullspace_torque(jac: jnp.ndarray, v: jnp.ndarray, solve: str) -> jnp.ndarray:
+    """(I - J^T (J^T)^+) v with (J^T)^+ = (J J^T + 1e-6 I)^-1 J: `v`'s part that moves no task axis."""
+    jjt_damping = 1e-6 * jnp.eye(6, dtype=jac.dtype)
+    if solve == "lapack":  # the earlier formulation: the projector formed, LU solve with 7 right-hand sides
+        jt_pinv = jnp.linalg.solve(jac @ jac.T + jjt_damping, jac)
+        return (jnp.eye(7, dtype=jac.dtype) - jac.T @ jt_pinv) @ v
+    mm = fr3.small_matmul
+    return v - mm(jac.T, fr3.spd_solve(mm(jac, jac.T) + jjt_damping, mm(jac, v)))
 
 
 def control(
@@ -111,20 +128,24 @@ def control(
     bias: jnp.ndarray,
     dt: float,
     q_nullspace: jnp.ndarray | None = None,
+    solve: str = "unrolled",
 ) -> tuple[jnp.ndarray, ControllerState]:
-    """One control cycle: joint torques (7,) and the new controller state."""
+    """One control cycle: joint torques (7,) and the new controller state. `solve`: see module docstring."""
+    if solve not in SOLVES:
+        raise ValueError(f"solve={solve!r} is invalid; allowed: {', '.join(SOLVES)}")
+    mm = jnp.matmul if solve == "lapack" else fr3.small_matmul
     ms = dt * 1000.0
     alpha = 1.0 - (1.0 - p.filter_per_ms) ** ms
     eq_pos = (1 - alpha) * cs.eq_pos + alpha * target_pos
-    eq_quat = _slerp_toward(cs.eq_quat, target_quat, alpha)
+    eq_quat = _slerp_toward(cs.eq_quat, target_quat, alpha, mm)
 
-    pos, rot = fr3.tcp_fk(q)
-    jac = fr3.tcp_jacobian(q)
+    pos, rot = fr3.tcp_fk(q, mm)
+    jac = fr3.tcp_jacobian(q, mm)
     quat = serl.mat_to_quat_xyzw(rot)
     # Franka's example error: e_rot = -R * vec(q^-1 * q_d), with q_d sign-aligned to q.
-    eq_q = jnp.where(jnp.dot(quat, eq_quat) < 0, -eq_quat, eq_quat)
+    eq_q = jnp.where(mm(quat, eq_quat) < 0, -eq_quat, eq_quat)
     q_inv = quat * jnp.array([-1.0, -1.0, -1.0, 1.0])
-    e_rot = -rot @ _quat_mul(q_inv, eq_q)[:3]
+    e_rot = -mm(rot, _quat_mul(q_inv, eq_q)[:3])
     e_pos = pos - eq_pos
     e_pos = jnp.clip(e_pos, -jnp.asarray(p.translational_clip_neg), jnp.asarray(p.translational_clip))
     e_rot = jnp.clip(e_rot, -jnp.asarray(p.rotational_clip_neg), jnp.asarray(p.rotational_clip))
@@ -135,17 +156,15 @@ def control(
     damp = jnp.array([p.translational_damping] * 3 + [p.rotational_damping] * 3)
     ki = jnp.array([p.translational_ki] * 3 + [p.rotational_ki] * 3)
     err_int = 0.999 * cs.err_int + err * dt
-    wrench = -stiff * err - damp * (jac @ dq) - ki * err_int
-    tau_task = jac.T @ wrench
+    wrench = -stiff * err - damp * mm(jac, dq) - ki * err_int
+    tau_task = mm(jac.T, wrench)
 
     q_ns = jnp.asarray(fr3.Q_HOME, q.dtype) if q_nullspace is None else q_nullspace
     k_ns = p.nullspace_stiffness
-    jjt = jac @ jac.T + 1e-6 * jnp.eye(6)
-    jt_pinv = jnp.linalg.solve(jjt, jac)  # (J^T)^+ = (J J^T)^-1 J
-    proj = jnp.eye(7) - jac.T @ jt_pinv
-    tau_ns = proj @ (k_ns * (q_ns - q) - 2.0 * jnp.sqrt(k_ns) * dq)
+    tau_ns = _nullspace_torque(jac, k_ns * (q_ns - q) - 2.0 * jnp.sqrt(k_ns) * dq, solve)
     k1 = p.joint1_nullspace_stiffness
-    tau_ns = tau_ns.at[0].add(k1 * (q_ns[0] - q[0]) - 2.0 * jnp.sqrt(k1) * dq[0])
+    joint1 = jnp.asarray((1.0,) + (0.0,) * 6, q.dtype)  # a one-hot constant: no scatter for `.at[0].add`
+    tau_ns = tau_ns + joint1 * (k1 * (q_ns[0] - q[0]) - 2.0 * jnp.sqrt(k1) * dq[0])
 
     tau_cmd = tau_task + tau_ns
     rate = p.torque_rate_per_ms * ms

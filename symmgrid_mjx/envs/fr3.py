@@ -2,8 +2,10 @@
 
 Owns: locating `assets/` (checkout or installed wheel), compiling a task scene with its held tool,
 the FR3's modified-DH table (the same numbers `assets/fr3.xml` is built from), forward kinematics
-and the geometric Jacobian of the TCP in `jax.numpy`, and a damped-least-squares IK used at reset.
-All kinematics functions are pure and jittable (single arm; vmap for batches).
+and the geometric Jacobian of the TCP in `jax.numpy`, a damped-least-squares IK used at reset, and
+the small fixed-size linear algebra the kinematics and the controller share (`small_matmul`,
+`spd_solve`: elementwise ops only, so XLA fuses them; no `dot`, LAPACK or cuBLAS call).
+All kinematics and linear-algebra functions are pure and jittable (single arm; vmap for batches).
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ import dataclasses
 import importlib.resources
 import math
 import warnings
+from collections.abc import Callable
 from pathlib import Path
 
 import jax
@@ -32,6 +35,49 @@ Q_HIGH = (2.7437, 1.7837, 2.9007, -0.1518, 2.8065, 4.5169, 3.0159)
 TORQUE_LIMIT = (87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0)
 FINGER_MAX = 0.04  # per finger; opening 0..0.08 m
 ARM_JOINTS = tuple(f"fr3_joint{i}" for i in range(1, 8))
+Matmul = Callable[[jnp.ndarray, jnp.ndarray], jnp.ndarray]
+
+
+# ---------------------------------------------------------------- small fixed-size linear algebra
+# Used on every physics substep for thousands of worlds: a `dot` or a LAPACK/cuBLAS solve on a 6x6
+# is its own GPU kernel per call (plus a launch gap), and so may be a small `reduce` (XLA's GPU
+# backend can emit one as a reduction kernel); these trace to elementwise ops, which XLA fuses with
+# their neighbours.
+def small_matmul(a: jnp.ndarray, b: jnp.ndarray) -> jnp.ndarray:
+    """`a @ b` (`jnp.matmul`'s semantics) for tiny 1-D/2-D operands: the sum over the contracted index
+    unrolled in Python (elementwise multiply-adds only, no `dot` and no reduce)."""
+    if a.ndim > 2 or b.ndim > 2:
+        raise ValueError(f"small_matmul: operands of rank {a.ndim} and {b.ndim}; allowed: 1 or 2 (vmap for batches)")
+    a2 = a[None] if a.ndim == 1 else a  # (m, k)
+    b2 = b[:, None] if b.ndim == 1 else b  # (k, n)
+    out = sum(a2[:, k, None] * b2[None, k, :] for k in range(a2.shape[1]))
+    return out.reshape(a.shape[:-1] + b.shape[1:])
+
+
+def spd_solve(a: jnp.ndarray, b: jnp.ndarray) -> jnp.ndarray:
+    """`a^-1 b` for a small symmetric positive-definite `a` (n, n) and `b` (n,) or (n, m).
+
+    LDL^T without pivoting, unrolled over the fixed n in Python: Gaussian elimination of [a | b]
+    row-vectorised (its multipliers are L, its pivots D, the rows left are D L^T and L^-1 b), then
+    back substitution. Only elementwise ops and sums over n, which XLA fuses: no LAPACK/cuBLAS call.
+    `a` must be SPD (e.g. J J^T + damping I: no pivoting needed). Pivots are floored at eps^2 *
+    max(diag a), so a matrix that is singular to float32 rounding gives large but finite values (as an
+    LU solve does), never inf or NaN; for any other SPD `a` the floor is inactive.
+    """
+    n = a.shape[-1]
+    if a.shape != (n, n) or b.shape[0] != n or b.ndim > 2:
+        raise ValueError(f"spd_solve: a {a.shape}, b {b.shape}; allowed: a (n, n), b (n,) or (n, m)")
+    floor = jnp.finfo(a.dtype).eps ** 2 * jnp.max(jnp.diagonal(a))
+    m = jnp.concatenate([a, b.reshape(n, -1)], 1)
+    below = np.tri(n, k=-1, dtype=np.float32)  # below[:, k]: the rows that pivot k eliminates from
+    piv = []
+    for k in range(n):
+        piv.append(jnp.maximum(m[k, k], floor))
+        m = m - (below[:, k] * m[:, k] / piv[k])[:, None] * m[k][None]
+    x: dict[int, jnp.ndarray] = {}  # D L^T x = L^-1 b, bottom row first
+    for i in reversed(range(n)):
+        x[i] = (m[i, n:] - sum(m[i, k] * x[k] for k in range(i + 1, n))) / piv[i]
+    return jnp.stack([x[i] for i in range(n)]).reshape(b.shape)
 
 
 def asset_dir() -> Path:
@@ -126,26 +172,28 @@ def _tcp_local() -> jnp.ndarray:
     )
 
 
-def joint_frames(q: jnp.ndarray) -> jnp.ndarray:
-    """(8, 4, 4): the 7 joint frames and the TCP frame in the base frame (modified DH)."""
+def joint_frames(q: jnp.ndarray, matmul: Matmul = small_matmul) -> jnp.ndarray:
+    """(8, 4, 4): the 7 joint frames and the TCP frame in the base frame (modified DH).
+
+    `matmul=jnp.matmul` is the pre-`small_matmul` formulation (the controller's same-run baseline)."""
     t = jnp.eye(4, dtype=q.dtype)
     frames = []
     for i in range(7):
-        t = t @ _dh(DH_A[i], DH_D[i], DH_ALPHA[i], q[i])
+        t = matmul(t, _dh(DH_A[i], DH_D[i], DH_ALPHA[i], q[i]))
         frames.append(t)
-    frames.append(t @ _tcp_local().astype(q.dtype))
+    frames.append(matmul(t, _tcp_local().astype(q.dtype)))
     return jnp.stack(frames)
 
 
-def tcp_fk(q: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
+def tcp_fk(q: jnp.ndarray, matmul: Matmul = small_matmul) -> tuple[jnp.ndarray, jnp.ndarray]:
     """TCP position (3,) and rotation (3, 3) in the base frame."""
-    f = joint_frames(q)[-1]
+    f = joint_frames(q, matmul)[-1]
     return f[:3, 3], f[:3, :3]
 
 
-def tcp_jacobian(q: jnp.ndarray) -> jnp.ndarray:
+def tcp_jacobian(q: jnp.ndarray, matmul: Matmul = small_matmul) -> jnp.ndarray:
     """(6, 7) geometric Jacobian [v; w] of the TCP in the base frame."""
-    f = joint_frames(q)
+    f = joint_frames(q, matmul)
     p = f[-1, :3, 3]
     z = f[:7, :3, 2]
     o = f[:7, :3, 3]
@@ -155,7 +203,7 @@ def tcp_jacobian(q: jnp.ndarray) -> jnp.ndarray:
 
 def rot_error(r: jnp.ndarray, r_des: jnp.ndarray) -> jnp.ndarray:
     """Rotation-vector-like error (3,) with r_des = exp(e) r, small-angle exact (skew part)."""
-    m = r_des @ r.T
+    m = small_matmul(r_des, r.T)
     return 0.5 * jnp.stack([m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1]])
 
 
@@ -170,9 +218,10 @@ def ik(
         p, r = tcp_fk(q)
         err = jnp.concatenate([pos - p, rot_error(r, rot)])
         j = tcp_jacobian(q)
-        jjt = j @ j.T + damping * jnp.eye(6)
-        jpinv = j.T @ jnp.linalg.solve(jjt, jnp.eye(6))
-        dq = jpinv @ err + 0.05 * (jnp.eye(7) - jpinv @ j) @ (q0 - q)
+        jjt = small_matmul(j, j.T) + damping * jnp.eye(6)
+        # dq = J^+ err + 0.05 (I - J^+ J)(q0 - q) with J^+ = J^T (J J^T)^-1, applied to vectors: one solve.
+        pull = 0.05 * (q0 - q)
+        dq = small_matmul(j.T, spd_solve(jjt, err - small_matmul(j, pull))) + pull
         return jnp.clip(q + jnp.clip(dq, -0.5, 0.5), lo, hi), None
 
     q, _ = jax.lax.scan(body, q0, None, length=iters)

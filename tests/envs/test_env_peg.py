@@ -182,6 +182,7 @@ def test_delayed_auto_reset_marks_the_reset_step(peg_batched):
         ({"substeps": 10}, r"physics_dt \* substeps = 0.05 s; allowed: exactly the 0.1 s"),
         ({"cameras": ("side",)}, r"camera 'side' is invalid"),
         ({"controller": "stiff"}, r"controller='stiff' is invalid"),
+        ({"controller_solve": "qr"}, r"controller_solve='qr' is invalid; allowed: unrolled, lapack"),
         ({"impl": "jax"}, r"impl='jax' cannot render cameras"),
     ],
 )
