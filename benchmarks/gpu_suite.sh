@@ -21,8 +21,9 @@ for what in "$@"; do
            --res 64,128 --steps 40 --baseline-steps 40 --device-tag "$TAG" 2>&1 | filt | tee "$OUT/env.log"
          cp $R/env_throughput_"$TAG".json "$OUT"/ ;;
     profile_env) timeout "${PROFILE_ENV_TIMEOUT:-420}" python benchmarks/profile_env.py --worlds "${ENV_WORLDS:-8192}" \
-           --res 128 --calls 10 --unrolled --baseline-controller --device-tag "$TAG" 2>&1 | filt | tee "$OUT/profile_env.log"
-         cp $R/profile_env_"$TAG".json "$OUT"/ ;;
+           --res 128 --calls 10 --baseline-controller ${PE_ARGS:-} --device-tag "$TAG" --out $R/profile_env_"$TAG"${PE_TAG:-}.json \
+           2>&1 | filt | tee "$OUT/profile_env${PE_TAG:-}.log"
+         cp $R/profile_env_"$TAG"${PE_TAG:-}.json "$OUT"/ ;;
     breakdown) timeout "${BREAKDOWN_TIMEOUT:-400}" python benchmarks/train_breakdown.py --seeds 1,3 --num-worlds 32 \
            --image-size 64 --calls 5 ${BREAKDOWN_ARGS:-} --device-tag "$TAG" 2>&1 | filt | tee "$OUT/breakdown.log"
          cp $R/train_breakdown_"$TAG".json "$OUT"/ ;;
