@@ -276,9 +276,16 @@ def serl_adjoint_inv(pose7: jnp.ndarray) -> jnp.ndarray:
 
 
 def relative_pose6(tcp_pose7: jnp.ndarray, reset_pose7: jnp.ndarray) -> jnp.ndarray:
-    """RelativeFrame + Quat2Euler: inv(T_reset) @ T as xyz + euler "xyz"."""
-    rel = jnp.linalg.inv(pose7_to_mat(reset_pose7)) @ pose7_to_mat(tcp_pose7)
-    return jnp.concatenate([rel[..., :3, 3], mat_to_euler_xyz(rel[..., :3, :3])], -1)
+    """RelativeFrame + Quat2Euler: inv(T_reset) @ T as xyz + euler "xyz".
+
+    SERL inverts the 4x4 with `np.linalg.inv`; here the rigid inverse [R^T, -R^T p] (the same
+    transform, and no LU solve on the device).
+    """
+    reset_pose7, tcp_pose7 = jnp.asarray(reset_pose7), jnp.asarray(tcp_pose7)
+    rt = jnp.swapaxes(quat_xyzw_to_mat(reset_pose7[..., 3:7]), -1, -2)
+    pos = (rt @ (tcp_pose7[..., :3] - reset_pose7[..., :3])[..., None])[..., 0]
+    rot = rt @ quat_xyzw_to_mat(tcp_pose7[..., 3:7])
+    return jnp.concatenate([pos, mat_to_euler_xyz(rot)], -1)
 
 
 def flat_state(
