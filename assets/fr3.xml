@@ -45,9 +45,10 @@
   </default>
 
   <worldbody>
-    <body name="fr3_link0" childclass="fr3">
-      <geom type="capsule" fromto="0 0 0.02 0 0 0.2" size="0.075" rgba="0.9 0.9 0.92 1"/>
-      <body name="fr3_link1" pos="0 0 0.333">
+    <!-- The base (link 0) is welded to the world, so its geom sits in worldbody: one tree level less
+         for MJWarp's per-level kernels, the same dynamics. -->
+    <geom name="fr3_base" class="fr3" type="capsule" fromto="0 0 0.02 0 0 0.2" size="0.075" rgba="0.9 0.9 0.92 1"/>
+    <body name="fr3_link1" childclass="fr3" pos="0 0 0.333">
         <inertial pos="0 -0.04 -0.13" mass="4.97" diaginertia="0.70 0.70 0.009"/>
         <joint name="fr3_joint1" axis="0 0 1" range="-2.7437 2.7437"/>
         <geom type="capsule" fromto="0 0 -0.18 0 0 -0.03" size="0.065"/>
@@ -106,7 +107,6 @@
           </body>
         </body>
       </body>
-    </body>
   </worldbody>
 
   <equality>
