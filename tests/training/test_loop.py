@@ -1,5 +1,5 @@
-"""The training loop end to end on CPU: a tiny state-only reach run beats the random policy, traces
-once, writes its run dir, resumes its counters and RNG stream; train_iter vmaps over seeds; CLI errors."""
+"""The training loop end to end on CPU: a tiny state-only reach run beats the random and the untrained
+policy, traces once, writes its run dir, resumes its counters and RNG stream; train_iter vmaps over seeds; CLI errors."""
 
 import json
 
@@ -15,7 +15,8 @@ from symmgrid_mjx.training.config import TrainConfig, resolve_profile
 
 TINY = dict(task="peg_reach", state_only=True, num_worlds=8, K=3, width=0.05, batch_size=64,
             updates_per_iter=8, iters_per_call=2, learning_starts=240, eval_episodes=8, eval_every=320,
-            env_steps=960, checkpoint_every=320, online_capacity=4000, demo_capacity=500, num_demos=4)
+            env_steps=960, checkpoint_every=320, online_capacity=4000, demo_capacity=500, num_demos=4,
+            seed=1)  # a seed whose untrained policy fails (seed 0's initial actions happen to pass the goal)
 
 
 @pytest.fixture(scope="module")
@@ -27,9 +28,14 @@ def tiny_run(tmp_path_factory):
     return cfg, summary, run_dir, trainer
 
 
-def test_tiny_reach_run_beats_random_policy(tiny_run):
+def test_tiny_reach_run_beats_random_and_untrained_policy(tiny_run):
     cfg, summary, run_dir, _ = tiny_run
-    # Before learning starts the loop acts uniformly at random: that is the baseline it must beat.
+    # Two baselines it must beat: the uniform-random actions the loop takes before learning starts, and
+    # the untrained deterministic policy (the step-0 eval), which must fail for the test to mean anything.
+    rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    evals = [r["eval_success"] for r in rows if "eval_success" in r]
+    assert evals[0] <= 0.25, evals
+    assert summary["eval_success"] >= evals[0] + 0.5, evals
     assert summary["random_policy_episodes"] >= 8
     assert summary["eval_success"] >= 0.75, summary
     assert summary["eval_success"] > summary["random_policy_success"] + 0.4, summary
