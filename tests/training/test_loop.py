@@ -1,5 +1,6 @@
 """The training loop end to end on CPU: a tiny state-only reach run beats the random and the untrained
-policy, traces once, writes its run dir, resumes its counters and RNG stream; train_iter vmaps over seeds; CLI errors."""
+policy, traces once, writes its run dir, resumes its counters and RNG stream; train_iter vmaps over seeds;
+CLI errors."""
 
 import json
 
