@@ -225,15 +225,6 @@ def quat_wxyz_to_xyzw(q: jnp.ndarray) -> jnp.ndarray:
     return jnp.concatenate([q[..., 1:], q[..., :1]], -1)
 
 
-def pose7_to_mat(pose: jnp.ndarray) -> jnp.ndarray:
-    """[x, y, z, qx, qy, qz, qw] to a 4x4 homogeneous transform."""
-    pose = jnp.asarray(pose)
-    rot = quat_xyzw_to_mat(pose[..., 3:7])
-    top = jnp.concatenate([rot, pose[..., :3, None]], -1)
-    bottom = jnp.broadcast_to(jnp.array([0.0, 0.0, 0.0, 1.0], top.dtype), top.shape[:-2] + (1, 4))
-    return jnp.concatenate([top, bottom], -2)
-
-
 def pose6_to_pose7(pose6: jnp.ndarray) -> jnp.ndarray:
     pose6 = jnp.asarray(pose6)
     return jnp.concatenate([pose6[..., :3], euler_xyz_to_quat(pose6[..., 3:6])], -1)

@@ -139,8 +139,7 @@ def control(
     eq_pos = (1 - alpha) * cs.eq_pos + alpha * target_pos
     eq_quat = _slerp_toward(cs.eq_quat, target_quat, alpha, mm)
 
-    pos, rot = fr3.tcp_fk(q, mm)
-    jac = fr3.tcp_jacobian(q, mm)
+    pos, rot, jac = fr3.tcp_fk_jacobian(q, mm)
     quat = serl.mat_to_quat_xyzw(rot)
     # Franka's example error: e_rot = -R * vec(q^-1 * q_d), with q_d sign-aligned to q.
     eq_q = jnp.where(mm(quat, eq_quat) < 0, -eq_quat, eq_quat)

@@ -191,14 +191,20 @@ def tcp_fk(q: jnp.ndarray, matmul: Matmul = small_matmul) -> tuple[jnp.ndarray, 
     return f[:3, 3], f[:3, :3]
 
 
-def tcp_jacobian(q: jnp.ndarray, matmul: Matmul = small_matmul) -> jnp.ndarray:
-    """(6, 7) geometric Jacobian [v; w] of the TCP in the base frame."""
+def tcp_fk_jacobian(q: jnp.ndarray, matmul: Matmul = small_matmul) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
+    """TCP position (3,), rotation (3, 3) and (6, 7) geometric Jacobian [v; w], all in the base frame,
+    from one pass over the joint frames (what the controller and the IK need on every cycle)."""
     f = joint_frames(q, matmul)
     p = f[-1, :3, 3]
     z = f[:7, :3, 2]
     o = f[:7, :3, 3]
     jv = jnp.cross(z, p[None] - o)
-    return jnp.concatenate([jv.T, z.T], 0)
+    return p, f[-1, :3, :3], jnp.concatenate([jv.T, z.T], 0)
+
+
+def tcp_jacobian(q: jnp.ndarray, matmul: Matmul = small_matmul) -> jnp.ndarray:
+    """(6, 7) geometric Jacobian [v; w] of the TCP in the base frame."""
+    return tcp_fk_jacobian(q, matmul)[2]
 
 
 def rot_error(r: jnp.ndarray, r_des: jnp.ndarray) -> jnp.ndarray:
@@ -215,9 +221,8 @@ def ik(
     lo, hi = jnp.asarray(Q_LOW), jnp.asarray(Q_HIGH)
 
     def body(q, _):
-        p, r = tcp_fk(q)
+        p, r, j = tcp_fk_jacobian(q)
         err = jnp.concatenate([pos - p, rot_error(r, rot)])
-        j = tcp_jacobian(q)
         jjt = small_matmul(j, j.T) + damping * jnp.eye(6)
         # dq = J^+ err + 0.05 (I - J^+ J)(q0 - q) with J^+ = J^T (J J^T)^-1, applied to vectors: one solve.
         pull = 0.05 * (q0 - q)
