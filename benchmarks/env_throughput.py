@@ -31,7 +31,7 @@ RESULTS = Path(__file__).resolve().parent / "results"
 
 
 def bench_mjx(nworld: int, cameras: tuple[str, ...], res: int, steps: int, prune_render: bool = True,
-              physics: tuple[float, int] = (0.005, 20)) -> dict:
+              physics: tuple[float, int] = (0.005, 20), repeats: int = 1) -> dict:
     from symmgrid_mjx.envs import BatchedEnv, EnvConfig, make_env
 
     t0 = time.perf_counter()
@@ -48,11 +48,14 @@ def bench_mjx(nworld: int, cameras: tuple[str, ...], res: int, steps: int, prune
     for i in range(3):  # warm-up
         s = be.step(s, acts[i % 8], key)
     jax.block_until_ready(s.obs["state"])
-    t0 = time.perf_counter()
-    for i in range(steps):
-        s = be.step(s, acts[i % 8], jax.random.fold_in(key, i))
-    jax.block_until_ready((s.obs, s.reward))
-    dt = time.perf_counter() - t0
+    blocks = []  # seconds per block of `steps` steps; the row reports the median block
+    for r in range(repeats):
+        t0 = time.perf_counter()
+        for i in range(steps):
+            s = be.step(s, acts[i % 8], jax.random.fold_in(key, r * steps + i))
+        jax.block_until_ready((s.obs, s.reward))
+        blocks.append(time.perf_counter() - t0)
+    dt = float(np.median(blocks))
     row = {
         "impl": "mjx-warp",
         "nworld": nworld,
@@ -62,7 +65,9 @@ def bench_mjx(nworld: int, cameras: tuple[str, ...], res: int, steps: int, prune
         "physics_dt": physics[0],
         "substeps": physics[1],
         "compile_s": compile_s,
-        "steps_timed": steps,
+        "steps_timed": steps * repeats,
+        "repeats": repeats,
+        "block_env_steps_per_s": [nworld * steps / b for b in blocks],
     }
     if cameras:  # the render alone (refit BVH + render + unpack), same worlds, same state
         render = jax.jit(env.render_batch)
@@ -138,7 +143,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--worlds", default="16,64", help="comma-separated world counts")
     ap.add_argument("--res", default="64,128", help="comma-separated camera resolutions")
-    ap.add_argument("--steps", type=int, default=10, help="timed env steps per row")
+    ap.add_argument("--steps", type=int, default=10, help="timed env steps per block")
+    ap.add_argument("--repeats", type=int, default=3,
+                    help="timed blocks per row; a row reports the median block (all blocks are kept)")
     ap.add_argument("--baseline-steps", type=int, default=50)
     ap.add_argument("--skip-physics-only", action="store_true")
     ap.add_argument("--alt-physics", default=None, metavar="DTxN", type=_physics_setting,
@@ -148,8 +155,12 @@ def main() -> None:
                     help="also time each camera row with every shading term compiled in (prune_render=False)")
     ap.add_argument("--append", action="store_true", help="add rows to an existing JSON of the same tag")
     ap.add_argument("--device-tag", default=None, help="file suffix; default from the JAX device")
+    ap.add_argument("--out", default=None, help="JSON path (default results/env_throughput_<tag>.json)")
     ap.add_argument("--gl", default=None, help="MUJOCO_GL for the baseline renderer (osmesa/egl)")
     args = ap.parse_args()
+    for name in ("steps", "repeats"):
+        if getattr(args, name) < 1:
+            ap.error(f"--{name}={getattr(args, name)} is invalid; allowed: an integer >= 1")
     if args.gl:
         os.environ["MUJOCO_GL"] = args.gl
     if jax.devices()[0].platform == "cpu":  # GPU hosts: pass --gl egl where EGL libraries exist
@@ -163,7 +174,7 @@ def main() -> None:
     worlds = [int(w) for w in args.worlds.split(",")]
     resolutions = [int(r) for r in args.res.split(",")]
     tag = args.device_tag or jax.devices()[0].platform
-    out = RESULTS / f"env_throughput_{tag}.json"
+    out = Path(args.out) if args.out else RESULTS / f"env_throughput_{tag}.json"
     rows = json.loads(out.read_text())["rows"] if args.append and out.exists() else []
     RESULTS.mkdir(parents=True, exist_ok=True)
 
@@ -188,12 +199,13 @@ def main() -> None:
         flush()
     for n in worlds:
         if not args.skip_physics_only:
-            rows.append(bench_mjx(n, (), 0, args.steps))
+            rows.append(bench_mjx(n, (), 0, args.steps, repeats=args.repeats))
             print(rows[-1], flush=True)
             flush()
         for res in resolutions:
             for prune in (False, True) if args.render_baseline else (True,):
-                rows.append(bench_mjx(n, ("wrist_1", "wrist_2"), res, args.steps, prune_render=prune))
+                rows.append(bench_mjx(n, ("wrist_1", "wrist_2"), res, args.steps, prune_render=prune,
+                                      repeats=args.repeats))
                 print(rows[-1], flush=True)
                 if prune and args.render_baseline:  # against the unpruned row just measured
                     ref = rows[-2]
@@ -203,7 +215,8 @@ def main() -> None:
     if args.alt_physics:
         for res in ([0] if not args.skip_physics_only else []) + resolutions:
             cams = ("wrist_1", "wrist_2") if res else ()
-            rows.append(bench_mjx(max(worlds), cams, res, args.steps, physics=args.alt_physics))
+            rows.append(bench_mjx(max(worlds), cams, res, args.steps, physics=args.alt_physics,
+                                  repeats=args.repeats))
             print(rows[-1], flush=True)
             flush()
     # Renderer baseline last: without a GL backend, mujoco.Renderer can abort the process (GLFW, no DISPLAY).

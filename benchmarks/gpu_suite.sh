@@ -15,10 +15,10 @@ STUDY_ARGS=${STUDY_ARGS:---seeds 3 --num-worlds 32 --updates-per-iter 16 --image
 for what in "$@"; do
   case $what in
     env) timeout "${ENV_TIMEOUT:-420}" python benchmarks/env_throughput.py --worlds 8192 --res 64,128 \
-           --steps 20 --baseline-steps 40 --render-baseline --alt-physics 0.01x10 --device-tag "$TAG" 2>&1 | filt | tee "$OUT/env.log"
+           --steps 20 --repeats 5 --baseline-steps 40 --render-baseline --alt-physics 0.01x10 --device-tag "$TAG" 2>&1 | filt | tee "$OUT/env.log"
          cp $R/env_throughput_"$TAG".json "$OUT"/ ;;
     env_quick) timeout "${ENV_TIMEOUT:-300}" python benchmarks/env_throughput.py --worlds "${ENV_WORLDS:-8192}" \
-           --res 64,128 --steps 40 --baseline-steps 40 --device-tag "$TAG" 2>&1 | filt | tee "$OUT/env.log"
+           --res ${ENV_RES:-64,128} --steps 20 --repeats 5 --baseline-steps 40 ${ENV_ARGS:-} --device-tag "$TAG" 2>&1 | filt | tee "$OUT/env.log"
          cp $R/env_throughput_"$TAG".json "$OUT"/ ;;
     profile_env) timeout "${PROFILE_ENV_TIMEOUT:-420}" python benchmarks/profile_env.py --worlds "${ENV_WORLDS:-8192}" \
            --res 128 --calls 10 --baseline-controller ${PE_ARGS:-} --device-tag "$TAG" --out $R/profile_env_"$TAG"${PE_TAG:-}.json \
