@@ -65,7 +65,10 @@ def main() -> None:
     ap.add_argument("--runs-dir", default="runs/study")
     ap.add_argument("--device-tag", default=None)
     ap.add_argument("--combine", nargs="+", default=None, metavar="JSON",
-                    help="merge these study JSONs (one K each) into --out and re-plot; trains nothing")
+                    help="merge these study JSONs (K entries, or single-seed runs of one K) into --out and re-plot, "
+                         "nAUC over [0, --span]; trains nothing")
+    ap.add_argument("--span", type=float, default=None,
+                    help="with --combine: nAUC span in env steps (default: the shortest merged run's)")
     ap.add_argument("--from-metrics", nargs="+", default=None, metavar="K=METRICS_JSONL",
                     help="build the JSON from runs' metrics.jsonl (nAUC over [0, --env-steps]); trains nothing")
     ap.add_argument("--device-name", default=None, help="with --from-metrics: the device the runs used")
@@ -75,7 +78,8 @@ def main() -> None:
         from_metrics(args.from_metrics, args, Path(args.out or RESULTS / f"{args.task}_study_{args.device_tag}.json"))
         return
     if args.combine:
-        combine(args.combine, Path(args.out or RESULTS / f"{args.task}_study_{args.device_tag or 'combined'}.json"))
+        combine(args.combine, Path(args.out or RESULTS / f"{args.task}_study_{args.device_tag or 'combined'}.json"),
+                span=args.span)
         return
     tag = args.device_tag or jax.devices()[0].platform
     device = jax.devices()[0].device_kind
@@ -179,20 +183,44 @@ def _finish(doc: dict, curves: dict, args: argparse.Namespace, out: Path, flush)
               "nAUC", d["nauc_mean"], "+-", d["nauc_sem"])
 
 
-def combine(paths: list[str], out: Path) -> None:
-    """Merge the K entries of several study JSONs (e.g. K = 1 and K = 27 run in separate calls)."""
+def combine(paths: list[str], out: Path, span: float | None = None) -> None:
+    """Merge study JSONs: K entries from separate calls, and seeds of one K from separate single-seed runs
+    (possibly on different devices; each seed keeps its file's device). Every seed's figures are recomputed
+    over one common nAUC span: `span`, or the shortest span among the files."""
     docs = [json.loads(Path(p).read_text()) for p in paths]
-    doc = {**docs[0], "K": {}, "combined_from": [Path(p).name for p in paths]}
-    curves: dict[int, dict] = {}
-    for d in docs:
+    spans = [e["nauc_span_env_steps"] for d in docs for e in d["K"].values()]
+    span = float(span if span is not None else min(spans))
+    if span > min(spans):
+        raise SystemExit(f"--span={span:g} is invalid; allowed: <= {min(spans):g}, the shortest run merged")
+    ev: dict[int, dict[int, dict]] = {}
+    devices: dict[tuple[int, int], str] = {}
+    for path, d in zip(paths, docs, strict=True):
         for K, entry in d["K"].items():
-            doc["K"][K] = entry
-            curves[int(K)] = {s["seed"]: {"steps": np.asarray(s["curve"]["env_steps"], float),
-                                          "wall": np.asarray(s["curve"]["wall_s"], float),
-                                          "success": np.asarray(s["curve"]["eval_success"], float)}
-                              for s in entry["seeds"]}
+            for s in entry["seeds"]:
+                if s["seed"] in ev.get(int(K), {}):
+                    raise SystemExit(f"seed {s['seed']} of K={K} is in two files (the second: {path}); "
+                                     "allowed: each seed of a K once")
+                c = {"steps": np.asarray(s["curve"]["env_steps"], float),
+                     "wall": np.asarray(s["curve"]["wall_s"], float),
+                     "success": np.asarray(s["curve"]["eval_success"], float)}
+                if "clock_at_last_eval_s" in s and c["steps"][-1] <= span:  # the clock is at the run's last eval
+                    c["clock"] = s["clock_at_last_eval_s"]
+                ev.setdefault(int(K), {})[s["seed"]] = c
+                devices[int(K), s["seed"]] = d.get("device")
+    names = sorted({d.get("device") for d in docs})
+    doc = {**docs[0], "K": {}, "device": names[0] if len(names) == 1 else " + ".join(map(str, names)),
+           "date": max(d["date"] for d in docs), "combined_from": [Path(p).name for p in paths]}
     args = argparse.Namespace(**doc["settings"])
-    args.seeds = max(len(e["seeds"]) for e in doc["K"].values())
+    args.seeds = max(len(v) for v in ev.values())
+    args.title_note = f"merged runs, nAUC over [0, {span:g}]"
+    curves: dict[int, dict] = {}
+    for K, per_seed in sorted(ev.items()):
+        entry = _k_entry(per_seed, args, span)
+        for s in entry["seeds"]:
+            s["device"] = devices[K, s["seed"]]
+        doc["K"][str(K)] = entry
+        curves[K] = {sd: {k: v[c["steps"] <= span] for k, v in c.items() if k != "clock"}
+                     for sd, c in per_seed.items()}
 
     def flush() -> None:
         tmp = out.with_suffix(".json.tmp")
