@@ -6,7 +6,10 @@ controller on every substep, the SERL observation, and (with cameras) wrist_1 + 
 
 Each camera row also times the render alone (`render_ms`); `--render-baseline` adds, per camera row,
 the same row with every shading term compiled in (`EnvConfig(prune_render=False)`), for the speed-up of
-the exact render pruning. Baseline in the same run: the same scene stepped with plain CPU MuJoCo
+the exact render pruning. `--graph-modes auto,warp_staged,...` times each physics-only row and each
+default camera row once per `EnvConfig.graph_mode` (speed-ups against the first). The timed loop steps
+the donated state forward, as training does: `--repeats` blocks of `--steps` steps, the median block
+reported (every block kept). Baseline in the same run: the same scene stepped with plain CPU MuJoCo
 (`mujoco.mj_step`), one world in a Python loop, with a NumPy joint-space PD + bias controller (cheaper
 than ours, so it flatters the baseline), without and with `mujoco.Renderer` for the two cameras.
 
@@ -26,17 +29,19 @@ import jax
 import numpy as np
 from _common import atomic_write_json, header
 
+from symmgrid_mjx.envs.base import CUDA_GRAPH_MODES, GRAPH_MODES
+
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
 
 def bench_mjx(nworld: int, cameras: tuple[str, ...], res: int, steps: int, prune_render: bool = True,
-              physics: tuple[float, int] = (0.005, 20), repeats: int = 1) -> dict:
+              physics: tuple[float, int] = (0.005, 20), repeats: int = 1, graph_mode: str = "auto") -> dict:
     from symmgrid_mjx.envs import BatchedEnv, EnvConfig, make_env
 
     t0 = time.perf_counter()
     cfg = EnvConfig(task="peg_insert", image_size=res or 128, cameras=cameras, prune_render=prune_render,
-                    physics_dt=physics[0], substeps=physics[1])
+                    physics_dt=physics[0], substeps=physics[1], graph_mode=graph_mode)
     env = make_env(cfg, num_worlds=nworld)
     be = BatchedEnv(env)
     key = jax.random.PRNGKey(0)
@@ -67,6 +72,7 @@ def bench_mjx(nworld: int, cameras: tuple[str, ...], res: int, steps: int, prune
         "compile_s": compile_s,
         "steps_timed": steps * repeats,
         "repeats": repeats,
+        "graph_mode": graph_mode,
         "block_env_steps_per_s": [nworld * steps / b for b in blocks],
     }
     if cameras:  # the render alone (refit BVH + render + unpack), same worlds, same state
@@ -153,11 +159,20 @@ def main() -> None:
                          "(benchmarks/physics_stability.py checks its accuracy); the default is 0.005x20")
     ap.add_argument("--render-baseline", action="store_true",
                     help="also time each camera row with every shading term compiled in (prune_render=False)")
+    ap.add_argument("--graph-modes", default="auto",
+                    help="EnvConfig.graph_mode values, each timed for every MJX row; the first is the baseline "
+                         "(e.g. auto,warp_staged,jax)")
     ap.add_argument("--append", action="store_true", help="add rows to an existing JSON of the same tag")
     ap.add_argument("--device-tag", default=None, help="file suffix; default from the JAX device")
     ap.add_argument("--out", default=None, help="JSON path (default results/env_throughput_<tag>.json)")
     ap.add_argument("--gl", default=None, help="MUJOCO_GL for the baseline renderer (osmesa/egl)")
     args = ap.parse_args()
+    graph_modes = [g for g in args.graph_modes.split(",") if g]
+    for g in graph_modes or ["(empty)"]:
+        if g not in GRAPH_MODES:
+            ap.error(f"--graph-modes: {g!r} is invalid; allowed: {', '.join(GRAPH_MODES)}")
+        if g in CUDA_GRAPH_MODES and jax.default_backend() != "gpu":
+            ap.error(f"--graph-modes: {g!r} needs a CUDA device; allowed here: auto, jax, none")
     for name in ("steps", "repeats"):
         if getattr(args, name) < 1:
             ap.error(f"--{name}={getattr(args, name)} is invalid; allowed: an integer >= 1")
@@ -199,19 +214,34 @@ def main() -> None:
         flush()
     for n in worlds:
         if not args.skip_physics_only:
-            rows.append(bench_mjx(n, (), 0, args.steps, repeats=args.repeats))
-            print(rows[-1], flush=True)
-            flush()
+            for g in graph_modes:
+                rows.append(bench_mjx(n, (), 0, args.steps, repeats=args.repeats, graph_mode=g))
+                if g != graph_modes[0]:
+                    base = next(r for r in rows if r["impl"] == "mjx-warp" and r["nworld"] == n
+                                and r["cameras"] == 0 and r.get("graph_mode", "auto") == graph_modes[0])
+                    rows[-1][f"speedup_vs_graph_mode_{graph_modes[0]}"] = (
+                        rows[-1]["env_steps_per_s"] / base["env_steps_per_s"])
+                print(rows[-1], flush=True)
+                flush()
         for res in resolutions:
             for prune in (False, True) if args.render_baseline else (True,):
                 rows.append(bench_mjx(n, ("wrist_1", "wrist_2"), res, args.steps, prune_render=prune,
-                                      repeats=args.repeats))
+                                      repeats=args.repeats, graph_mode=graph_modes[0]))
                 print(rows[-1], flush=True)
                 if prune and args.render_baseline:  # against the unpruned row just measured
                     ref = rows[-2]
                     rows[-1]["render_speedup_vs_unpruned"] = ref["render_ms"] / rows[-1]["render_ms"]
                     rows[-1]["step_speedup_vs_unpruned"] = rows[-1]["env_steps_per_s"] / ref["env_steps_per_s"]
                 flush()
+                if prune:  # the default (pruned) row under the other graph modes, against it
+                    base = rows[-1]
+                    for g in graph_modes[1:]:
+                        rows.append(bench_mjx(n, ("wrist_1", "wrist_2"), res, args.steps, repeats=args.repeats,
+                                              graph_mode=g))
+                        rows[-1][f"speedup_vs_graph_mode_{graph_modes[0]}"] = (
+                            rows[-1]["env_steps_per_s"] / base["env_steps_per_s"])
+                        print(rows[-1], flush=True)
+                        flush()
     if args.alt_physics:
         for res in ([0] if not args.skip_physics_only else []) + resolutions:
             cams = ("wrist_1", "wrist_2") if res else ()

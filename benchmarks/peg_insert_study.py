@@ -60,6 +60,7 @@ def main() -> None:
     ap.add_argument("--batch-size", type=int, default=256)
     ap.add_argument("--compute-dtype", default="float32")
     ap.add_argument("--conv-trunk", default="default", help="conv encoder trunk variant (default | patch4)")
+    ap.add_argument("--graph-mode", default="auto", help="EnvConfig.graph_mode of the envs (auto: MJX's)")
     ap.add_argument("--threshold", type=float, default=0.9)
     ap.add_argument("--task", default="peg_insert")
     ap.add_argument("--runs-dir", default="runs/study")
@@ -102,7 +103,8 @@ def main() -> None:
         task=args.task, K=K, width=args.width, seed=args.seed, num_seeds=args.seeds, env_steps=args.env_steps,
         eval_every=args.eval_every, eval_episodes=args.eval_episodes, num_worlds=args.num_worlds,
         image_size=args.image_size, updates_per_iter=args.updates_per_iter, batch_size=args.batch_size,
-        compute_dtype=args.compute_dtype, conv_trunk=args.conv_trunk, run_dir=f"{args.runs_dir}/{args.task}_K{K}",
+        compute_dtype=args.compute_dtype, conv_trunk=args.conv_trunk, graph_mode=args.graph_mode,
+        run_dir=f"{args.runs_dir}/{args.task}_K{K}",
         checkpoint_every=10**9,
     )) for K in k_values}  # all validated before the first K trains
     for K, cfg in configs.items():

@@ -1,7 +1,11 @@
 """Where one batched env-step's time goes: its parts timed apart, plus a profiler trace of whole steps.
 
 Parts, each its own jitted program over the same N worlds (median of `--calls` timed calls):
-  full step      `BatchedEnv.step` (physics + auto-reset + observation + render), the headline
+  full step      `BatchedEnv.step_worlds` (physics + auto-reset + observation + render) on the same input
+                 every call
+  step loop      the jitted, donating `BatchedEnv.step` on its own output, as training and env_throughput
+                 run it: each call's buffers are new (Warp's default graph mode replays a captured CUDA
+                 graph only for buffer addresses it has seen, see `EnvConfig.graph_mode`)
   no reset       vmapped `Env.step` + render: the full step less the every-world reset computation
   reset only     vmapped `Env.reset` (IK + two forwards + observation), what `step_or_reset` adds
   physics        vmapped `Env._physics_step` (substeps with the controller), no observation
@@ -12,7 +16,8 @@ on every substep, the pre-2026-12-14 behaviour), for the same-run ratio of that 
 `--baseline-controller` adds the same two parts with `controller_solve="lapack"` (the controller's
 earlier `@`/`jnp.linalg.solve` formulation: cuBLAS getrf/trsm and small dots on every substep), for
 the same-run ratio of the fused controller (`speedup_controller`). `--unrolled` adds the same two
-parts with `unroll_substeps=True`.
+parts with `unroll_substeps=True`. `--graph-modes M,...` adds `physics`, `full step` and `step loop` for
+each `EnvConfig.graph_mode` M (`speedup_graph_mode_<M>` against the default's rows).
 Then `--trace-calls` full steps under `jax.profiler.trace`; device events grouped by name (GPU kernels
 on a GPU: Warp's kernels and XLA's fusions), as in profile_update.py.
 
@@ -42,6 +47,7 @@ from mujoco import mjx  # noqa: E402
 from profile_update import summarise_trace  # noqa: E402
 
 from symmgrid_mjx.envs import BatchedEnv, EnvConfig, make_env  # noqa: E402
+from symmgrid_mjx.envs.base import GRAPH_MODES  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
 
@@ -86,6 +92,16 @@ def profile_parts(nworld: int, res: int, calls: int, parts: tuple[str, ...],
         "mjx.step only": (jax.jit(jax.vmap(bare)), (d0,)),
         "render only": (jax.jit(lambda d: env.render_batch(d)[1]), (d0,)),
     }
+    if "step loop" in parts:  # BatchedEnv.step on its own (donated) output, as a training loop runs it
+        loop_state = [be.reset(key)]
+        loop_i = [0]
+
+        def step_loop() -> Any:
+            loop_i[0] += 1
+            loop_state[0] = be.step(loop_state[0], act, jax.random.fold_in(key, loop_i[0]))
+            return loop_state[0].obs["state"]
+
+        jitted["step loop"] = (step_loop, ())
     out = {}
     for name in parts:
         f, args = jitted[name]
@@ -107,9 +123,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--baseline-controller", action="store_true",
                     help="also time controller_solve='lapack', the earlier controller (physics, full step)")
     ap.add_argument("--unrolled", action="store_true", help="also time unroll_substeps=True (physics, full step)")
+    ap.add_argument("--graph-modes", default="", help="also time these EnvConfig.graph_mode values, e.g. "
+                    "warp_staged,jax (physics, full step, step loop)")
     ap.add_argument("--device-tag", default=None)
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
+    graph_modes = [g for g in a.graph_modes.split(",") if g]
+    for g in graph_modes:
+        if g not in GRAPH_MODES:
+            ap.error(f"--graph-modes: {g!r} is invalid; allowed: {', '.join(GRAPH_MODES)}")
     if a.worlds < 1 or a.res < 8 or a.calls < 1 or a.trace_calls < 0:
         ap.error(f"--worlds {a.worlds} / --res {a.res} / --calls {a.calls} / --trace-calls {a.trace_calls}: "
                  "allowed: worlds >= 1, res >= 8, calls >= 1, trace-calls >= 0")
@@ -119,7 +141,8 @@ def main(argv: list[str] | None = None) -> int:
                                "cameras": 2, "calls": a.calls}
     print(f"default (sensors on the last substep only), {a.worlds} worlds, 2 x {a.res}^2:", flush=True)
     parts, (full_step, full_args) = profile_parts(
-        a.worlds, a.res, a.calls, ("full step", "no reset", "reset only", "physics", "mjx.step only", "render only"))
+        a.worlds, a.res, a.calls, ("full step", "step loop", "no reset", "reset only", "physics", "mjx.step only",
+                                       "render only"))
     payload["parts"] = parts
     atomic_write_json(out, payload)
     # (JSON key, env setting, speed-up key, True where the setting is the old behaviour the default replaces)
@@ -131,9 +154,12 @@ def main(argv: list[str] | None = None) -> int:
         others.append(("baseline_controller_lapack", {"controller_solve": "lapack"}, "speedup_controller", True))
     if a.unrolled:
         others.append(("variant_unroll_substeps", {"unroll_substeps": True}, "speedup_unroll_substeps", False))
+    for g in graph_modes:
+        others.append((f"variant_graph_mode_{g}", {"graph_mode": g}, f"speedup_graph_mode_{g}", False))
     for key, env_kw, speedup_key, is_baseline in others:
         print(f"{key.split('_', 1)[0]} ({env_kw}), same run:", flush=True)
-        other, _ = profile_parts(a.worlds, a.res, a.calls, ("physics", "full step"), **env_kw)
+        names = ("physics", "full step", "step loop")
+        other, _ = profile_parts(a.worlds, a.res, a.calls, names, **env_kw)
         payload[key] = other
         payload[speedup_key] = {k: (other[k]["ms"] / parts[k]["ms"]) if is_baseline else
                                 (parts[k]["ms"] / other[k]["ms"]) for k in other}

@@ -35,9 +35,23 @@ from symmgrid_mjx.envs import controller as ctl
 from symmgrid_mjx.envs import fr3
 
 IMPLS = ("warp", "jax")
+GRAPH_MODES = ("auto", "warp", "warp_staged", "warp_staged_ex", "jax", "none")
+CUDA_GRAPH_MODES = ("warp", "warp_staged", "warp_staged_ex")  # Warp captures a CUDA graph: GPU only
 # Info entries carried from step to step; the others are recomputed by `_observe`.
 _PHYSICS_INFO = ("reset_pose", "controller", "steps", "gripper_cmd", "reset_step", "truncation")
 CONTROLLERS = {"compliance": ctl.COMPLIANCE, "precision": ctl.PRECISION, "default": ctl.ImpedanceParams()}
+
+
+def _graph_mode_kw(config: EnvConfig) -> dict[str, Any]:
+    """`mjx.put_model`'s graph_mode for `config.graph_mode` ({} = MJX's default; Warp impl only)."""
+    if config.impl != "warp" or config.graph_mode == "auto":
+        return {}
+    if config.graph_mode in CUDA_GRAPH_MODES and jax.default_backend() != "gpu":
+        raise ValueError(f"graph_mode={config.graph_mode!r} needs a CUDA device (JAX's backend here is "
+                         f"{jax.default_backend()!r}); allowed here: auto, jax, none")
+    import warp as wp
+
+    return {"graph_mode": getattr(wp.JaxCallableGraphMode, config.graph_mode.upper())}
 
 
 def _mute_solver_limit_prints(mx: Any) -> Any:
@@ -99,6 +113,13 @@ class EnvConfig:
     # cuBLAS/LAPACK solve; `envs/controller.py`) or "lapack" (the earlier `@` and `jnp.linalg.solve`
     # formulation, the benchmarks' same-run baseline). The same torques to float32 rounding.
     controller_solve: str = "unrolled"
+    # How Warp's kernels inside the jitted step are launched on a GPU (`warp.JaxCallableGraphMode`; no
+    # effect on CPU): "auto" is MJX's choice ("warp" on a GPU): Warp captures a CUDA graph per call site
+    # and replays it only while JAX passes the same buffer addresses, so a loop whose state buffers move
+    # (donated, evolving) may recapture. "warp_staged"/"warp_staged_ex" capture against fixed staging
+    # buffers and copy in and out; "jax" launches into JAX's stream (XLA may capture it); "none" launches
+    # each kernel from the host. The same results either way; only launch cost differs.
+    graph_mode: str = "auto"
 
     def __post_init__(self) -> None:
         serl.get_task_params(self.task)  # unknown task: one-line error naming the allowed ones
@@ -121,6 +142,8 @@ class EnvConfig:
             raise ValueError(
                 f"controller_solve={self.controller_solve!r} is invalid; allowed: {', '.join(ctl.SOLVES)}"
             )
+        if self.graph_mode not in GRAPH_MODES:
+            raise ValueError(f"graph_mode={self.graph_mode!r} is invalid; allowed: {', '.join(GRAPH_MODES)}")
         allowed = ("wrist_1", "wrist_2", "front")
         for c in self.cameras or ():
             if c not in allowed:
@@ -185,7 +208,7 @@ class Env(BraxEnv):
         self.ids = fr3.ModelIds.from_model(m)
         self.impedance = CONTROLLERS[config.controller]
         def put(mm: mujoco.MjModel) -> Any:
-            mx = mjx.put_model(mm, impl=config.impl)
+            mx = mjx.put_model(mm, impl=config.impl, **_graph_mode_kw(config))
             return _mute_solver_limit_prints(mx) if config.impl == "warp" and not config.warn_solver_limits else mx
 
         self.mx = put(m)

@@ -28,6 +28,7 @@ CAPACITY_UNITS = ("real", "virtual")
 CONV_LOWERINGS = (  # = agents.networks.CONV_LOWERINGS (not imported: no jax here)
     "patches", "stem_patches", "s2d_stem", "pad_stem", "xla")
 CONV_TRUNKS = ("default", "patch4")  # = the names of agents.networks.CONV_TRUNKS
+GRAPH_MODES = ("auto", "warp", "warp_staged", "warp_staged_ex", "jax", "none")  # = envs.base.GRAPH_MODES
 
 
 def auto_conv_lowering(num_seeds: int) -> str:
@@ -71,6 +72,7 @@ class TrainConfig:
     compute_dtype: str = "float32"
     conv_lowering: str = "auto"  # how encoder convs are lowered (same function; see agents/networks.py)
     state_only: bool = False
+    graph_mode: str = "auto"  # the envs' Warp launch mode on a GPU (EnvConfig.graph_mode)
     run_dir: str = "runs/default"
     resolved_profile: str = ""  # which profile filled the defaults (informational)
 
@@ -91,6 +93,8 @@ class TrainConfig:
             raise bad("conv_lowering", ", ".join(("auto", *CONV_LOWERINGS)))
         if self.conv_trunk not in CONV_TRUNKS:
             raise bad("conv_trunk", ", ".join(CONV_TRUNKS))
+        if self.graph_mode not in GRAPH_MODES:
+            raise bad("graph_mode", ", ".join(GRAPH_MODES))
         if self.capacity_unit not in CAPACITY_UNITS:
             raise bad("capacity_unit", ", ".join(CAPACITY_UNITS))
         if self.profile not in ("auto", "gpu", "cpu", "none"):
@@ -166,6 +170,8 @@ def add_train_args(p: argparse.ArgumentParser) -> None:
                    help="how encoder convs become XLA ops (same function); auto (default): xla for one seed, "
                         "patches for seeds vmapped together")
     p.add_argument("--state-only", action="store_true", default=None, help="no cameras (smoke tests)")
+    p.add_argument("--graph-mode", choices=GRAPH_MODES, default=None,
+                   help="how the envs' Warp kernels are launched on a GPU (EnvConfig.graph_mode; auto: MJX's)")
     p.add_argument("--run-dir", default=None, help="output folder (default runs/<task>_K<K>_s<seed>)")
     p.add_argument("--resume", default=None, metavar="RUN_DIR", help="continue a run from its last checkpoint")
 

@@ -96,7 +96,7 @@ def make_setup(cfg: TrainConfig) -> Setup:
     rec = get_task(cfg.task)
     params = rec.params
     cameras = () if cfg.state_only else params.cameras
-    env_cfg = EnvConfig(task=cfg.task, image_size=cfg.image_size, cameras=cameras)
+    env_cfg = EnvConfig(task=cfg.task, image_size=cfg.image_size, cameras=cameras, graph_mode=cfg.graph_mode)
     devices = local_devices(cfg)
     render_devices = None
     if len(devices) > 1 and cameras:

@@ -184,6 +184,8 @@ def test_delayed_auto_reset_marks_the_reset_step(peg_batched):
         ({"controller": "stiff"}, r"controller='stiff' is invalid"),
         ({"controller_solve": "qr"}, r"controller_solve='qr' is invalid; allowed: unrolled, lapack"),
         ({"impl": "jax"}, r"impl='jax' cannot render cameras"),
+        ({"graph_mode": "cuda"}, r"graph_mode='cuda' is invalid; allowed: auto, warp, warp_staged, "
+                                 r"warp_staged_ex, jax, none"),
     ],
 )
 def test_bad_configs_give_one_line_errors(kwargs, match):
@@ -197,6 +199,21 @@ def test_unsimulated_task_and_bad_world_count():
         get_task("cable_route")
     with pytest.raises(ValueError, match="num_worlds=0 is invalid"):
         make_env(EnvConfig(cameras=()), num_worlds=0)
+
+
+def test_graph_mode_reaches_the_model_and_cuda_modes_need_a_gpu(peg_env):
+    """EnvConfig.graph_mode sets the Warp launch mode of every model the env steps; "auto" keeps MJX's
+    choice; a CUDA-graph mode on a host without a GPU is a one-line error, not a failure inside a step."""
+    import warp as wp
+
+    env = make_env(EnvConfig(task="peg_insert", cameras=(), graph_mode="none"), num_worlds=1)
+    for mx in (env.mx, env.mx_substep):
+        assert mx.opt._impl.graph_mode == wp.JaxCallableGraphMode.NONE
+    assert peg_env.mx.opt._impl.graph_mode != wp.JaxCallableGraphMode.NONE  # auto: MJX's default
+    if jax.default_backend() != "gpu":
+        with pytest.raises(ValueError, match=r"graph_mode='warp_staged' needs a CUDA device") as e:
+            make_env(EnvConfig(task="peg_insert", cameras=(), graph_mode="warp_staged"), num_worlds=1)
+        assert "\n" not in str(e.value)
 
 
 def test_solver_limit_prints_muted_unless_asked(peg_env):

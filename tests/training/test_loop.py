@@ -218,16 +218,20 @@ def test_new_run_refuses_a_dir_holding_a_run(tiny_run, tmp_path, monkeypatch, ca
 
 def test_profiles_pick_a_conv_lowering_the_agent_knows():
     from symmgrid_mjx.agents import networks as nets
+    from symmgrid_mjx.envs import base as envs_base
     from symmgrid_mjx.training import config as tc
 
     assert set(tc.CONV_LOWERINGS) == set(nets.CONV_LOWERINGS)
     assert set(tc.CONV_TRUNKS) == set(nets.CONV_TRUNKS)
+    assert tc.GRAPH_MODES == envs_base.GRAPH_MODES
     from symmgrid_mjx.agents import AgentConfig
 
     for name, fields in nets.CONV_TRUNKS.items():  # every named trunk is a valid agent config
         assert AgentConfig(**fields).network.conv_strides == fields.get("conv_strides", (2, 2, 2, 2)), name
     with pytest.raises(ValueError, match="conv_trunk='patch8' is invalid; allowed: default, patch4"):
         resolve_profile({"conv_trunk": "patch8"}, "gpu")
+    with pytest.raises(ValueError, match="graph_mode='cuda' is invalid; allowed: auto, warp, warp_staged"):
+        resolve_profile({"graph_mode": "cuda"}, "gpu")
     for platform in ("cpu", "gpu"):  # auto: lax.conv for one agent, patch matmuls for vmapped seeds
         assert resolve_profile({}, platform).conv_lowering == "xla"
         assert resolve_profile({"num_seeds": 3}, platform).conv_lowering == "patches"
