@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The GPU benchmark suite as run on the offline GPU host (after `source .c2/install.sh`, see
 # ../shared/device/README.md). Results land in benchmarks/results/*_<tag>.json and are copied to $OUT.
-#   bash benchmarks/gpu_suite.sh [env|env_quick|graph|profile_env|warm|solo|breakdown|buffer|learner|learner_variants|profile|study|study1|study27|studypair ...]     (default: env buffer learner)
+#   bash benchmarks/gpu_suite.sh [env|env_quick|graph|cache_out|cache_in|profile_env|warm|solo|breakdown|buffer|learner|learner_variants|profile|study|study1|study27|studypair ...]     (default: env buffer learner)
 set -uo pipefail
 export PYTHONUNBUFFERED=1  # no MUJOCO_GL: the GPU host lacks EGL libs for mujoco.Renderer (baseline renders then error out, recorded)
 TAG=$(nvidia-smi --query-gpu=name --format=csv,noheader | head -1 | grep -o 'H[0-9]\+' | tr 'A-Z' 'a-z')
@@ -20,6 +20,11 @@ for what in "$@"; do
     env_quick) timeout "${ENV_TIMEOUT:-300}" python benchmarks/env_throughput.py --worlds "${ENV_WORLDS:-8192}" \
            --res ${ENV_RES:-64,128} --steps 20 --repeats 5 --baseline-steps 40 ${ENV_ARGS:-} --device-tag "$TAG" 2>&1 | filt | tee "$OUT/env.log"
          cp $R/env_throughput_"$TAG".json "$OUT"/ ;;
+    cache_out) # Warp's kernel cache (built on this machine's sm_90) to $OUT, for a later fresh machine's carry
+         tar -C "$HOME/.cache" -cf - warp | xz -T0 -6 > "$OUT/warp_cache.tar.xz"; ls -la "$OUT/warp_cache.tar.xz" ;;
+    cache_in) # restore it from a carried folder (CACHE_DIR, default .c3): saves the ~130 s kernel build
+         mkdir -p "$HOME/.cache" && xz -dc "${CACHE_DIR:-.c3}/warp_cache.tar.xz" | tar -C "$HOME/.cache" -xf - \
+           && du -sh "$HOME/.cache/warp" ;;
     graph) # the headline row (8192 worlds, 2 x 128^2, the donated state stepped forward) under each Warp graph mode
          timeout "${GRAPH_TIMEOUT:-420}" python benchmarks/env_throughput.py --worlds "${ENV_WORLDS:-8192}" --res 128 \
            --steps 20 --repeats 5 --baseline-steps 40 --skip-physics-only \
