@@ -31,3 +31,30 @@ def header(benchmark: str) -> dict[str, str]:
 def atomic_write_json(path: Path, payload: dict) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(path, (json.dumps(payload, indent=2) + "\n").encode())
+
+
+_WARP_CAPTURES = [0]
+
+
+def warp_captures() -> int | None:
+    """How many CUDA-graph captures Warp has begun in this process (None without warp).
+
+    Counts entries into `warp.ScopedCapture`, which Warp's JAX FFI uses for every graph it captures
+    (a first call, or, in the default graph mode, a call with buffer addresses it has not seen). The
+    first call patches the class once; a benchmark reads the count before and after a timed loop.
+    """
+    try:
+        import warp as wp
+    except ImportError:
+        return None
+    cls = wp.ScopedCapture
+    if not getattr(cls, "_symmgrid_counted", False):
+        enter = cls.__enter__
+
+        def counted_enter(self, *a, **k):  # noqa: ANN001, ANN002, ANN003, ANN202
+            _WARP_CAPTURES[0] += 1
+            return enter(self, *a, **k)
+
+        cls.__enter__ = counted_enter
+        cls._symmgrid_counted = True
+    return _WARP_CAPTURES[0]

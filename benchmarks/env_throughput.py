@@ -27,7 +27,7 @@ from pathlib import Path
 
 import jax
 import numpy as np
-from _common import atomic_write_json, header
+from _common import atomic_write_json, header, warp_captures
 
 from symmgrid_mjx.envs.base import CUDA_GRAPH_MODES, GRAPH_MODES
 
@@ -54,6 +54,7 @@ def bench_mjx(nworld: int, cameras: tuple[str, ...], res: int, steps: int, prune
         s = be.step(s, acts[i % 8], key)
     jax.block_until_ready(s.obs["state"])
     blocks = []  # seconds per block of `steps` steps; the row reports the median block
+    captures0 = warp_captures()
     for r in range(repeats):
         t0 = time.perf_counter()
         for i in range(steps):
@@ -61,6 +62,7 @@ def bench_mjx(nworld: int, cameras: tuple[str, ...], res: int, steps: int, prune
         jax.block_until_ready((s.obs, s.reward))
         blocks.append(time.perf_counter() - t0)
     dt = float(np.median(blocks))
+    captures = warp_captures()
     row = {
         "impl": "mjx-warp",
         "nworld": nworld,
@@ -73,6 +75,8 @@ def bench_mjx(nworld: int, cameras: tuple[str, ...], res: int, steps: int, prune
         "steps_timed": steps * repeats,
         "repeats": repeats,
         "graph_mode": graph_mode,
+        # CUDA graphs Warp captured per timed step (0 when every call replays; always 0 on CPU)
+        "warp_captures_per_step": None if captures is None else (captures - captures0) / (steps * repeats),
         "block_env_steps_per_s": [nworld * steps / b for b in blocks],
     }
     if cameras:  # the render alone (refit BVH + render + unpack), same worlds, same state

@@ -42,7 +42,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import jax  # noqa: E402
-from _common import atomic_write_json, header  # noqa: E402
+from _common import atomic_write_json, header, warp_captures  # noqa: E402
 from mujoco import mjx  # noqa: E402
 from profile_update import summarise_trace  # noqa: E402
 
@@ -52,18 +52,21 @@ from symmgrid_mjx.envs.base import GRAPH_MODES  # noqa: E402
 RESULTS = ROOT / "benchmarks" / "results"
 
 
-def _time(fn: Callable[[], Any], calls: int) -> tuple[float, float]:
-    """(compile+first-call s, median ms per call) of a no-argument jitted thunk."""
+def _time(fn: Callable[[], Any], calls: int) -> tuple[float, float, float | None]:
+    """(compile+first-call s, median ms per call, Warp graph captures per timed call) of a no-argument
+    jitted thunk (captures: None without warp)."""
     t0 = time.perf_counter()
     jax.block_until_ready(fn())
     first = time.perf_counter() - t0
     jax.block_until_ready(fn())
     times = []
+    captures0 = warp_captures()
     for _ in range(calls):
         t0 = time.perf_counter()
         jax.block_until_ready(fn())
         times.append(time.perf_counter() - t0)
-    return first, 1e3 * statistics.median(times)
+    captures = warp_captures()
+    return first, 1e3 * statistics.median(times), None if captures is None else (captures - captures0) / calls
 
 
 def profile_parts(nworld: int, res: int, calls: int, parts: tuple[str, ...],
@@ -105,9 +108,11 @@ def profile_parts(nworld: int, res: int, calls: int, parts: tuple[str, ...],
     out = {}
     for name in parts:
         f, args = jitted[name]
-        first, ms = _time(lambda f=f, args=args: f(*args), calls)
-        out[name] = {"ms": ms, "compile_s": first, "env_steps_per_s": nworld / ms * 1e3}
-        print(f"  {name:14s} {ms:8.2f} ms  ({nworld / ms * 1e3:,.0f} env-steps/s; first call {first:.1f} s)",
+        first, ms, captures = _time(lambda f=f, args=args: f(*args), calls)
+        out[name] = {"ms": ms, "compile_s": first, "env_steps_per_s": nworld / ms * 1e3,
+                     "warp_captures_per_call": captures}
+        cap = "" if captures is None else f"; {captures:g} Warp graph captures per call"
+        print(f"  {name:14s} {ms:8.2f} ms  ({nworld / ms * 1e3:,.0f} env-steps/s; first call {first:.1f} s{cap})",
               flush=True)
     return out, jitted["full step"]
 
