@@ -62,12 +62,48 @@ def _mute_solver_limit_prints(mx: Any) -> Any:
     return mx.replace(opt=mx.opt.replace(_impl=opt.replace(warn_overflow=int(opt.warn_overflow) & ~mask)))
 
 
-def render_features(m: mujoco.MjModel) -> dict[str, bool]:
-    """The shading terms of Warp's render kernel that can change a pixel of `m`.
+CAMERA_CLEARANCE_M = 0.01  # backface culling is compiled out only if every camera is this far outside every geom
 
-    Each is a compile-time switch of the megakernel; one that contributes exactly zero here (no
-    textures; no emissive materials; all lights' and the headlight's specular zero; all lights'
-    ambient zero) is compiled out, so the images are bit-identical and the kernel is cheaper.
+
+def camera_clearance(m: mujoco.MjModel, d: mujoco.MjData) -> float:
+    """Smallest signed distance (m) from any camera to any geom surface at `d`'s pose (negative: inside).
+
+    Exact for planes (height above), spheres, capsules, cylinders and boxes; -inf if the model has a geom
+    of another type (mesh, ellipsoid, ...), so callers stay conservative.
+    """
+    best = np.inf
+    for c in range(m.ncam):
+        for g in range(m.ngeom):
+            p = d.geom_xmat[g].reshape(3, 3).T @ (d.cam_xpos[c] - d.geom_xpos[g])
+            t, sz = int(m.geom_type[g]), m.geom_size[g]
+            if t == mujoco.mjtGeom.mjGEOM_PLANE:
+                dist = p[2]
+            elif t == mujoco.mjtGeom.mjGEOM_SPHERE:
+                dist = np.linalg.norm(p) - sz[0]
+            elif t == mujoco.mjtGeom.mjGEOM_CAPSULE:
+                dist = np.linalg.norm([p[0], p[1], max(abs(p[2]) - sz[1], 0.0)]) - sz[0]
+            elif t == mujoco.mjtGeom.mjGEOM_CYLINDER:
+                r, z = np.hypot(p[0], p[1]) - sz[0], abs(p[2]) - sz[1]
+                dist = np.hypot(max(r, 0.0), max(z, 0.0)) + min(max(r, z), 0.0)
+            elif t == mujoco.mjtGeom.mjGEOM_BOX:
+                q = np.abs(p) - sz
+                dist = np.linalg.norm(np.maximum(q, 0.0)) + min(q.max(), 0.0)
+            else:
+                return -np.inf
+            best = min(best, float(dist))
+    return best
+
+
+def render_features(m: mujoco.MjModel, d: mujoco.MjData | None = None) -> dict[str, bool]:
+    """The switches of Warp's render kernel that can change a pixel of `m`.
+
+    Each is a compile-time switch of the megakernel; one that cannot change a pixel here is compiled
+    out, so the images are bit-identical and the kernel is cheaper: textures (none), emission (no
+    emissive material), specular (all lights' and the headlight's zero), per-light ambient (all zero),
+    and backface culling, which drops hits of rays that start inside a geom. Rays start only at cameras
+    (no shadows), so culling is compiled out where every camera is at least `CAMERA_CLEARANCE_M` outside
+    every geom at pose `d` (the env passes its reset pose). A camera could only enter a geom there by
+    penetrating it with its own body; without `d`, culling stays on.
     """
     hl = m.vis.headlight
     specular = bool(np.any(m.light_specular > 0)) or bool(hl.active and np.any(np.asarray(hl.specular) > 0))
@@ -76,6 +112,7 @@ def render_features(m: mujoco.MjModel) -> dict[str, bool]:
         "enable_emission": bool(m.nmat and np.any(m.mat_emission > 0)),
         "enable_specular": specular,
         "enable_per_light_ambient": bool(np.any(m.light_ambient > 0)),
+        "enable_backface_culling": d is None or camera_clearance(m, d) < CAMERA_CLEARANCE_M,
     }
 
 
@@ -227,7 +264,13 @@ class Env(BraxEnv):
         self.cameras = config.camera_names
         self._cam_ids = [m.camera(c).id for c in self.cameras]
         self._rc = None
-        self.render_features = render_features(m) if config.prune_render else {}
+        # Nominal reset joint configuration (host, once): IK seed and nullspace target.
+        p = self.params
+        self._reset_pose7 = np.asarray(serl.pose6_to_pose7(jnp.asarray(p.reset_pose, jnp.float32)))
+        rot = np.asarray(serl.quat_xyzw_to_mat(self._reset_pose7[3:]))
+        q = fr3.ik(jnp.asarray(self._reset_pose7[:3]), jnp.asarray(rot), iters=300)
+        self.q_reset = np.asarray(q, np.float32)
+        self.render_features = render_features(m, self._reset_data()) if config.prune_render else {}
         if self.cameras:
             res = config.image_size
             self._rc = mjx.create_render_context(
@@ -246,12 +289,6 @@ class Env(BraxEnv):
             wrc = _wrc.get(self._rc.pytree())
             # The context packs the active cameras in `cam_active` order (checked against mujoco.Renderer).
             self._rgb_adr = [int(a) for a in wrc.rgb_adr.numpy()[: len(self.cameras)]]
-        # Nominal reset joint configuration (host, once): IK seed and nullspace target.
-        p = self.params
-        self._reset_pose7 = np.asarray(serl.pose6_to_pose7(jnp.asarray(p.reset_pose, jnp.float32)))
-        rot = np.asarray(serl.quat_xyzw_to_mat(self._reset_pose7[3:]))
-        q = fr3.ik(jnp.asarray(self._reset_pose7[:3]), jnp.asarray(rot), iters=300)
-        self.q_reset = np.asarray(q, np.float32)
         self._g = float(np.linalg.norm(m.opt.gravity))
 
     # ---------------------------------------------------------------- brax Env properties
@@ -296,6 +333,17 @@ class Env(BraxEnv):
             dy = offs[jax.random.randint(k3, (), 0, len(offs))] - offs[0]
             dxy = dxy.at[1].add(dy)
         return pose.at[:2].add(dxy).at[5].add(drz)
+
+    def _reset_data(self) -> mujoco.MjData:
+        """Host MjData at the nominal reset: the arm at `q_reset`, fingers and objects as a reset sets them."""
+        m = self.mj_model
+        qpos = jnp.asarray(m.qpos0, jnp.float32).at[self.ids.arm_qpos].set(jnp.asarray(self.q_reset))
+        qpos = qpos.at[self.ids.finger_qpos].set(self.task.finger_opening())
+        qpos = self.task.reset_objects(jax.random.PRNGKey(0), qpos)
+        d = mujoco.MjData(m)
+        d.qpos[:] = np.asarray(qpos)
+        mujoco.mj_forward(m, d)
+        return d
 
     def _physics_reset(self, rng: jax.Array) -> tuple[mjx.Data, dict[str, Any]]:
         k_pose, k_obj = jax.random.split(rng)

@@ -14,7 +14,7 @@ from scipy.spatial.transform import Rotation as R
 
 from symmgrid_mjx import serl
 from symmgrid_mjx.envs import EnvConfig, fr3, get_task, make_env
-from symmgrid_mjx.envs.base import render_features
+from symmgrid_mjx.envs.base import camera_clearance, render_features
 from symmgrid_mjx.envs.experts import peg_insert_expert
 
 NUM_WORLDS = 4  # matches conftest.NUM_WORLDS
@@ -132,10 +132,31 @@ def test_render_features_follow_the_model():
       <geom type="box" size="1 1 1" material="m"/></worldbody></mujoco>"""
     f = render_features(mujoco.MjModel.from_xml_string(xml))
     assert f == {"use_textures": True, "enable_emission": True, "enable_specular": True,
-                 "enable_per_light_ambient": True}
+                 "enable_per_light_ambient": True, "enable_backface_culling": True}
     bare = mujoco.MjModel.from_xml_string(xml.replace('specular="0.2 0.2 0.2" ambient="0.1 0.1 0.1"', ""))
     assert not render_features(bare)["enable_per_light_ambient"]  # MuJoCo's light default: ambient 0
     assert render_features(bare)["enable_specular"]  # ... but specular 0.3
+
+
+def test_backface_culling_is_compiled_out_only_for_cameras_outside_every_geom():
+    def model(cam_z: float, geom: str = '<geom type="box" size="0.1 0.1 0.1"/>') -> tuple:
+        m = mujoco.MjModel.from_xml_string(f"""<mujoco><worldbody><geom type="plane" size="1 1 0.1"/>
+          <body pos="0 0 0.5">{geom}</body><camera name="c" pos="0 0 {cam_z}"/></worldbody></mujoco>""")
+        d = mujoco.MjData(m)
+        mujoco.mj_forward(m, d)
+        return m, d
+
+    m, d = model(0.7)  # 0.1 m above the box's top face at z = 0.6
+    assert camera_clearance(m, d) == pytest.approx(0.1)
+    assert render_features(m, d)["enable_backface_culling"] is False
+    assert render_features(m)["enable_backface_culling"] is True  # no pose given: keep culling
+    for z in (0.55, 0.605, -0.2):  # inside the box, within the 1 cm margin, below the table plane
+        m, d = model(z)
+        assert render_features(m, d)["enable_backface_culling"] is True, z
+    m, d = model(0.65, '<geom type="capsule" size="0.05 0.1"/>')  # the capsule's cap tops out at 0.65
+    assert camera_clearance(m, d) == pytest.approx(0.0, abs=1e-9)
+    m, d = model(0.7, '<geom type="ellipsoid" size="0.1 0.1 0.1"/>')  # a type the check does not know
+    assert camera_clearance(m, d) == -np.inf and render_features(m, d)["enable_backface_culling"] is True
 
 
 def test_expert_succeeds_on_a_small_batch(peg_batched):
