@@ -266,3 +266,14 @@ def test_compile_cache_drops_entries_without_atime(tmp_path):
     (tmp_path / "jit_b-2-cache").write_bytes(b"y")  # its -atime was never written (killed run)
     assert cli._drop_orphan_cache_entries(str(tmp_path)) == ["jit_b-2-cache"]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["jit_a-1-atime", "jit_a-1-cache"]
+
+
+def test_graph_mode_reaches_the_training_and_eval_envs(tmp_path):
+    import warp as wp
+
+    setup = loop.make_setup(resolve_profile(dict(TINY, graph_mode="none", eval_episodes=16,
+                                                 run_dir=str(tmp_path)), "cpu"))
+    assert setup.eval_batched.env is not setup.env  # 16 eval episodes > 8 training worlds: its own env
+    for env in (setup.env, setup.eval_batched.env):
+        assert env.config.graph_mode == "none"
+        assert env.mx.opt._impl.graph_mode == wp.JaxCallableGraphMode.NONE
