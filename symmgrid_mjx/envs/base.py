@@ -155,7 +155,8 @@ class EnvConfig:
     # and replays it only while JAX passes the same buffer addresses, so a loop whose state buffers move
     # (donated, evolving) may recapture. "warp_staged"/"warp_staged_ex" capture against fixed staging
     # buffers and copy in and out; "jax" launches into JAX's stream (XLA may capture it); "none" launches
-    # each kernel from the host. The same results either way; only launch cost differs.
+    # each kernel from the host. The same results either way; only launch cost differs. (Upstream:
+    # NVIDIA/warp#1039; "warp_staged" fails when sharded over GPUs, google-deepmind/mujoco#3191.)
     graph_mode: str = "auto"
 
     def __post_init__(self) -> None:
