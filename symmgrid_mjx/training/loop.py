@@ -99,6 +99,9 @@ def make_setup(cfg: TrainConfig) -> Setup:
     env_cfg = EnvConfig(task=cfg.task, image_size=cfg.image_size, cameras=cameras, graph_mode=cfg.graph_mode)
     devices = local_devices(cfg)
     render_devices = None
+    if len(devices) > 1 and cfg.graph_mode == "warp_staged":
+        raise ValueError("graph_mode='warp_staged' fails when sharded over GPUs (google-deepmind/mujoco#3191); "
+                         "allowed with num_devices > 1: auto, warp, warp_staged_ex, jax, none")
     if len(devices) > 1 and cameras:
         if devices[0].platform != "gpu":
             raise ValueError("num_devices > 1 with cameras needs GPUs (one render context per GPU); "

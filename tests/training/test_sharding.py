@@ -28,6 +28,11 @@ SCRIPT = textwrap.dedent("""
         out[nd] = {"state": np.asarray(ts.env.obs["state"]).tolist(),
                    "critic": [float(np.asarray(x).sum()) for x in jax.tree.leaves(ts.agent.critic)],
                    "devices": sorted({str(d) for d in ts.env.obs["state"].devices()})}
+    try:  # a graph mode that fails when sharded: refused up front, in one line
+        loop.make_setup(resolve_profile(dict(base, num_devices=4, graph_mode="warp_staged"), "cpu"))
+        out["staged_error"] = None
+    except ValueError as e:
+        out["staged_error"] = str(e)
     print("RESULT" + json.dumps(out))
 """)
 
@@ -44,3 +49,5 @@ def test_seed_sharding_over_4_devices_matches_one_device():
 
     np.testing.assert_allclose(out["4"]["state"], out["1"]["state"], atol=1e-4)
     np.testing.assert_allclose(out["4"]["critic"], out["1"]["critic"], rtol=1e-3, atol=1e-3)
+    assert "graph_mode='warp_staged' fails when sharded over GPUs" in out["staged_error"]
+    assert "\n" not in out["staged_error"]
