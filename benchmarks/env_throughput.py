@@ -29,7 +29,7 @@ import jax
 import numpy as np
 from _common import atomic_write_json, header, warp_captures
 
-from symmgrid_mjx.envs.base import CUDA_GRAPH_MODES, GRAPH_MODES
+from symmgrid_mjx.envs.base import check_graph_mode
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -172,11 +172,13 @@ def main() -> None:
     ap.add_argument("--gl", default=None, help="MUJOCO_GL for the baseline renderer (osmesa/egl)")
     args = ap.parse_args()
     graph_modes = [g for g in args.graph_modes.split(",") if g]
-    for g in graph_modes or ["(empty)"]:
-        if g not in GRAPH_MODES:
-            ap.error(f"--graph-modes: {g!r} is invalid; allowed: {', '.join(GRAPH_MODES)}")
-        if g in CUDA_GRAPH_MODES and jax.default_backend() != "gpu":
-            ap.error(f"--graph-modes: {g!r} needs a CUDA device; allowed here: auto, jax, none")
+    if not graph_modes:
+        ap.error("--graph-modes is empty; allowed: comma-separated EnvConfig.graph_mode values")
+    for g in graph_modes:
+        try:
+            check_graph_mode(g)
+        except ValueError as e:
+            ap.error(f"--graph-modes: {e}")
     for name in ("steps", "repeats"):
         if getattr(args, name) < 1:
             ap.error(f"--{name}={getattr(args, name)} is invalid; allowed: an integer >= 1")
@@ -220,9 +222,9 @@ def main() -> None:
         if not args.skip_physics_only:
             for g in graph_modes:
                 rows.append(bench_mjx(n, (), 0, args.steps, repeats=args.repeats, graph_mode=g))
-                if g != graph_modes[0]:
-                    base = next(r for r in rows if r["impl"] == "mjx-warp" and r["nworld"] == n
-                                and r["cameras"] == 0 and r.get("graph_mode", "auto") == graph_modes[0])
+                if g == graph_modes[0]:
+                    base = rows[-1]
+                else:
                     rows[-1][f"speedup_vs_graph_mode_{graph_modes[0]}"] = (
                         rows[-1]["env_steps_per_s"] / base["env_steps_per_s"])
                 print(rows[-1], flush=True)

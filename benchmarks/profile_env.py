@@ -47,7 +47,7 @@ from mujoco import mjx  # noqa: E402
 from profile_update import summarise_trace  # noqa: E402
 
 from symmgrid_mjx.envs import BatchedEnv, EnvConfig, make_env  # noqa: E402
-from symmgrid_mjx.envs.base import GRAPH_MODES  # noqa: E402
+from symmgrid_mjx.envs.base import check_graph_mode  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
 
@@ -135,8 +135,10 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     graph_modes = [g for g in a.graph_modes.split(",") if g]
     for g in graph_modes:
-        if g not in GRAPH_MODES:
-            ap.error(f"--graph-modes: {g!r} is invalid; allowed: {', '.join(GRAPH_MODES)}")
+        try:
+            check_graph_mode(g)
+        except ValueError as e:
+            ap.error(f"--graph-modes: {e}")
     if a.worlds < 1 or a.res < 8 or a.calls < 1 or a.trace_calls < 0:
         ap.error(f"--worlds {a.worlds} / --res {a.res} / --calls {a.calls} / --trace-calls {a.trace_calls}: "
                  "allowed: worlds >= 1, res >= 8, calls >= 1, trace-calls >= 0")
@@ -163,8 +165,7 @@ def main(argv: list[str] | None = None) -> int:
         others.append((f"variant_graph_mode_{g}", {"graph_mode": g}, f"speedup_graph_mode_{g}", False))
     for key, env_kw, speedup_key, is_baseline in others:
         print(f"{key.split('_', 1)[0]} ({env_kw}), same run:", flush=True)
-        names = ("physics", "full step", "step loop")
-        other, _ = profile_parts(a.worlds, a.res, a.calls, names, **env_kw)
+        other, _ = profile_parts(a.worlds, a.res, a.calls, ("physics", "full step", "step loop"), **env_kw)
         payload[key] = other
         payload[speedup_key] = {k: (other[k]["ms"] / parts[k]["ms"]) if is_baseline else
                                 (parts[k]["ms"] / other[k]["ms"]) for k in other}

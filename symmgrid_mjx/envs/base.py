@@ -42,13 +42,20 @@ _PHYSICS_INFO = ("reset_pose", "controller", "steps", "gripper_cmd", "reset_step
 CONTROLLERS = {"compliance": ctl.COMPLIANCE, "precision": ctl.PRECISION, "default": ctl.ImpedanceParams()}
 
 
+def check_graph_mode(mode: str, on_this_host: bool = True) -> None:
+    """One-line ValueError unless `mode` is a graph mode (and, with `on_this_host`, usable here)."""
+    if mode not in GRAPH_MODES:
+        raise ValueError(f"graph_mode={mode!r} is invalid; allowed: {', '.join(GRAPH_MODES)}")
+    if on_this_host and mode in CUDA_GRAPH_MODES and jax.default_backend() != "gpu":
+        raise ValueError(f"graph_mode={mode!r} needs a CUDA device (JAX's backend here is "
+                         f"{jax.default_backend()!r}); allowed here: auto, jax, none")
+
+
 def _graph_mode_kw(config: EnvConfig) -> dict[str, Any]:
     """`mjx.put_model`'s graph_mode for `config.graph_mode` ({} = MJX's default; Warp impl only)."""
     if config.impl != "warp" or config.graph_mode == "auto":
         return {}
-    if config.graph_mode in CUDA_GRAPH_MODES and jax.default_backend() != "gpu":
-        raise ValueError(f"graph_mode={config.graph_mode!r} needs a CUDA device (JAX's backend here is "
-                         f"{jax.default_backend()!r}); allowed here: auto, jax, none")
+    check_graph_mode(config.graph_mode)
     import warp as wp
 
     return {"graph_mode": getattr(wp.JaxCallableGraphMode, config.graph_mode.upper())}
@@ -180,8 +187,7 @@ class EnvConfig:
             raise ValueError(
                 f"controller_solve={self.controller_solve!r} is invalid; allowed: {', '.join(ctl.SOLVES)}"
             )
-        if self.graph_mode not in GRAPH_MODES:
-            raise ValueError(f"graph_mode={self.graph_mode!r} is invalid; allowed: {', '.join(GRAPH_MODES)}")
+        check_graph_mode(self.graph_mode, on_this_host=False)  # the host is checked when an Env is built
         allowed = ("wrist_1", "wrist_2", "front")
         for c in self.cameras or ():
             if c not in allowed:
@@ -337,23 +343,23 @@ class Env(BraxEnv):
 
     def _reset_data(self) -> mujoco.MjData:
         """Host MjData at the nominal reset: the arm at `q_reset`, fingers and objects as a reset sets them."""
-        m = self.mj_model
-        qpos = jnp.asarray(m.qpos0, jnp.float32).at[self.ids.arm_qpos].set(jnp.asarray(self.q_reset))
-        qpos = qpos.at[self.ids.finger_qpos].set(self.task.finger_opening())
-        qpos = self.task.reset_objects(jax.random.PRNGKey(0), qpos)
-        d = mujoco.MjData(m)
-        d.qpos[:] = np.asarray(qpos)
-        mujoco.mj_forward(m, d)
+        d = mujoco.MjData(self.mj_model)
+        d.qpos[:] = np.asarray(self._reset_qpos(jnp.asarray(self.q_reset), jax.random.PRNGKey(0)))
+        mujoco.mj_forward(self.mj_model, d)
         return d
+
+    def _reset_qpos(self, q: jnp.ndarray, rng: jax.Array) -> jnp.ndarray:
+        """qpos of a reset: the arm at `q`, the fingers at the task's opening, the objects placed by `rng`."""
+        qpos = jnp.asarray(self.mj_model.qpos0, jnp.float32).at[self.ids.arm_qpos].set(q)
+        qpos = qpos.at[self.ids.finger_qpos].set(self.task.finger_opening())
+        return self.task.reset_objects(rng, qpos)
 
     def _physics_reset(self, rng: jax.Array) -> tuple[mjx.Data, dict[str, Any]]:
         k_pose, k_obj = jax.random.split(rng)
         pose6 = self._sample_reset_pose6(k_pose)
         pose7 = serl.pose6_to_pose7(pose6)
         q = fr3.ik(pose7[:3], serl.quat_xyzw_to_mat(pose7[3:]), jnp.asarray(self.q_reset), iters=15)
-        qpos = jnp.asarray(self.mj_model.qpos0, jnp.float32).at[self.ids.arm_qpos].set(q)
-        qpos = qpos.at[self.ids.finger_qpos].set(self.task.finger_opening())
-        qpos = self.task.reset_objects(k_obj, qpos)
+        qpos = self._reset_qpos(q, k_obj)
         ctrl = jnp.zeros(self.mj_model.nu, jnp.float32).at[self.ids.gripper_actuator].set(
             self.task.finger_opening()
         )
