@@ -9,7 +9,9 @@ the same row with every shading term compiled in (`EnvConfig(prune_render=False)
 the exact render pruning. `--graph-modes auto,warp_staged,...` times each physics-only row and each
 default camera row once per `EnvConfig.graph_mode` (speed-ups against the first). The timed loop steps
 the donated state forward, as training does: `--repeats` blocks of `--steps` steps, the median block
-reported (every block kept). Baseline in the same run: the same scene stepped with plain CPU MuJoCo
+reported (every block kept); `--loops python,scan` times each default camera row both with one jitted
+call per step and with each block as one jitted `lax.scan` (how `training.loop.train_call` steps).
+Baseline in the same run: the same scene stepped with plain CPU MuJoCo
 (`mujoco.mj_step`), one world in a Python loop, with a NumPy joint-space PD + bias controller (cheaper
 than ours, so it flatters the baseline), without and with `mujoco.Renderer` for the two cameras.
 
@@ -26,6 +28,7 @@ import time
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from _common import atomic_write_json, header, warp_captures
 
@@ -36,7 +39,8 @@ RESULTS = Path(__file__).resolve().parent / "results"
 
 
 def bench_mjx(nworld: int, cameras: tuple[str, ...], res: int, steps: int, prune_render: bool = True,
-              physics: tuple[float, int] = (0.005, 20), repeats: int = 1, graph_mode: str = "auto") -> dict:
+              physics: tuple[float, int] = (0.005, 20), repeats: int = 1, graph_mode: str = "auto",
+              loop: str = "python") -> dict:
     from symmgrid_mjx.envs import BatchedEnv, EnvConfig, make_env
 
     t0 = time.perf_counter()
@@ -50,15 +54,31 @@ def bench_mjx(nworld: int, cameras: tuple[str, ...], res: int, steps: int, prune
     s = be.step(s, acts[0], key)
     jax.block_until_ready(s.obs["state"])
     compile_s = time.perf_counter() - t0
-    for i in range(3):  # warm-up
-        s = be.step(s, acts[i % 8], key)
-    jax.block_until_ready(s.obs["state"])
+    if loop == "scan":  # one jitted call per block: `steps` steps under lax.scan, as training's train_call
+        def block(st, k):
+            def body(st, i):
+                keys = jax.random.split(jax.random.fold_in(k, i), nworld)
+                return be.step_worlds(st, acts[i % 8], keys), None
+            return jax.lax.scan(body, st, jnp.arange(steps))[0]
+
+        block = jax.jit(block, donate_argnums=(0,))
+        t0 = time.perf_counter()
+        s = block(s, key)  # compile + warm-up
+        jax.block_until_ready(s.obs["state"])
+        compile_s += time.perf_counter() - t0
+    else:
+        for i in range(3):  # warm-up
+            s = be.step(s, acts[i % 8], key)
+        jax.block_until_ready(s.obs["state"])
     blocks = []  # seconds per block of `steps` steps; the row reports the median block
     captures0 = warp_captures()
     for r in range(repeats):
         t0 = time.perf_counter()
-        for i in range(steps):
-            s = be.step(s, acts[i % 8], jax.random.fold_in(key, r * steps + i))
+        if loop == "scan":
+            s = block(s, jax.random.fold_in(key, r))
+        else:
+            for i in range(steps):
+                s = be.step(s, acts[i % 8], jax.random.fold_in(key, r * steps + i))
         jax.block_until_ready((s.obs, s.reward))
         blocks.append(time.perf_counter() - t0)
     dt = float(np.median(blocks))
@@ -75,6 +95,7 @@ def bench_mjx(nworld: int, cameras: tuple[str, ...], res: int, steps: int, prune
         "steps_timed": steps * repeats,
         "repeats": repeats,
         "graph_mode": graph_mode,
+        "loop": loop,
         # CUDA graphs Warp captured per timed step (0 when every call replays; always 0 on CPU)
         "warp_captures_per_step": None if captures is None else (captures - captures0) / (steps * repeats),
         "block_env_steps_per_s": [nworld * steps / b for b in blocks],
@@ -166,6 +187,10 @@ def main() -> None:
     ap.add_argument("--graph-modes", default="auto",
                     help="EnvConfig.graph_mode values, each timed for every MJX row; the first is the baseline "
                          "(e.g. auto,warp_staged,jax)")
+    ap.add_argument("--loops", default="python",
+                    help="how the timed steps are called, each timed for the default camera rows: python (one "
+                         "jitted step per call) and/or scan (a block of --steps steps in one jitted lax.scan, "
+                         "as training calls it); the first is the baseline")
     ap.add_argument("--append", action="store_true", help="add rows to an existing JSON of the same tag")
     ap.add_argument("--device-tag", default=None, help="file suffix; default from the JAX device")
     ap.add_argument("--out", default=None, help="JSON path (default results/env_throughput_<tag>.json)")
@@ -179,6 +204,9 @@ def main() -> None:
             check_graph_mode(g)
         except ValueError as e:
             ap.error(f"--graph-modes: {e}")
+    loops = [x for x in args.loops.split(",") if x]
+    if not loops or any(x not in ("python", "scan") for x in loops):
+        ap.error(f"--loops={args.loops!r} is invalid; allowed: a comma-separated subset of python,scan")
     for name in ("steps", "repeats"):
         if getattr(args, name) < 1:
             ap.error(f"--{name}={getattr(args, name)} is invalid; allowed: an integer >= 1")
@@ -225,26 +253,26 @@ def main() -> None:
                 if g == graph_modes[0]:
                     base = rows[-1]
                 else:
-                    rows[-1][f"speedup_vs_graph_mode_{graph_modes[0]}"] = (
+                    rows[-1][f"speedup_vs_{graph_modes[0]}_python"] = (
                         rows[-1]["env_steps_per_s"] / base["env_steps_per_s"])
                 print(rows[-1], flush=True)
                 flush()
         for res in resolutions:
             for prune in (False, True) if args.render_baseline else (True,):
                 rows.append(bench_mjx(n, ("wrist_1", "wrist_2"), res, args.steps, prune_render=prune,
-                                      repeats=args.repeats, graph_mode=graph_modes[0]))
+                                      repeats=args.repeats, graph_mode=graph_modes[0], loop=loops[0]))
                 print(rows[-1], flush=True)
                 if prune and args.render_baseline:  # against the unpruned row just measured
                     ref = rows[-2]
                     rows[-1]["render_speedup_vs_unpruned"] = ref["render_ms"] / rows[-1]["render_ms"]
                     rows[-1]["step_speedup_vs_unpruned"] = rows[-1]["env_steps_per_s"] / ref["env_steps_per_s"]
                 flush()
-                if prune:  # the default (pruned) row under the other graph modes, against it
+                if prune:  # the default (pruned) row under the other graph modes and loops, against it
                     base = rows[-1]
-                    for g in graph_modes[1:]:
+                    for g, lp in [(g, lp) for g in graph_modes for lp in loops][1:]:
                         rows.append(bench_mjx(n, ("wrist_1", "wrist_2"), res, args.steps, repeats=args.repeats,
-                                              graph_mode=g))
-                        rows[-1][f"speedup_vs_graph_mode_{graph_modes[0]}"] = (
+                                              graph_mode=g, loop=lp))
+                        rows[-1][f"speedup_vs_{graph_modes[0]}_{loops[0]}"] = (
                             rows[-1]["env_steps_per_s"] / base["env_steps_per_s"])
                         print(rows[-1], flush=True)
                         flush()

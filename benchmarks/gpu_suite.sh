@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The GPU benchmark suite as run on the offline GPU host (after `source .c2/install.sh`, see
 # ../shared/device/README.md). Results land in benchmarks/results/*_<tag>.json and are copied to $OUT.
-#   bash benchmarks/gpu_suite.sh [env|env_quick|graph|cache_out|cache_in|profile_env|warm|solo|breakdown|buffer|learner|learner_variants|profile|study|study1|study27|studypair ...]     (default: env buffer learner)
+#   bash benchmarks/gpu_suite.sh [env|env_quick|graph|graph_cb|cache_out|cache_in|profile_env|warm|solo|breakdown|buffer|learner|learner_variants|profile|study|study1|study27|studypair ...]     (default: env buffer learner)
 set -uo pipefail
 export PYTHONUNBUFFERED=1  # no MUJOCO_GL: the GPU host lacks EGL libs for mujoco.Renderer (baseline renders then error out, recorded)
 TAG=$(nvidia-smi --query-gpu=name --format=csv,noheader | head -1 | grep -o 'H[0-9]\+' | tr 'A-Z' 'a-z')
@@ -28,9 +28,12 @@ for what in "$@"; do
     graph) # the headline row (8192 worlds, 2 x 128^2, the donated state stepped forward) under each Warp graph mode
          timeout "${GRAPH_TIMEOUT:-420}" python benchmarks/env_throughput.py --worlds "${ENV_WORLDS:-8192}" --res 128 \
            --steps 20 --repeats 5 --baseline-steps 40 --skip-physics-only \
-           --graph-modes ${GRAPH_MODES:-auto,warp_staged,warp_staged_ex,jax,none} --device-tag "$TAG" \
-           --out $R/env_throughput_"$TAG"_graph.json 2>&1 | filt | tee "$OUT/env_graph.log"
-         cp $R/env_throughput_"$TAG"_graph.json "$OUT"/ ;;
+           --graph-modes ${GRAPH_MODES:-auto,warp_staged_ex,warp_staged,jax} --loops ${GRAPH_LOOPS:-python,scan} \
+           --device-tag "$TAG" --out $R/env_throughput_"$TAG"_graph${GRAPH_TAG:-}.json 2>&1 | filt | tee "$OUT/env_graph${GRAPH_TAG:-}.log"
+         cp $R/env_throughput_"$TAG"_graph${GRAPH_TAG:-}.json "$OUT"/ ;;
+    graph_cb) # graph_mode "jax" with XLA's command buffers also capturing custom calls and loops (one process)
+         XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=${CB_TYPES:-FUSION,CUBLAS,CUBLASLT,CUDNN,CUSTOM_CALL,WHILE,CONDITIONAL}" \
+           GRAPH_TAG=_cb GRAPH_MODES=${GRAPH_MODES:-jax,auto} bash "$0" graph ;;
     profile_env) timeout "${PROFILE_ENV_TIMEOUT:-420}" python benchmarks/profile_env.py --worlds "${ENV_WORLDS:-8192}" \
            --res 128 --calls 10 --baseline-controller ${PE_ARGS:-} --device-tag "$TAG" --out $R/profile_env_"$TAG"${PE_TAG:-}.json \
            2>&1 | filt | tee "$OUT/profile_env${PE_TAG:-}.log"
