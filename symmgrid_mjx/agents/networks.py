@@ -133,7 +133,8 @@ class PatchConv(nn.Module):
 
     The k*k shifted, strided slices of the zero-padded input are concatenated on the channel axis in
     (row, col, channel) order, i.e. the HWIO kernel flattened; then one (..., k*k*Cin) x (k*k*Cin, Cout)
-    matmul. For a 3-channel stem this replaces a poorly vectorised conv by a dense GEMM.
+    matmul. For a 3-channel stem this replaces a poorly vectorised conv by a dense GEMM. Where the patches
+    tile the input exactly (kernel = stride, no padding: a patchify stem), the patches are one reshape.
     """
 
     features: int
@@ -153,9 +154,16 @@ class PatchConv(nn.Module):
         else:
             ph, pw = (tuple(p) for p in self.padding)
         oh, ow = (h + sum(ph) - kh) // sh + 1, (w + sum(pw) - kw) // sw + 1
-        x = jnp.pad(x.astype(self.dtype), ((0, 0), ph, pw, (0, 0)))
-        cols = [x[:, i:i + (oh - 1) * sh + 1:sh, j:j + (ow - 1) * sw + 1:sw, :] for i in range(kh) for j in range(kw)]
-        y = jnp.concatenate(cols, axis=-1) @ kernel.reshape(kh * kw * cin, self.features).astype(self.dtype)
+        x = x.astype(self.dtype)
+        if (kh, kw) == (sh, sw) and sum(ph) == sum(pw) == 0 and (h, w) == (oh * sh, ow * sw):
+            # Patches tile the input exactly (a patchify stem): one reshape + transpose, no slices.
+            b = x.shape[0]
+            cols = x.reshape(b, oh, kh, ow, kw, cin).transpose(0, 1, 3, 2, 4, 5).reshape(b, oh, ow, kh * kw * cin)
+        else:
+            x = jnp.pad(x, ((0, 0), ph, pw, (0, 0)))
+            cols = jnp.concatenate([x[:, i:i + (oh - 1) * sh + 1:sh, j:j + (ow - 1) * sw + 1:sw, :]
+                                    for i in range(kh) for j in range(kw)], axis=-1)
+        y = cols @ kernel.reshape(kh * kw * cin, self.features).astype(self.dtype)
         if self.use_bias:
             y = y + self.param("bias", nn.initializers.zeros_init(), (self.features,)).astype(self.dtype)
         return y
