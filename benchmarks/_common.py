@@ -6,6 +6,7 @@ import datetime
 import json
 import os
 import platform
+import sys
 from pathlib import Path
 
 import jax
@@ -23,9 +24,11 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
 
 
 def header(benchmark: str) -> dict[str, str]:
-    """The fields every benchmark JSON starts with: benchmark, device, date, jax version."""
+    """The fields every benchmark JSON starts with: benchmark, device, date, jax version, the command line,
+    and XLA_FLAGS (None when unset), since flags such as XLA's command-buffer set change the timings."""
     return {"benchmark": benchmark, "device": device_name(), "date": datetime.date.today().isoformat(),
-            "jax": jax.__version__}
+            "jax": jax.__version__, "command": " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]),
+            "xla_flags": os.environ.get("XLA_FLAGS")}
 
 
 def atomic_write_json(path: Path, payload: dict) -> None:
