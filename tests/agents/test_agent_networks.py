@@ -102,9 +102,14 @@ def _same_params_and_outputs(conv: nn.Module, other: nn.Module, x: jax.Array, at
     return p, want
 
 
-@pytest.mark.parametrize("size,k,stride,padding", [(9, 3, 2, "SAME"), (8, 3, 1, "SAME"), (11, 7, 2, ((3, 3), (3, 3)))])
+@pytest.mark.parametrize("size,k,stride,padding", [
+    (9, 3, 2, "SAME"), (8, 3, 1, "SAME"), (11, 7, 2, ((3, 3), (3, 3))),
+    # kernel = stride: exact tiling takes the reshape path; SAME padding or a cropped edge must not
+    (16, 4, 4, "SAME"), (14, 4, 4, "SAME"), (15, 4, 4, ((0, 0), (0, 0))),
+])
 def test_patch_conv_equals_lax_conv(size: int, k: int, stride: int, padding: object) -> None:
-    """PatchConv is nn.Conv lowered differently: same params (names, shapes, init) and same outputs."""
+    """PatchConv is nn.Conv lowered differently: same params (names, shapes, init) and same outputs,
+    on the strided-slice path and on the patchify (one reshape) path."""
     x = jnp.asarray(np.random.default_rng(0).normal(size=(2, size, size, 3)), jnp.float32)
     conv = nn.Conv(5, (k, k), (stride, stride), padding=padding)
     _same_params_and_outputs(conv, nets.PatchConv(5, (k, k), (stride, stride), padding=padding), x, atol=1e-5)
