@@ -150,8 +150,7 @@ def main() -> None:
         base = rows[0]
         for r in rows:
             r["per_seed_update_vs_first"] = r["per_seed_update_ms"] / base["per_seed_update_ms"]
-        atomic_write_json(out, {**header("train_breakdown"), "command": " ".join(sys.argv[1:]),
-                                "overrides": overrides, "rows": rows})
+        atomic_write_json(out, {**header("train_breakdown"), "overrides": overrides, "rows": rows})
     print(f"wrote {out}")
 
 

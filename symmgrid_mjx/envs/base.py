@@ -42,10 +42,14 @@ _PHYSICS_INFO = ("reset_pose", "controller", "steps", "gripper_cmd", "reset_step
 CONTROLLERS = {"compliance": ctl.COMPLIANCE, "precision": ctl.PRECISION, "default": ctl.ImpedanceParams()}
 
 
-def check_graph_mode(mode: str, on_this_host: bool = True) -> None:
-    """One-line ValueError unless `mode` is a graph mode (and, with `on_this_host`, usable here)."""
+def check_graph_mode(mode: str, on_this_host: bool = True, sharded: bool = False) -> None:
+    """One-line ValueError unless `mode` is a graph mode (with `on_this_host`, usable here; with `sharded`,
+    usable with the env sharded over several GPUs)."""
     if mode not in GRAPH_MODES:
         raise ValueError(f"graph_mode={mode!r} is invalid; allowed: {', '.join(GRAPH_MODES)}")
+    if sharded and mode == "warp_staged":
+        raise ValueError("graph_mode='warp_staged' fails when sharded over GPUs (google-deepmind/mujoco#3191); "
+                         "allowed with num_devices > 1: auto, warp, warp_staged_ex, jax, none")
     if on_this_host and mode in CUDA_GRAPH_MODES and jax.default_backend() != "gpu":
         raise ValueError(f"graph_mode={mode!r} needs a CUDA device (JAX's backend here is "
                          f"{jax.default_backend()!r}); allowed here: auto, jax, none")

@@ -47,6 +47,7 @@ from symmgrid_mjx.agents import rlpd
 from symmgrid_mjx.buffer import replay
 from symmgrid_mjx.envs import BatchedEnv, EnvConfig, get_task, make_env
 from symmgrid_mjx.envs import demos as dm
+from symmgrid_mjx.envs.base import check_graph_mode
 from symmgrid_mjx.symmetry import SymmetryConfig, TransitionLayout
 from symmgrid_mjx.training import checkpoint as ckpt
 from symmgrid_mjx.training import metrics as mt
@@ -99,9 +100,7 @@ def make_setup(cfg: TrainConfig) -> Setup:
     env_cfg = EnvConfig(task=cfg.task, image_size=cfg.image_size, cameras=cameras, graph_mode=cfg.graph_mode)
     devices = local_devices(cfg)
     render_devices = None
-    if len(devices) > 1 and cfg.graph_mode == "warp_staged":
-        raise ValueError("graph_mode='warp_staged' fails when sharded over GPUs (google-deepmind/mujoco#3191); "
-                         "allowed with num_devices > 1: auto, warp, warp_staged_ex, jax, none")
+    check_graph_mode(cfg.graph_mode, on_this_host=False, sharded=len(devices) > 1)  # the Env checks the host
     if len(devices) > 1 and cameras:
         if devices[0].platform != "gpu":
             raise ValueError("num_devices > 1 with cameras needs GPUs (one render context per GPU); "
