@@ -6,11 +6,13 @@ controller on every substep, the SERL observation, and (with cameras) wrist_1 + 
 
 Each camera row also times the render alone (`render_ms`); `--render-baseline` adds, per camera row,
 the same row with every shading term compiled in (`EnvConfig(prune_render=False)`), for the speed-up of
-the exact render pruning. `--graph-modes auto,warp_staged,...` times each physics-only row and each
-default camera row once per `EnvConfig.graph_mode` (speed-ups against the first). The timed loop steps
-the donated state forward, as training does: `--repeats` blocks of `--steps` steps, the median block
-reported (every block kept); `--loops python,scan` times each default camera row both with one jitted
-call per step and with each block as one jitted `lax.scan` (how `training.loop.train_call` steps).
+the exact render pruning; `--cull-baseline` adds the row with every geom in the render's BVH
+(`EnvConfig(cull_hidden_geoms=False)`), for the speed-up of hidden-geom culling. `--graph-modes
+auto,warp_staged,...` times each physics-only row and each default camera row once per
+`EnvConfig.graph_mode` (speed-ups against the first). The timed loop steps the donated state forward, as
+training does: `--repeats` blocks of `--steps` steps, the median block reported (every block kept);
+`--loops python,scan` times each default camera row both with one jitted call per step and with each
+block as one jitted `lax.scan` (how `training.loop.train_call` steps).
 Baseline in the same run: the same scene stepped with plain CPU MuJoCo
 (`mujoco.mj_step`), one world in a Python loop, with a NumPy joint-space PD + bias controller (cheaper
 than ours, so it flatters the baseline), without and with `mujoco.Renderer` for the two cameras.
@@ -40,12 +42,12 @@ RESULTS = Path(__file__).resolve().parent / "results"
 
 def bench_mjx(nworld: int, cameras: tuple[str, ...], res: int, steps: int, prune_render: bool = True,
               physics: tuple[float, int] = (0.005, 20), repeats: int = 1, graph_mode: str = "auto",
-              loop: str = "python") -> dict:
+              loop: str = "python", cull: bool = True) -> dict:
     from symmgrid_mjx.envs import BatchedEnv, EnvConfig, make_env
 
     t0 = time.perf_counter()
     cfg = EnvConfig(task="peg_insert", image_size=res or 128, cameras=cameras, prune_render=prune_render,
-                    physics_dt=physics[0], substeps=physics[1], graph_mode=graph_mode)
+                    physics_dt=physics[0], substeps=physics[1], graph_mode=graph_mode, cull_hidden_geoms=cull)
     env = make_env(cfg, num_worlds=nworld)
     be = BatchedEnv(env)
     key = jax.random.PRNGKey(0)
@@ -54,16 +56,20 @@ def bench_mjx(nworld: int, cameras: tuple[str, ...], res: int, steps: int, prune
     s = be.step(s, acts[0], key)
     jax.block_until_ready(s.obs["state"])
     compile_s = time.perf_counter() - t0
+    def culled_of(st):
+        return st.metrics["render_culled"][0] if "render_culled" in st.metrics else jnp.zeros((), jnp.float32)
+
     if loop == "scan":  # one jitted call per block: `steps` steps under lax.scan, as training's train_call
         def block(st, k):
-            def body(st, i):
-                keys = jax.random.split(jax.random.fold_in(k, i), nworld)
-                return be.step_worlds(st, acts[i % 8], keys), None
-            return jax.lax.scan(body, st, jnp.arange(steps))[0]
+            def body(carry, i):
+                st, n = carry
+                st = be.step_worlds(st, acts[i % 8], jax.random.split(jax.random.fold_in(k, i), nworld))
+                return (st, n + culled_of(st)), None
+            return jax.lax.scan(body, (st, jnp.zeros((), jnp.float32)), jnp.arange(steps))[0]
 
         block = jax.jit(block, donate_argnums=(0,))
         t0 = time.perf_counter()
-        s = block(s, key)  # compile + warm-up
+        s, _ = block(s, key)  # compile + warm-up
         jax.block_until_ready(s.obs["state"])
         compile_s += time.perf_counter() - t0
     else:
@@ -71,16 +77,20 @@ def bench_mjx(nworld: int, cameras: tuple[str, ...], res: int, steps: int, prune
             s = be.step(s, acts[i % 8], key)
         jax.block_until_ready(s.obs["state"])
     blocks = []  # seconds per block of `steps` steps; the row reports the median block
+    culled = []  # per block: steps whose render ran with the culled BVH (device scalars, read after timing)
     captures0 = warp_captures()
     for r in range(repeats):
         t0 = time.perf_counter()
         if loop == "scan":
-            s = block(s, jax.random.fold_in(key, r))
+            s, n = block(s, jax.random.fold_in(key, r))
         else:
+            n = []
             for i in range(steps):
                 s = be.step(s, acts[i % 8], jax.random.fold_in(key, r * steps + i))
+                n.append(culled_of(s))
         jax.block_until_ready((s.obs, s.reward))
         blocks.append(time.perf_counter() - t0)
+        culled.append(n)
     dt = float(np.median(blocks))
     captures = warp_captures()
     row = {
@@ -100,6 +110,11 @@ def bench_mjx(nworld: int, cameras: tuple[str, ...], res: int, steps: int, prune
         "warp_captures_per_step": None if captures is None else (captures - captures0) / (steps * repeats),
         "block_env_steps_per_s": [nworld * steps / b for b in blocks],
     }
+    if cameras:
+        row["cull_hidden_geoms"] = cull
+        row["culled_geoms"] = int(env.culled_geoms.size)
+        # share of the timed steps rendered with the culled BVH (the rest fell back to every geom)
+        row["culled_render_fraction"] = float(sum(float(jnp.sum(jnp.asarray(n))) for n in culled)) / (steps * repeats)
     if cameras:  # the render alone (refit BVH + render + unpack), same worlds, same state
         render = jax.jit(env.render_batch)
         jax.block_until_ready(render(s.pipeline_state))
@@ -184,6 +199,8 @@ def main() -> None:
                          "(benchmarks/physics_stability.py checks its accuracy); the default is 0.005x20")
     ap.add_argument("--render-baseline", action="store_true",
                     help="also time each camera row with every shading term compiled in (prune_render=False)")
+    ap.add_argument("--cull-baseline", action="store_true",
+                    help="also time each camera row with every geom in the BVH (cull_hidden_geoms=False)")
     ap.add_argument("--graph-modes", default="auto",
                     help="EnvConfig.graph_mode values, each timed for every MJX row; the first is the baseline "
                          "(e.g. auto,warp_staged,jax)")
@@ -258,16 +275,21 @@ def main() -> None:
                 print(rows[-1], flush=True)
                 flush()
         for res in resolutions:
-            for prune in (False, True) if args.render_baseline else (True,):
+            # (prune_render, cull_hidden_geoms, name): the baselines first, then the default row
+            variants = [(False, True, "unpruned")] if args.render_baseline else []
+            variants += [(True, False, "unculled")] if args.cull_baseline else []
+            refs = {}
+            for prune, cull, name in variants + [(True, True, None)]:
                 rows.append(bench_mjx(n, ("wrist_1", "wrist_2"), res, args.steps, prune_render=prune,
-                                      repeats=args.repeats, graph_mode=graph_modes[0], loop=loops[0]))
+                                      repeats=args.repeats, graph_mode=graph_modes[0], loop=loops[0], cull=cull))
                 print(rows[-1], flush=True)
-                if prune and args.render_baseline:  # against the unpruned row just measured
-                    ref = rows[-2]
-                    rows[-1]["render_speedup_vs_unpruned"] = ref["render_ms"] / rows[-1]["render_ms"]
-                    rows[-1]["step_speedup_vs_unpruned"] = rows[-1]["env_steps_per_s"] / ref["env_steps_per_s"]
+                if name:
+                    refs[name] = rows[-1]
+                for ref_name, ref in refs.items() if name is None else ():  # the default row against each
+                    rows[-1][f"render_speedup_vs_{ref_name}"] = ref["render_ms"] / rows[-1]["render_ms"]
+                    rows[-1][f"step_speedup_vs_{ref_name}"] = rows[-1]["env_steps_per_s"] / ref["env_steps_per_s"]
                 flush()
-                if prune:  # the default (pruned) row under the other graph modes and loops, against it
+                if name is None:  # the default row under the other graph modes and loops, against it
                     base = rows[-1]
                     for g, lp in [(g, lp) for g in graph_modes for lp in loops][1:]:
                         rows.append(bench_mjx(n, ("wrist_1", "wrist_2"), res, args.steps, repeats=args.repeats,

@@ -7,9 +7,11 @@ uses, and the observation exactly as SERL's policy sees it (`state` (19,) + uint
 Pure and jittable: `Env.reset`, `Env.step` (single world, physics through `mjx.step`, `state` obs);
 `Env.render_batch` renders every world's cameras in one `mjx.render` call (the render context is
 built for exactly `num_worlds` worlds; shading terms that cannot change a pixel of the scene are
-compiled out, see `render_features`). `BatchedEnv.reset`/`BatchedEnv.step` are jitted: vmapped
-physics, then the batched render, in one XLA program. Model ids are cached as NumPy in the
-constructor. brax's own wrappers work on `Env` (state observations); pixels come via `BatchedEnv`.
+compiled out, see `render_features`; geoms no camera ray can reach leave the BVH while a per-world
+guard proves it, see `envs/culling.py` and `EnvConfig.cull_hidden_geoms`). `BatchedEnv.reset` and
+`BatchedEnv.step` are jitted: vmapped physics, then the batched render, in one XLA program. Model ids
+are cached as NumPy in the constructor. brax's own wrappers work on `Env` (state observations); pixels
+come via `BatchedEnv`.
 
 Auto-reset is delayed by one step: the step that ends an episode returns its true final observation;
 the next `BatchedEnv.step` resets that world instead of stepping it (one render per step, never
@@ -32,7 +34,7 @@ from mujoco import mjx
 
 from symmgrid_mjx import serl
 from symmgrid_mjx.envs import controller as ctl
-from symmgrid_mjx.envs import fr3
+from symmgrid_mjx.envs import culling, fr3
 
 IMPLS = ("warp", "jax")
 GRAPH_MODES = ("auto", "warp", "warp_staged", "warp_staged_ex", "jax", "none")
@@ -73,6 +75,8 @@ def _mute_solver_limit_prints(mx: Any) -> Any:
     return mx.replace(opt=mx.opt.replace(_impl=opt.replace(warn_overflow=int(opt.warn_overflow) & ~mask)))
 
 
+RENDER_GEOM_GROUPS = (0, 1, 2)  # the geom groups the cameras render (MuJoCo's visible default)
+CULLED_GROUP = 5  # culled geoms move here in the culled render context's model copy
 CAMERA_CLEARANCE_M = 0.01  # backface culling is compiled out only if every camera is this far outside every geom
 
 
@@ -149,6 +153,11 @@ class EnvConfig:
     # Compile out the render kernel's shading terms that cannot change a pixel (`render_features`):
     # bit-identical images, cheaper kernel. False keeps every term (the benchmarks' baseline).
     prune_render: bool = True
+    # Drop from the render's BVH the geoms on the cameras' own kinematic chain (the FR3's links, for the
+    # wrist cameras) that no camera ray can reach (`envs/culling.py`). Every render re-proves it per
+    # world; a step where it fails in any world renders with every geom. Bit-identical images either way.
+    # False renders every geom always (the benchmarks' baseline).
+    cull_hidden_geoms: bool = True
     # Sensors (the flange force/torque) feed nothing back into the dynamics and the observation reads
     # them after the last substep only, so by default the other substeps run a copy of the model with
     # sensors disabled (no rne_postconstraint there): the same trajectory and observation. True computes
@@ -274,7 +283,8 @@ class Env(BraxEnv):
         self._data0 = mjx.make_data(m, impl=config.impl, **kw)
         self.cameras = config.camera_names
         self._cam_ids = [m.camera(c).id for c in self.cameras]
-        self._rc = None
+        self._rc = self._rc_culled = None
+        self.culled_geoms = np.zeros(0, np.int32)
         # Nominal reset joint configuration (host, once): IK seed and nullspace target.
         p = self.params
         self._reset_pose7 = np.asarray(serl.pose6_to_pose7(jnp.asarray(p.reset_pose, jnp.float32)))
@@ -284,22 +294,36 @@ class Env(BraxEnv):
         self.render_features = render_features(m, self._reset_data()) if config.prune_render else {}
         if self.cameras:
             res = config.image_size
-            self._rc = mjx.create_render_context(
-                m,
-                nworld=num_worlds,
-                cam_res=(res, res),
-                render_rgb=True,
-                render_depth=False,
-                cam_active=list(self.cameras),
-                use_shadows=False,
-                devices=render_devices,
-                **self.render_features,
-            )
+            def context(mm: mujoco.MjModel) -> Any:
+                return mjx.create_render_context(
+                    mm,
+                    nworld=num_worlds,
+                    cam_res=(res, res),
+                    render_rgb=True,
+                    render_depth=False,
+                    cam_active=list(self.cameras),
+                    use_shadows=False,  # an unseen geom casts no shadow: culling relies on this
+                    enabled_geom_groups=list(RENDER_GEOM_GROUPS),
+                    devices=render_devices,
+                    **self.render_features,
+                )
+
             from mujoco.mjx.warp import render_context as _wrc
 
-            wrc = _wrc.get(self._rc.pytree())
-            # The context packs the active cameras in `cam_active` order (checked against mujoco.Renderer).
-            self._rgb_adr = [int(a) for a in wrc.rgb_adr.numpy()[: len(self.cameras)]]
+            def rgb_adr(rc: Any) -> list[int]:
+                # The context packs the active cameras in `cam_active` order (checked against mujoco.Renderer).
+                return [int(a) for a in _wrc.get(rc.pytree()).rgb_adr.numpy()[: len(self.cameras)]]
+
+            self._rc = context(m)
+            self._rgb_adr = rgb_adr(self._rc)
+            if config.cull_hidden_geoms:
+                self.culled_geoms = culling.cull_candidates(m, self._reset_data(), self._cam_ids)
+            if self.culled_geoms.size:
+                m_culled = copy.deepcopy(m)
+                m_culled.geom_group[self.culled_geoms] = CULLED_GROUP
+                self._rc_culled = context(m_culled)
+                assert rgb_adr(self._rc_culled) == self._rgb_adr
+                self._cull_normals = np.stack([culling.separating_normals(m, c) for c in self._cam_ids])
         self._g = float(np.linalg.norm(m.opt.gravity))
 
     # ---------------------------------------------------------------- brax Env properties
@@ -439,9 +463,18 @@ class Env(BraxEnv):
         """
         if not self.cameras:
             return d, {}
-        rc = self._rc.pytree()
-        d = mjx.refit_bvh(self.mx, d, rc)
-        rgb, _, d = mjx.render(self.mx, d, rc)
+
+        def draw(rc: Any, d: mjx.Data) -> tuple[jnp.ndarray, mjx.Data]:
+            d = mjx.refit_bvh(self.mx, d, rc.pytree())
+            rgb, _, d = mjx.render(self.mx, d, rc.pytree())
+            return rgb, d
+
+        if self._rc_culled is None:
+            rgb, d = draw(self._rc, d)
+        else:
+            rgb, d = jax.lax.cond(
+                self.culling_holds(d), lambda d: draw(self._rc_culled, d), lambda d: draw(self._rc, d), d
+            )
         res = self.config.image_size
         images = {}
         for name, adr in zip(self.cameras, self._rgb_adr, strict=True):
@@ -449,6 +482,21 @@ class Env(BraxEnv):
             chans = [(packed >> s) & 0xFF for s in (16, 8, 0)]  # packed ABGR -> R, G, B
             images[name] = jnp.stack(chans, -1).astype(jnp.uint8).reshape(rgb.shape[:-1] + (res, res, 3))
         return d, images
+
+    def culling_holds(self, d: mjx.Data) -> jnp.ndarray:
+        """() bool: every culled geom is out of every camera's reach in every world of `d` (leading world
+        axis), so the culled render is exact. True when nothing is culled."""
+        if not self.culled_geoms.size:
+            return jnp.ones((), bool)
+        g, c = self.culled_geoms, np.asarray(self._cam_ids)
+        m = self.mj_model
+        per_world = jax.vmap(
+            lambda gp, gm, cp, cm: culling.hidden(
+                m.geom_type[g], jnp.asarray(m.geom_size[g]), jnp.asarray(self._cull_normals, jnp.float32),
+                gp, gm, cp, cm,
+            )
+        )(d.geom_xpos[:, g], d.geom_xmat[:, g], d.cam_xpos[:, c], d.cam_xmat[:, c])
+        return jnp.all(per_world)
 
     def _observe(self, d: mjx.Data, info: dict[str, Any]) -> tuple[mjx.Data, dict, jnp.ndarray, jnp.ndarray, dict]:
         p = self.params
@@ -509,8 +557,10 @@ class BatchedEnv:
         self.step = jax.jit(self._step, donate_argnums=(0,))
 
     def _with_images(self, state: State) -> State:
+        culled = self.env.culling_holds(state.pipeline_state) & (self.env.culled_geoms.size > 0)
         d, images = self.env.render_batch(state.pipeline_state)
-        return state.replace(pipeline_state=d, obs={**state.obs, **images})
+        metrics = {**state.metrics, "render_culled": jnp.broadcast_to(culled.astype(jnp.float32), state.reward.shape)}
+        return state.replace(pipeline_state=d, obs={**state.obs, **images}, metrics=metrics)
 
     def reset_worlds(self, keys: jax.Array) -> State:
         """Pure: reset every world with its own key (num_worlds keys)."""

@@ -120,6 +120,7 @@ def test_pruned_render_features_are_bit_exact(peg_env, peg_reset_state):
         peg_env.mj_model, nworld=NUM_WORLDS, cam_res=(32, 32), render_rgb=True, render_depth=False,
         cam_active=list(peg_env.cameras), use_shadows=False,
     )
+    full._rc_culled, full.culled_geoms = None, np.zeros(0, np.int32)  # every geom too (test_env_culling.py)
     _, images = jax.jit(full.render_batch)(peg_reset_state.pipeline_state)
     for cam in peg_env.cameras:
         np.testing.assert_array_equal(np.asarray(images[cam]), np.asarray(peg_reset_state.obs[cam]))
