@@ -25,11 +25,12 @@ for what in "$@"; do
     cache_in) # restore it from a carried folder (CACHE_DIR, default .c3): saves the ~130 s kernel build
          mkdir -p "$HOME/.cache" && xz -dc "${CACHE_DIR:-.c3}/warp_cache.tar.xz" | tar -C "$HOME/.cache" -xf - \
            && du -sh "$HOME/.cache/warp" ;;
-    graph) # the headline row (8192 worlds, 2 x 128^2, the donated state stepped forward) under each Warp graph mode
+    graph) # the headline row (8192 worlds, 2 x 128^2, the donated state stepped forward) under each Warp graph mode;
+           # GRAPH_ARGS="--cull-baseline" adds the row with every geom in the BVH first
          timeout "${GRAPH_TIMEOUT:-420}" python benchmarks/env_throughput.py --worlds "${ENV_WORLDS:-8192}" --res 128 \
            --steps 20 --repeats 5 --baseline-steps 40 --skip-physics-only \
            --graph-modes ${GRAPH_MODES:-auto,warp_staged_ex,warp_staged,jax} --loops ${GRAPH_LOOPS:-python,scan} \
-           --device-tag "$TAG" --out $R/env_throughput_"$TAG"_graph${GRAPH_TAG:-}.json 2>&1 | filt | tee "$OUT/env_graph${GRAPH_TAG:-}.log"
+           ${GRAPH_ARGS:-} --device-tag "$TAG" --out $R/env_throughput_"$TAG"_graph${GRAPH_TAG:-}.json 2>&1 | filt | tee "$OUT/env_graph${GRAPH_TAG:-}.log"
          cp $R/env_throughput_"$TAG"_graph${GRAPH_TAG:-}.json "$OUT"/ ;;
     graph_cb) # graph_mode "jax" with XLA's command buffers also capturing custom calls and loops (one process)
          XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=${CB_TYPES:-FUSION,CUBLAS,CUBLASLT,CUDNN,CUSTOM_CALL,WHILE,CONDITIONAL}" \
