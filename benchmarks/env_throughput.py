@@ -57,7 +57,7 @@ def bench_mjx(nworld: int, cameras: tuple[str, ...], res: int, steps: int, prune
     jax.block_until_ready(s.obs["state"])
     compile_s = time.perf_counter() - t0
     def culled_of(st):
-        return st.metrics["render_culled"][0] if "render_culled" in st.metrics else jnp.zeros((), jnp.float32)
+        return st.metrics["render_culled"][0]
 
     if loop == "scan":  # one jitted call per block: `steps` steps under lax.scan, as training's train_call
         def block(st, k):
@@ -115,7 +115,7 @@ def bench_mjx(nworld: int, cameras: tuple[str, ...], res: int, steps: int, prune
         row["culled_geoms"] = int(env.culled_geoms.size)
         # share of the timed steps rendered with the culled BVH (the rest fell back to every geom)
         row["culled_render_fraction"] = float(sum(float(jnp.sum(jnp.asarray(n))) for n in culled)) / (steps * repeats)
-    if cameras:  # the render alone (refit BVH + render + unpack), same worlds, same state
+        # the render alone (refit BVH + render + unpack), same worlds, same state
         render = jax.jit(env.render_batch)
         jax.block_until_ready(render(s.pipeline_state))
         t0 = time.perf_counter()

@@ -44,7 +44,7 @@ def main(argv: list[str] | None = None) -> int:
     m, p = env.mj_model, env.params
     culled = env.culled_geoms
     task_cams = [m.camera(c).id for c in env.cameras]
-    normals = jnp.asarray(np.stack([culling.separating_normals(m, c) for c in task_cams]))
+    normals = jnp.asarray(culling.camera_normals(m, task_cams))
     guard = {"culled_geoms": sorted({m.body(m.geom_bodyid[g]).name for g in culled}), "poses_guard_holds": 0,
              "culled_pixels_where_guard_holds": 0}
     d = mujoco.MjData(m)

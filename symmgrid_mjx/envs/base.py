@@ -323,7 +323,7 @@ class Env(BraxEnv):
                 m_culled.geom_group[self.culled_geoms] = CULLED_GROUP
                 self._rc_culled = context(m_culled)
                 assert rgb_adr(self._rc_culled) == self._rgb_adr
-                self._cull_normals = np.stack([culling.separating_normals(m, c) for c in self._cam_ids])
+                self._cull_normals = jnp.asarray(culling.camera_normals(m, self._cam_ids), jnp.float32)
         self._g = float(np.linalg.norm(m.opt.gravity))
 
     # ---------------------------------------------------------------- brax Env properties
@@ -461,8 +461,13 @@ class Env(BraxEnv):
         `d` carries a leading world axis of exactly `num_worlds` (the render context's size; call it
         outside any further vmap: batch more worlds instead).
         """
+        d, images, _ = self._render(d)
+        return d, images
+
+    def _render(self, d: mjx.Data) -> tuple[mjx.Data, dict[str, jnp.ndarray], jnp.ndarray]:
+        """`render_batch`, plus () bool: whether the culled BVH drew it."""
         if not self.cameras:
-            return d, {}
+            return d, {}, jnp.zeros((), bool)
 
         def draw(rc: Any, d: mjx.Data) -> tuple[jnp.ndarray, mjx.Data]:
             d = mjx.refit_bvh(self.mx, d, rc.pytree())
@@ -470,18 +475,18 @@ class Env(BraxEnv):
             return rgb, d
 
         if self._rc_culled is None:
+            culled = jnp.zeros((), bool)
             rgb, d = draw(self._rc, d)
         else:
-            rgb, d = jax.lax.cond(
-                self.culling_holds(d), lambda d: draw(self._rc_culled, d), lambda d: draw(self._rc, d), d
-            )
+            culled = self.culling_holds(d)
+            rgb, d = jax.lax.cond(culled, lambda d: draw(self._rc_culled, d), lambda d: draw(self._rc, d), d)
         res = self.config.image_size
         images = {}
         for name, adr in zip(self.cameras, self._rgb_adr, strict=True):
             packed = jax.lax.dynamic_slice_in_dim(rgb, adr, res * res, axis=rgb.ndim - 1)
             chans = [(packed >> s) & 0xFF for s in (16, 8, 0)]  # packed ABGR -> R, G, B
             images[name] = jnp.stack(chans, -1).astype(jnp.uint8).reshape(rgb.shape[:-1] + (res, res, 3))
-        return d, images
+        return d, images, culled
 
     def culling_holds(self, d: mjx.Data) -> jnp.ndarray:
         """() bool: every culled geom is out of every camera's reach in every world of `d` (leading world
@@ -492,8 +497,7 @@ class Env(BraxEnv):
         m = self.mj_model
         per_world = jax.vmap(
             lambda gp, gm, cp, cm: culling.hidden(
-                m.geom_type[g], jnp.asarray(m.geom_size[g]), jnp.asarray(self._cull_normals, jnp.float32),
-                gp, gm, cp, cm,
+                m.geom_type[g], jnp.asarray(m.geom_size[g]), self._cull_normals, gp, gm, cp, cm
             )
         )(d.geom_xpos[:, g], d.geom_xmat[:, g], d.cam_xpos[:, c], d.cam_xmat[:, c])
         return jnp.all(per_world)
@@ -557,8 +561,7 @@ class BatchedEnv:
         self.step = jax.jit(self._step, donate_argnums=(0,))
 
     def _with_images(self, state: State) -> State:
-        culled = self.env.culling_holds(state.pipeline_state) & (self.env.culled_geoms.size > 0)
-        d, images = self.env.render_batch(state.pipeline_state)
+        d, images, culled = self.env._render(state.pipeline_state)
         metrics = {**state.metrics, "render_culled": jnp.broadcast_to(culled.astype(jnp.float32), state.reward.shape)}
         return state.replace(pipeline_state=d, obs={**state.obs, **images}, metrics=metrics)
 

@@ -1,7 +1,7 @@
 """Hidden-geom culling for the cameras: geoms no ray of any active camera can hit leave the render's BVH.
 
 Owns the geometry: which geoms a camera's pyramid of rays cannot reach (`separating_normals`,
-`cull_candidates`) and the per-world guard (`hidden`, pure and jittable) that proves it again at every
+`camera_normals`, `cull_candidates`) and the per-world guard (`hidden`, pure and jittable) that proves it again at every
 render. A ray of a perspective camera at `o` with direction `d` reaches only points `o + s d`, s >= 0.
 For each outward normal `n` with `n . d <= 0` for every ray of the camera (its four side planes, the
 plane through the camera facing away from the view, and any axis of the camera's body that points away
@@ -58,10 +58,9 @@ def geom_min_along(
     """min over each geom's points of `x . n`. gtype (G,) static ints, size (G, 3), pos (G, 3), mat (G, 3, 3)
     (columns = the geom's axes), n (..., 3) broadcast against (G, 3). Exact for spheres, capsules,
     cylinders, boxes and ellipsoids."""
-    xp = jnp
-    local = xp.sum(mat * n[..., None], axis=-2)  # n in each geom's frame: (..., G, 3)
-    center = xp.sum(pos * n, -1)
-    a = xp.abs(local)
+    local = jnp.sum(mat * n[..., None], axis=-2)  # n in each geom's frame: (..., G, 3)
+    center = jnp.sum(pos * n, -1)
+    a = jnp.abs(local)
     out = []
     for g, t in enumerate(np.asarray(gtype).tolist()):
         s, ng = size[g], local[..., g, :]
@@ -70,18 +69,18 @@ def geom_min_along(
         elif t == mujoco.mjtGeom.mjGEOM_CAPSULE:
             ext = s[1] * a[..., g, 2] + s[0]
         elif t == mujoco.mjtGeom.mjGEOM_CYLINDER:
-            ext = s[1] * a[..., g, 2] + s[0] * xp.sqrt(xp.maximum(1.0 - ng[..., 2] ** 2, 0.0))
+            ext = s[1] * a[..., g, 2] + s[0] * jnp.sqrt(jnp.maximum(1.0 - ng[..., 2] ** 2, 0.0))
         elif t == mujoco.mjtGeom.mjGEOM_BOX:
-            ext = xp.sum(s * a[..., g, :], -1)
+            ext = jnp.sum(s * a[..., g, :], -1)
         elif t == mujoco.mjtGeom.mjGEOM_ELLIPSOID:
-            ext = xp.sqrt(xp.sum((s * ng) ** 2, -1))
+            ext = jnp.sqrt(jnp.sum((s * ng) ** 2, -1))
         else:
             raise ValueError(f"geom type {t} has no support function here; allowed: {sorted(_CULLABLE)}")
         out.append(center[..., g] - ext)
-    return xp.stack(out, -1)
+    return jnp.stack(out, -1)
 
 
-def hidden(
+def out_of_reach(
     gtype: np.ndarray,
     size: jnp.ndarray,
     normals: jnp.ndarray,
@@ -90,13 +89,28 @@ def hidden(
     cam_xpos: jnp.ndarray,
     cam_xmat: jnp.ndarray,
 ) -> jnp.ndarray:
-    """One world: True iff every geom (G,) is out of reach of every camera (C,). `normals` (C, k, 3) in each
-    camera's frame; the poses as in mjx.Data, already indexed to the geoms and cameras. Pure."""
-    xp = jnp
-    n_world = xp.einsum("cij,ckj->cki", cam_xmat, normals)  # (C, k, 3)
+    """One world: (G,) bool, geom g is out of reach of every camera (C,). `normals` (C, k, 3) in each
+    camera's frame (`camera_normals`); the poses as in mjx.Data, already indexed to the geoms and cameras.
+    Pure."""
+    n_world = jnp.einsum("cij,ckj->cki", cam_xmat, normals)  # (C, k, 3)
     rel = geom_xpos[None, None] - cam_xpos[:, None, None]  # (C, 1, G, 3): the camera at the origin
     gmin = geom_min_along(gtype, size, rel, geom_xmat, n_world[:, :, None, :])  # (C, k, G)
-    return xp.all(xp.any(gmin >= CULL_MARGIN_M, axis=1))
+    return jnp.all(jnp.any(gmin >= CULL_MARGIN_M, axis=1), axis=0)
+
+
+def hidden(*args: jnp.ndarray) -> jnp.ndarray:
+    """One world: True iff every geom is out of reach of every camera (the arguments of `out_of_reach`)."""
+    return jnp.all(out_of_reach(*args))
+
+
+def camera_normals(m: mujoco.MjModel, cams: list[int], aspect: float = 1.0) -> np.ndarray | None:
+    """(C, k, 3) `separating_normals` of each camera in `cams`, padded to a common k by repeating a camera's
+    first normal (a repeated half-space changes no test); None if a camera is not a fovy pinhole."""
+    per_cam = [separating_normals(m, c, aspect) for c in cams]
+    if not per_cam or any(n is None for n in per_cam):
+        return None
+    k = max(len(n) for n in per_cam)
+    return np.stack([np.concatenate([n, np.repeat(n[:1], k - len(n), axis=0)]) for n in per_cam])
 
 
 def _strict_ancestors(m: mujoco.MjModel, body: int) -> set[int]:
@@ -112,21 +126,15 @@ def cull_candidates(m: mujoco.MjModel, d: mujoco.MjData, cams: list[int], aspect
     """Geom ids to cull for cameras `cams` at pose `d`: the geoms on strict ancestors of every camera's body
     (not the world body), of a type `geom_min_along` supports, out of reach of every camera at `d`. Empty
     if a camera is not a fovy pinhole. `d` needs its kinematics and camera poses (mj_forward)."""
-    normals = [separating_normals(m, c, aspect) for c in cams]
-    if not cams or any(n is None for n in normals):
+    normals = camera_normals(m, cams, aspect)
+    if normals is None:
         return np.zeros(0, np.int32)
     chain = set.intersection(*[_strict_ancestors(m, int(m.cam_bodyid[c])) for c in cams])
     cand = np.array([g for g in range(m.ngeom) if int(m.geom_bodyid[g]) in chain and int(m.geom_type[g]) in _CULLABLE],
                     np.int32)
     if cand.size == 0:
         return cand
-    keep = []
-    for g in cand:
-        ok = hidden(
-            m.geom_type[[g]], m.geom_size[[g]], np.stack(normals),
-            d.geom_xpos[[g]], d.geom_xmat[[g]].reshape(1, 3, 3),
-            d.cam_xpos[cams], d.cam_xmat[cams].reshape(-1, 3, 3),
-        )
-        if bool(ok):
-            keep.append(int(g))
-    return np.asarray(keep, np.int32)
+    ok = out_of_reach(m.geom_type[cand], jnp.asarray(m.geom_size[cand]), jnp.asarray(normals),
+                      jnp.asarray(d.geom_xpos[cand]), jnp.asarray(d.geom_xmat[cand].reshape(-1, 3, 3)),
+                      jnp.asarray(d.cam_xpos[cams]), jnp.asarray(d.cam_xmat[cams].reshape(-1, 3, 3)))
+    return cand[np.asarray(ok)]

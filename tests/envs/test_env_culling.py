@@ -138,3 +138,16 @@ def test_culled_render_is_bit_exact_and_falls_back_when_a_link_is_in_view(peg_en
         np.testing.assert_array_equal(np.asarray(got[cam]), np.asarray(ref[cam]))
         differs |= bool(np.any(np.asarray(culled[cam]) != np.asarray(ref[cam])))
     assert differs  # the links are in view: the culled BVH alone would have dropped them
+
+
+def test_camera_normals_pad_cameras_with_different_counts():
+    m = mujoco.MjModel.from_xml_string(
+        '<mujoco><worldbody><body name="b"><camera name="c" fovy="58"/>'  # looks down -z: one body axis
+        '<camera name="e" fovy="30" xyaxes="1 -1 0 1 1 -2"/></body></worldbody></mujoco>')  # along -(1,1,1): three
+    each = [culling.separating_normals(m, c) for c in (0, 1)]
+    assert len(each[0]) != len(each[1])  # the case the padding is for
+    both = culling.camera_normals(m, [0, 1])
+    assert both.shape == (2, max(map(len, each)), 3)
+    for n, got in zip(each, both, strict=True):
+        np.testing.assert_array_equal(got[: len(n)], n)
+        assert {tuple(v) for v in got} == {tuple(v) for v in n}  # padding only repeats a normal
