@@ -145,8 +145,11 @@ def test_controller_torque_matches_lapack_path_and_numpy(params):
         scale = 1e-4 * max(1.0, np.abs(ref).max())
         np.testing.assert_allclose(np.asarray(tau_new), np.asarray(tau_old), rtol=0, atol=scale)
         np.testing.assert_allclose(np.asarray(tau_new), ref, rtol=0, atol=scale)
-        for a, b in zip(jax.tree.leaves(cs_new), jax.tree.leaves(cs_old), strict=True):
-            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-5)
+        # cs.tau is the torque before gravity: float32 rounding of the two solves, at the torque's scale
+        np.testing.assert_allclose(np.asarray(cs_new.tau), np.asarray(cs_old.tau), rtol=0, atol=scale)
+        for name in ("eq_pos", "eq_quat", "err_int"):
+            np.testing.assert_allclose(np.asarray(getattr(cs_new, name)), np.asarray(getattr(cs_old, name)),
+                                       rtol=1e-5, atol=1e-5)
         n_checked += 1
     assert n_checked == 40
     with pytest.raises(ValueError, match="solve='qr' is invalid; allowed: unrolled, lapack"):
