@@ -88,7 +88,8 @@ def bench(overrides: dict[str, Any], seeds: int, calls: int) -> dict[str, Any]:
             agent, info = loop.seed_updates(setup, agent, ts.online, ts.demo, jax.random.split(k, seeds))
             return agent, info["critic_loss"]
         n = cfg.iters_per_call
-        return jax.lax.scan(body, ts.agent, jax.random.split(key, n), unroll=loop.call_unroll(n))
+        unroll = loop.call_unroll(n, len(setup.agent_cfg.image_keys) > 0)
+        return jax.lax.scan(body, ts.agent, jax.random.split(key, n), unroll=unroll)
 
     upd = jax.jit(updates_only)
     keys = iter(jax.random.split(jax.random.PRNGKey(1), calls + 1))

@@ -74,8 +74,9 @@ class AgentConfig:
     next_obs_encoder: str = "target"  # "target" (SERL) | "online" (DrQ-v2: current encoder, no grad)
     augment_pad: int = 4  # DrQ random shift; 0 disables
     # How `update` loops over the U sub-batches: "scan" (lax.scan), "unroll" (straight-line Python loop,
-    # no while loop; longer compile) or "auto" = unroll on XLA:CPU, scan elsewhere. On XLA:CPU a conv's
-    # weight gradient inside a while loop ran ~20x slower than outside one (jax 0.10, measured).
+    # no while loop; longer compile) or "auto" = unroll on XLA:CPU when there are convs (image_keys),
+    # scan otherwise. On XLA:CPU a conv's weight gradient inside a while loop ran ~20x slower than outside
+    # one (jax 0.10, measured); a state-only agent has no convs, so unrolling would only cost compile time.
     update_loop: str = "auto"
 
     def __post_init__(self) -> None:
@@ -349,7 +350,7 @@ def update(agent: RLPDAgent, batches: Batch) -> tuple[RLPDAgent, Info]:
     keys = jax.random.split(key, (n, ratio + 1))  # ratio critic keys + one actor-sample key per round
     agent = agent.replace(rng=rng)
 
-    unroll = cfg.update_loop == "unroll" or (cfg.update_loop == "auto" and jax.default_backend() == "cpu")
+    unroll = cfg.update_loop == "unroll" or (cfg.update_loop == "auto" and cpu_unrolls(len(cfg.image_keys) > 0))
 
     def loop(body: Callable[[Any, Any], tuple[Any, Any]], carry: Any, xs: Any, n_: int) -> tuple[Any, Any]:
         """lax.scan, or its straight-line twin."""
@@ -374,6 +375,11 @@ def update(agent: RLPDAgent, batches: Batch) -> tuple[RLPDAgent, Info]:
     agent, (c_info, a_info) = loop(round_body, agent, (rounds, keys), n)
     info = {k: jnp.mean(v) for k, v in {**c_info, **a_info}.items()}
     return agent, info
+
+
+def cpu_unrolls(has_convs: bool) -> bool:
+    """Whether "auto" loops are written out straight-line: on XLA:CPU, for programs with convs."""
+    return has_convs and jax.default_backend() == "cpu"
 
 
 def sample_actions(

@@ -192,10 +192,10 @@ def seed_updates(setup: Setup, agents: rlpd.RLPDAgent, online: replay.ReplayStat
     return jax.vmap(rlpd.update)(agents, batches)
 
 
-def call_unroll(n: int) -> int:
-    """How far to unroll a scan of `n` training iterations: fully on CPU (XLA:CPU runs conv weight
-    gradients ~20x slower inside a loop, see agents.rlpd), not at all elsewhere."""
-    return n if jax.default_backend() == "cpu" else 1
+def call_unroll(n: int, has_convs: bool = True) -> int:
+    """How far to unroll a scan of `n` training iterations: fully on CPU when the agent has convs (XLA:CPU
+    runs conv weight gradients ~20x slower inside a loop, see agents.rlpd), not at all elsewhere."""
+    return n if rlpd.cpu_unrolls(has_convs) else 1
 
 
 def train_iter(setup: Setup, ts: TrainState, learn: bool) -> tuple[TrainState, dict[str, Any]]:
@@ -230,10 +230,11 @@ def train_iter(setup: Setup, ts: TrainState, learn: bool) -> tuple[TrainState, d
 
 
 def train_call(setup: Setup, ts: TrainState, learn: bool) -> tuple[TrainState, dict[str, Any]]:
-    """`iters_per_call` iterations under lax.scan (unrolled on CPU, `call_unroll`); info leaves come back
+    """`iters_per_call` iterations under lax.scan (unrolled on CPU with convs, `call_unroll`); info leaves come back
     as (S, iters, ...)."""
     n = setup.cfg.iters_per_call
-    ts, info = jax.lax.scan(lambda t, _: train_iter(setup, t, learn), ts, None, length=n, unroll=call_unroll(n))
+    ts, info = jax.lax.scan(lambda t, _: train_iter(setup, t, learn), ts, None, length=n,
+                            unroll=call_unroll(n, len(setup.agent_cfg.image_keys) > 0))
     return ts, jax.tree.map(lambda x: jnp.moveaxis(x, 0, 1), info)
 
 

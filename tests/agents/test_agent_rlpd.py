@@ -43,6 +43,19 @@ def test_unrolled_update_matches_scanned_update() -> None:
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=2e-4, atol=1e-5)
 
 
+def test_auto_loops_unroll_on_cpu_only_with_convs() -> None:
+    from symmgrid_mjx.training import loop
+
+    assert jax.default_backend() == "cpu"
+    assert rlpd.cpu_unrolls(True) and not rlpd.cpu_unrolls(False)
+    assert loop.call_unroll(8, has_convs=True) == 8 and loop.call_unroll(8, has_convs=False) == 1
+    # "auto" updates: scanned for a state-only agent, straight-line with images.
+    batches = _stack([make_batch(s) for s in range(4)])
+    jaxpr = {k: str(jax.make_jaxpr(update)(tiny_agent(image_keys=keys, update_loop="auto"), batches))
+             for k, keys in (("state", ()), ("pixels", ("wrist_1", "wrist_2")))}
+    assert "scan[" in jaxpr["state"] and "scan[" not in jaxpr["pixels"]
+
+
 def test_update_rejects_u_not_multiple_of_ratio() -> None:
     batches = _stack([make_batch(s) for s in range(6)])
     with pytest.raises(ValueError, match="multiple of critic_actor_ratio=4"):
