@@ -88,8 +88,7 @@ def bench(overrides: dict[str, Any], seeds: int, calls: int) -> dict[str, Any]:
             agent, info = loop.seed_updates(setup, agent, ts.online, ts.demo, jax.random.split(k, seeds))
             return agent, info["critic_loss"]
         n = cfg.iters_per_call
-        unroll = loop.call_unroll(n, len(setup.agent_cfg.image_keys) > 0)
-        return jax.lax.scan(body, ts.agent, jax.random.split(key, n), unroll=unroll)
+        return jax.lax.scan(body, ts.agent, jax.random.split(key, n), unroll=loop.call_unroll(n, setup.agent_cfg))
 
     upd = jax.jit(updates_only)
     keys = iter(jax.random.split(jax.random.PRNGKey(1), calls + 1))

@@ -350,7 +350,7 @@ def update(agent: RLPDAgent, batches: Batch) -> tuple[RLPDAgent, Info]:
     keys = jax.random.split(key, (n, ratio + 1))  # ratio critic keys + one actor-sample key per round
     agent = agent.replace(rng=rng)
 
-    unroll = cfg.update_loop == "unroll" or (cfg.update_loop == "auto" and cpu_unrolls(len(cfg.image_keys) > 0))
+    unroll = cfg.update_loop == "unroll" or (cfg.update_loop == "auto" and cpu_unrolls(cfg))
 
     def loop(body: Callable[[Any, Any], tuple[Any, Any]], carry: Any, xs: Any, n_: int) -> tuple[Any, Any]:
         """lax.scan, or its straight-line twin."""
@@ -377,9 +377,9 @@ def update(agent: RLPDAgent, batches: Batch) -> tuple[RLPDAgent, Info]:
     return agent, info
 
 
-def cpu_unrolls(has_convs: bool) -> bool:
-    """Whether "auto" loops are written out straight-line: on XLA:CPU, for programs with convs."""
-    return has_convs and jax.default_backend() == "cpu"
+def cpu_unrolls(config: AgentConfig) -> bool:
+    """Whether "auto" loops are written out straight-line: on XLA:CPU, for an agent with convs (image keys)."""
+    return bool(config.image_keys) and jax.default_backend() == "cpu"
 
 
 def sample_actions(

@@ -192,10 +192,10 @@ def seed_updates(setup: Setup, agents: rlpd.RLPDAgent, online: replay.ReplayStat
     return jax.vmap(rlpd.update)(agents, batches)
 
 
-def call_unroll(n: int, has_convs: bool = True) -> int:
+def call_unroll(n: int, agent_cfg: rlpd.AgentConfig) -> int:
     """How far to unroll a scan of `n` training iterations: fully on CPU when the agent has convs (XLA:CPU
     runs conv weight gradients ~20x slower inside a loop, see agents.rlpd), not at all elsewhere."""
-    return n if rlpd.cpu_unrolls(has_convs) else 1
+    return n if rlpd.cpu_unrolls(agent_cfg) else 1
 
 
 def train_iter(setup: Setup, ts: TrainState, learn: bool) -> tuple[TrainState, dict[str, Any]]:
@@ -234,7 +234,7 @@ def train_call(setup: Setup, ts: TrainState, learn: bool) -> tuple[TrainState, d
     as (S, iters, ...)."""
     n = setup.cfg.iters_per_call
     ts, info = jax.lax.scan(lambda t, _: train_iter(setup, t, learn), ts, None, length=n,
-                            unroll=call_unroll(n, len(setup.agent_cfg.image_keys) > 0))
+                            unroll=call_unroll(n, setup.agent_cfg))
     return ts, jax.tree.map(lambda x: jnp.moveaxis(x, 0, 1), info)
 
 

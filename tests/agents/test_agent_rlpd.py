@@ -47,8 +47,9 @@ def test_auto_loops_unroll_on_cpu_only_with_convs() -> None:
     from symmgrid_mjx.training import loop
 
     assert jax.default_backend() == "cpu"
-    assert rlpd.cpu_unrolls(True) and not rlpd.cpu_unrolls(False)
-    assert loop.call_unroll(8, has_convs=True) == 8 and loop.call_unroll(8, has_convs=False) == 1
+    pixels, state = tiny_config(), tiny_config(image_keys=())
+    assert rlpd.cpu_unrolls(pixels) and not rlpd.cpu_unrolls(state)
+    assert loop.call_unroll(8, pixels) == 8 and loop.call_unroll(8, state) == 1
     # "auto" updates: scanned for a state-only agent, straight-line with images.
     batches = _stack([make_batch(s) for s in range(4)])
     jaxpr = {k: str(jax.make_jaxpr(update)(tiny_agent(image_keys=keys, update_loop="auto"), batches))
