@@ -365,11 +365,15 @@ class Trainer:
         cfg = self.setup.cfg
         return jnp.arange(cfg.seed, cfg.seed + cfg.num_seeds)
 
-    def initial_state(self) -> TrainState:
-        """`init` for the config's seeds; the precompiled executable when there is one."""
+    def initial_state(self, seeds: jax.Array | None = None) -> TrainState:
+        """`init` for `seeds` (default: the config's; as many as `num_seeds`); the precompiled executable
+        when there is one."""
+        seeds = self._seeds() if seeds is None else jnp.asarray(seeds, jnp.int32)
+        if seeds.shape != (self.setup.cfg.num_seeds,):
+            raise ValueError(f"seeds of shape {seeds.shape} are invalid; allowed: ({self.setup.cfg.num_seeds},)")
         if "init" in self._compiled:
-            return self._compiled["init"].result()(self._seeds())
-        return self.init(self._seeds())
+            return self._compiled["init"].result()(seeds)
+        return self.init(seeds)
 
 
 # ----------------------------------------------------------------------------------------------

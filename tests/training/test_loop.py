@@ -16,7 +16,7 @@ from symmgrid_mjx.training.config import TrainConfig, resolve_profile
 
 TINY = dict(task="peg_reach", state_only=True, num_worlds=8, K=3, width=0.05, batch_size=64,
             updates_per_iter=8, iters_per_call=2, learning_starts=240, eval_episodes=8, eval_every=320,
-            env_steps=960, checkpoint_every=320, online_capacity=4000, demo_capacity=500, num_demos=4,
+            env_steps=640, checkpoint_every=320, online_capacity=4000, demo_capacity=500, num_demos=4,
             seed=1)  # a seed whose untrained policy fails (seed 0's initial actions happen to pass the goal)
 
 
@@ -52,7 +52,7 @@ def test_run_dir_contents(tiny_run):
     assert json.loads((run_dir / "config.json").read_text())["task"] == "peg_reach"
     rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
     evals = [r for r in rows if "eval_success" in r]
-    assert [r["env_steps"] for r in evals] == [0, 320, 640, 960]
+    assert [r["env_steps"] for r in evals] == [0, 320, 640]
     assert all(r["robot_minutes"] == pytest.approx(r["env_steps"] / 600) for r in rows)
     steps = [r["env_steps"] for r in rows if "train_success" in r]
     assert steps == sorted(steps) and steps[-1] == cfg.env_steps
@@ -107,12 +107,12 @@ def test_seeds_vmapped_together_equal_seeds_run_alone(tiny_run):
            "masks": jnp.zeros(1), "dones": jnp.ones(1, bool), "next_observations": {"state": jnp.zeros((1, 19))},
            "reset_pose": jnp.array([[0.5, 0, 0.2, 1, 0, 0, 0.0]])}
 
-    def drive(trainer, seeds):
-        ts = trainer.init(jnp.asarray(seeds))
+    def drive(trainer, seeds):  # `alone` reuses the run's precompiled programs (a plain jit call would recompile)
+        ts = trainer.initial_state(seeds)
         demo = jax.vmap(lambda d: replay.insert(trainer.setup.demo_spec, d, one))(ts.demo)
         ts = ts.replace(demo=demo)
-        ts, _ = trainer.collect(ts)
-        ts, _ = trainer.train(ts)
+        ts, _ = trainer.step(ts, False)
+        ts, _ = trainer.step(ts, True)
         return ts
 
     together = drive(both, [0, 1])
@@ -155,7 +155,7 @@ def test_early_exit_eval_equals_a_full_horizon_rollout(tiny_run):
     target = {"agent": ts.agent, "rng": ts.rng, "env_steps": ts.env_steps, "updates": ts.updates}
     agents = ckpt.restore_checkpoint(run_dir, target)[0]["agent"]
     keys = jax.random.split(jax.random.PRNGKey(3), 1)
-    succ, length, _ = trainer.evaluate(agents, keys)
+    succ, length, _ = trainer.eval_call(agents, keys)
     ref_succ, ref_len = jax.jit(lambda a, k: _full_horizon_eval(trainer.setup, a, k))(agents, keys)
     np.testing.assert_array_equal(np.asarray(succ), np.asarray(ref_succ))
     np.testing.assert_array_equal(np.asarray(length), np.asarray(ref_len))

@@ -23,8 +23,7 @@ SCRIPT = textwrap.dedent("""
         tr = loop.Trainer(loop.make_setup(resolve_profile(dict(base, num_devices=nd), "cpu")))
         ts = tr.initial_state()
         ts = ts.replace(demo=jax.vmap(lambda d: replay.insert(tr.setup.demo_spec, d, one))(ts.demo))
-        ts, _ = tr.collect(ts)
-        ts, _ = tr.train(ts)
+        ts, _ = tr.train(ts)  # one policy step of every world (inserted online) + the seeds' updates
         out[nd] = {"state": np.asarray(ts.env.obs["state"]).tolist(),
                    "critic": [float(np.asarray(x).sum()) for x in jax.tree.leaves(ts.agent.critic)],
                    "devices": sorted({str(d) for d in ts.env.obs["state"].devices()})}
