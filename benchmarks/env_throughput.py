@@ -34,8 +34,6 @@ import jax.numpy as jnp
 import numpy as np
 from _common import atomic_write_json, header, warp_captures
 
-from symmgrid_mjx.envs.base import check_graph_mode
-
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
@@ -185,7 +183,22 @@ def _physics_setting(text: str) -> tuple[float, int]:
     return dt, n
 
 
+def _choose_gl() -> None:
+    """mujoco reads MUJOCO_GL once, when it is first imported, so set it (--gl; else osmesa on a CPU host)
+    before anything imports symmgrid_mjx or mujoco (argument parsing does, for --alt-physics)."""
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--gl", default=None)
+    gl = pre.parse_known_args()[0].gl
+    if gl:
+        os.environ["MUJOCO_GL"] = gl
+    if jax.devices()[0].platform == "cpu":  # GPU hosts: pass --gl egl where EGL libraries exist
+        os.environ.setdefault("MUJOCO_GL", "osmesa")
+
+
 def main() -> None:
+    _choose_gl()
+    from symmgrid_mjx.envs.base import check_graph_mode
+
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--worlds", default="16,64", help="comma-separated world counts")
     ap.add_argument("--res", default="64,128", help="comma-separated camera resolutions")
@@ -227,10 +240,6 @@ def main() -> None:
     for name in ("steps", "repeats"):
         if getattr(args, name) < 1:
             ap.error(f"--{name}={getattr(args, name)} is invalid; allowed: an integer >= 1")
-    if args.gl:
-        os.environ["MUJOCO_GL"] = args.gl
-    if jax.devices()[0].platform == "cpu":  # GPU hosts: pass --gl egl where EGL libraries exist
-        os.environ.setdefault("MUJOCO_GL", "osmesa")
     try:
         import warp as wp
 
