@@ -9,7 +9,9 @@ the same row with every shading term compiled in (`EnvConfig(prune_render=False)
 the exact render pruning; `--cull-baseline` adds the row with every geom in the render's BVH
 (`EnvConfig(cull_hidden_geoms=False)`), for the speed-up of hidden-geom culling. `--graph-modes
 auto,warp_staged,...` times each physics-only row and each default camera row once per
-`EnvConfig.graph_mode` (speed-ups against the first). The timed loop steps the donated state forward, as
+`EnvConfig.graph_mode` (speed-ups against the first); `--impls warp,c` does the same per
+`EnvConfig.impl` ("c": MuJoCo C physics through one host callback per substep, for CPU hosts).
+The timed loop steps the donated state forward, as
 training does: `--repeats` blocks of `--steps` steps, the median block reported (every block kept);
 `--loops python,scan` times each default camera row both with one jitted call per step and with each
 block as one jitted `lax.scan` (how `training.loop.train_call` steps).
@@ -40,12 +42,13 @@ RESULTS = Path(__file__).resolve().parent / "results"
 
 def bench_mjx(nworld: int, cameras: tuple[str, ...], res: int, steps: int, prune_render: bool = True,
               physics: tuple[float, int] = (0.005, 20), repeats: int = 1, graph_mode: str = "auto",
-              loop: str = "python", cull: bool = True) -> dict:
+              loop: str = "python", cull: bool = True, impl: str = "warp") -> dict:
     from symmgrid_mjx.envs import BatchedEnv, EnvConfig, make_env
 
     t0 = time.perf_counter()
     cfg = EnvConfig(task="peg_insert", image_size=res or 128, cameras=cameras, prune_render=prune_render,
-                    physics_dt=physics[0], substeps=physics[1], graph_mode=graph_mode, cull_hidden_geoms=cull)
+                    physics_dt=physics[0], substeps=physics[1], graph_mode=graph_mode, cull_hidden_geoms=cull,
+                    impl=impl)
     env = make_env(cfg, num_worlds=nworld)
     be = BatchedEnv(env)
     key = jax.random.PRNGKey(0)
@@ -92,7 +95,7 @@ def bench_mjx(nworld: int, cameras: tuple[str, ...], res: int, steps: int, prune
     dt = float(np.median(blocks))
     captures = warp_captures()
     row = {
-        "impl": "mjx-warp",
+        "impl": env.backend,  # mjx-warp, or mujoco-c (EnvConfig.impl="c": MuJoCo C through a host callback)
         "nworld": nworld,
         "cameras": len(cameras),
         "resolution": res if cameras else 0,
@@ -217,6 +220,9 @@ def main() -> None:
     ap.add_argument("--graph-modes", default="auto",
                     help="EnvConfig.graph_mode values, each timed for every MJX row; the first is the baseline "
                          "(e.g. auto,warp_staged,jax)")
+    ap.add_argument("--impls", default="warp",
+                    help="EnvConfig.impl values, each timed for the physics-only and default camera rows; the "
+                         "first is the baseline (e.g. warp,c)")
     ap.add_argument("--loops", default="python",
                     help="how the timed steps are called, each timed for the default camera rows: python (one "
                          "jitted step per call) and/or scan (a block of --steps steps in one jitted lax.scan, "
@@ -234,6 +240,9 @@ def main() -> None:
             check_graph_mode(g)
         except ValueError as e:
             ap.error(f"--graph-modes: {e}")
+    impls = [x for x in args.impls.split(",") if x]
+    if not impls or any(x not in ("warp", "c") for x in impls):
+        ap.error(f"--impls={args.impls!r} is invalid; allowed: a comma-separated subset of warp,c")
     loops = [x for x in args.loops.split(",") if x]
     if not loops or any(x not in ("python", "scan") for x in loops):
         ap.error(f"--loops={args.loops!r} is invalid; allowed: a comma-separated subset of python,scan")
@@ -275,12 +284,18 @@ def main() -> None:
     for n in worlds:
         if not args.skip_physics_only:
             for g in graph_modes:
-                rows.append(bench_mjx(n, (), 0, args.steps, repeats=args.repeats, graph_mode=g))
+                rows.append(bench_mjx(n, (), 0, args.steps, repeats=args.repeats, graph_mode=g, impl=impls[0]))
                 if g == graph_modes[0]:
                     base = rows[-1]
                 else:
                     rows[-1][f"speedup_vs_{graph_modes[0]}_python"] = (
                         rows[-1]["env_steps_per_s"] / base["env_steps_per_s"])
+                print(rows[-1], flush=True)
+                flush()
+            base = rows[-1 - (len(graph_modes) - 1)]
+            for im in impls[1:]:
+                rows.append(bench_mjx(n, (), 0, args.steps, repeats=args.repeats, impl=im))
+                rows[-1][f"speedup_vs_{impls[0]}"] = rows[-1]["env_steps_per_s"] / base["env_steps_per_s"]
                 print(rows[-1], flush=True)
                 flush()
         for res in resolutions:
@@ -290,7 +305,8 @@ def main() -> None:
             refs = {}
             for prune, cull, name in variants + [(True, True, None)]:
                 rows.append(bench_mjx(n, ("wrist_1", "wrist_2"), res, args.steps, prune_render=prune,
-                                      repeats=args.repeats, graph_mode=graph_modes[0], loop=loops[0], cull=cull))
+                                      repeats=args.repeats, graph_mode=graph_modes[0], loop=loops[0], cull=cull,
+                                      impl=impls[0]))
                 print(rows[-1], flush=True)
                 if name:
                     refs[name] = rows[-1]
@@ -302,9 +318,15 @@ def main() -> None:
                     base = rows[-1]
                     for g, lp in [(g, lp) for g in graph_modes for lp in loops][1:]:
                         rows.append(bench_mjx(n, ("wrist_1", "wrist_2"), res, args.steps, repeats=args.repeats,
-                                              graph_mode=g, loop=lp))
+                                              graph_mode=g, loop=lp, impl=impls[0]))
                         rows[-1][f"speedup_vs_{graph_modes[0]}_{loops[0]}"] = (
                             rows[-1]["env_steps_per_s"] / base["env_steps_per_s"])
+                        print(rows[-1], flush=True)
+                        flush()
+                    for im in impls[1:]:
+                        rows.append(bench_mjx(n, ("wrist_1", "wrist_2"), res, args.steps, repeats=args.repeats,
+                                              loop=loops[0], impl=im))
+                        rows[-1][f"speedup_vs_{impls[0]}"] = rows[-1]["env_steps_per_s"] / base["env_steps_per_s"]
                         print(rows[-1], flush=True)
                         flush()
     if args.alt_physics:

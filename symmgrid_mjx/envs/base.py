@@ -4,7 +4,8 @@ Owns: `EnvConfig` (frozen, validated), the shared arm/controller/camera/gripper 
 uses, and the observation exactly as SERL's policy sees it (`state` (19,) + uint8 images). A task
 (`envs/tasks/`) adds its scene, reward, privileged info and object resets.
 
-Pure and jittable: `Env.reset`, `Env.step` (single world, physics through `mjx.step`, `state` obs);
+Pure and jittable: `Env.reset`, `Env.step` (single world, physics through `mjx.step`, or MuJoCo C via a
+host callback for `impl="c"`, `state` obs);
 `Env.render_batch` renders every world's cameras in one `mjx.render` call (the render context is
 built for exactly `num_worlds` worlds; shading terms that cannot change a pixel of the scene are
 compiled out, see `render_features`; geoms no camera ray can reach leave the BVH while a per-world
@@ -34,9 +35,9 @@ from mujoco import mjx
 
 from symmgrid_mjx import serl
 from symmgrid_mjx.envs import controller as ctl
-from symmgrid_mjx.envs import culling, fr3
+from symmgrid_mjx.envs import culling, fr3, host_physics
 
-IMPLS = ("warp", "jax")
+IMPLS = ("warp", "jax", "c")
 GRAPH_MODES = ("auto", "warp", "warp_staged", "warp_staged_ex", "jax", "none")
 CUDA_GRAPH_MODES = ("warp", "warp_staged", "warp_staged_ex")  # Warp captures a CUDA graph: GPU only
 # Info entries carried from step to step; the others are recomputed by `_observe`.
@@ -58,8 +59,9 @@ def check_graph_mode(mode: str, on_this_host: bool = True, sharded: bool = False
 
 
 def _graph_mode_kw(config: EnvConfig) -> dict[str, Any]:
-    """`mjx.put_model`'s graph_mode for `config.graph_mode` ({} = MJX's default; Warp impl only)."""
-    if config.impl != "warp" or config.graph_mode == "auto":
+    """`mjx.put_model`'s graph_mode for `config.graph_mode` ({} = MJX's default; Warp models only: "warp",
+    and "c", whose Warp model renders)."""
+    if config.impl == "jax" or config.graph_mode == "auto":
         return {}
     check_graph_mode(config.graph_mode)
     import warp as wp
@@ -138,6 +140,9 @@ class EnvConfig:
     task: str = "peg_insert"
     image_size: int = 128
     cameras: tuple[str, ...] | None = None
+    # Physics: "warp" (MJX-Warp, the default; GPU or CPU), "jax" (MJX-JAX, state only), or "c" (MuJoCo C on
+    # the host through one callback per substep, `envs/host_physics.py`; cameras still render with
+    # Warp). "c" is for CPU hosts, where MJX-Warp pays ~50 ms of kernel launches per substep.
     impl: str = "warp"
     physics_dt: float = 0.005
     substeps: int = 20
@@ -264,23 +269,29 @@ class Env(BraxEnv):
         self.task = task_cls(m, self.params)
         self.ids = fr3.ModelIds.from_model(m)
         self.impedance = CONTROLLERS[config.controller]
+        mjx_impl = "warp" if config.impl == "c" else config.impl  # "c": Warp's Data layout and renderer
+
         def put(mm: mujoco.MjModel) -> Any:
-            mx = mjx.put_model(mm, impl=config.impl, **_graph_mode_kw(config))
-            return _mute_solver_limit_prints(mx) if config.impl == "warp" and not config.warn_solver_limits else mx
+            mx = mjx.put_model(mm, impl=mjx_impl, **_graph_mode_kw(config))
+            return _mute_solver_limit_prints(mx) if mjx_impl == "warp" and not config.warn_solver_limits else mx
 
         self.mx = put(m)
         self.mx_substep = self.mx  # the model of every substep but the last (see sensors_every_substep)
+        m_substep = m
         if not config.sensors_every_substep and m.nsensor:
-            m_quiet = copy.deepcopy(m)
-            m_quiet.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
-            self.mx_substep = put(m_quiet)
+            m_substep = copy.deepcopy(m)
+            m_substep.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
+            self.mx_substep = put(m_substep)
+        # (step, forward) of every substep but the last, and of the last: MJX's, or MuJoCo C's for "c".
+        self._physics_substep = host_physics.physics_fns(config.impl, self.mx_substep, m_substep)
+        self._physics_last = host_physics.physics_fns(config.impl, self.mx, m)
         kw: dict[str, Any] = {}
-        if config.impl == "warp":
+        if mjx_impl == "warp":
             kw = dict(
                 naconmax=num_worlds * config.max_contacts_per_world,
                 njmax=config.max_constraints_per_world,
             )
-        self._data0 = mjx.make_data(m, impl=config.impl, **kw)
+        self._data0 = mjx.make_data(m, impl=mjx_impl, **kw)
         self.cameras = config.camera_names
         self._cam_ids = [m.camera(c).id for c in self.cameras]
         self._rc = self._rc_culled = None
@@ -340,7 +351,7 @@ class Env(BraxEnv):
 
     @property
     def backend(self) -> str:
-        return f"mjx-{self.config.impl}"
+        return "mujoco-c" if self.config.impl == "c" else f"mjx-{self.config.impl}"
 
     @property
     def dt(self) -> float:
@@ -392,9 +403,9 @@ class Env(BraxEnv):
             self.task.finger_opening()
         )
         d = self._data0.replace(qpos=qpos, qvel=jnp.zeros_like(self._data0.qvel), ctrl=ctrl)
-        d = mjx.forward(self.mx_substep, d)  # for qfrc_bias only
+        d = self._physics_substep[1](d)  # forward, for qfrc_bias only
         # Hold still under bias compensation, so the reset wrench reads ~0 as on the robot.
-        d = mjx.forward(self.mx, d.replace(ctrl=ctrl.at[:7].set(d.qfrc_bias[self.ids.arm_dof])))
+        d = self._physics_last[1](d.replace(ctrl=ctrl.at[:7].set(d.qfrc_bias[self.ids.arm_dof])))
         tcp = self.tcp_pose7(d)
         info = {
             "reset_pose": tcp,  # RelativeFrame origin: the pose measured at reset
@@ -417,7 +428,7 @@ class Env(BraxEnv):
         dt = self.config.physics_dt
         gi = self.ids.gripper_actuator
 
-        def substep(mx, carry):
+        def substep(step, carry):
             d, cs = carry
             q, dq = self._arm(d)
             tau, cs = ctl.control(
@@ -425,15 +436,15 @@ class Env(BraxEnv):
                 solve=self.config.controller_solve,
             )
             ctrl = d.ctrl.at[:7].set(tau).at[gi].set(opening)
-            return mjx.step(mx, d.replace(ctrl=ctrl)), cs
+            return step(d.replace(ctrl=ctrl)), cs
 
         carry = (d, info["controller"])
         if self.config.substeps > 1:
             carry, _ = jax.lax.scan(
-                lambda c, _: (substep(self.mx_substep, c), None), carry, None, length=self.config.substeps - 1,
+                lambda c, _: (substep(self._physics_substep[0], c), None), carry, None, length=self.config.substeps - 1,
                 unroll=self.config.unroll_substeps,
             )
-        d, cs = substep(self.mx, carry)  # the last substep computes the sensors the observation reads
+        d, cs = substep(self._physics_last[0], carry)  # the last substep computes the sensors the observation reads
         info = {k: info[k] for k in _PHYSICS_INFO}
         info.update(controller=cs, gripper_cmd=opening, steps=info["steps"] + 1)
         info["reset_step"] = jnp.zeros((), jnp.float32)

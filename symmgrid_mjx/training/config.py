@@ -2,7 +2,8 @@
 
 `profile="auto"` picks the settings for the device it runs on and says so in the run's log:
 on a GPU SERL's (128^2 images, batch 256, 200k online buffer), on a CPU a small profile that shows
-a first evaluation within minutes on 2 cores (fewer worlds, 32^2 images, batch 64, 8 eval episodes).
+a first evaluation within minutes on 2 cores (fewer worlds, 32^2 images, batch 64, 8 eval episodes,
+MuJoCo C physics: `EnvConfig.impl="c"`).
 Flags given explicitly always win over the profile.
 """
 
@@ -20,7 +21,8 @@ PROFILES: dict[str, dict[str, Any]] = {
     "gpu": dict(num_worlds=64, image_size=128, batch_size=256, updates_per_iter=16, online_capacity=200_000,
                 eval_episodes=50, eval_every=4096, env_steps=60_000, iters_per_call=8, checkpoint_every=16384),
     "cpu": dict(num_worlds=8, image_size=32, batch_size=64, updates_per_iter=4, online_capacity=20_000,
-                eval_episodes=8, eval_every=800, env_steps=4_000, iters_per_call=1, checkpoint_every=1600),
+                eval_episodes=8, eval_every=800, env_steps=4_000, iters_per_call=1, checkpoint_every=1600,
+                impl="c"),
 }
 FRAMES = ("relative", "base")
 OUT_OF_BOX = ("keep", "resample")  # the buffer's "mask" needs masked losses, which RLPD lacks
@@ -29,6 +31,7 @@ CONV_LOWERINGS = (  # = agents.networks.CONV_LOWERINGS (not imported: no jax her
     "patches", "stem_patches", "s2d_stem", "pad_stem", "xla")
 CONV_TRUNKS = ("default", "patch4")  # = the names of agents.networks.CONV_TRUNKS
 GRAPH_MODES = ("auto", "warp", "warp_staged", "warp_staged_ex", "jax", "none")  # = envs.base.GRAPH_MODES
+IMPLS = ("warp", "c")  # the envs' physics (EnvConfig.impl; "jax" cannot render)
 
 
 def auto_conv_lowering(num_seeds: int) -> str:
@@ -73,6 +76,7 @@ class TrainConfig:
     conv_lowering: str = "auto"  # how encoder convs are lowered (same function; see agents/networks.py)
     state_only: bool = False
     graph_mode: str = "auto"  # the envs' Warp launch mode on a GPU (EnvConfig.graph_mode)
+    impl: str = "warp"  # the envs' physics (EnvConfig.impl): MJX-Warp, or "c" (MuJoCo C; the CPU profile's)
     run_dir: str = "runs/default"
     resolved_profile: str = ""  # which profile filled the defaults (informational)
 
@@ -95,6 +99,8 @@ class TrainConfig:
             raise bad("conv_trunk", ", ".join(CONV_TRUNKS))
         if self.graph_mode not in GRAPH_MODES:
             raise bad("graph_mode", ", ".join(GRAPH_MODES))
+        if self.impl not in IMPLS:
+            raise bad("impl", ", ".join(IMPLS))
         if self.capacity_unit not in CAPACITY_UNITS:
             raise bad("capacity_unit", ", ".join(CAPACITY_UNITS))
         if self.profile not in ("auto", "gpu", "cpu", "none"):
@@ -172,6 +178,9 @@ def add_train_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--state-only", action="store_true", default=None, help="no cameras (smoke tests)")
     p.add_argument("--graph-mode", choices=GRAPH_MODES, default=None,
                    help="how the envs' Warp kernels are launched on a GPU (EnvConfig.graph_mode; auto: MJX's)")
+    p.add_argument("--impl", choices=IMPLS, default=None,
+                   help="the envs' physics: warp (MJX-Warp; the GPU profile's) or c (MuJoCo C on the host, one "
+                        "callback per substep; the CPU profile's)")
     p.add_argument("--run-dir", default=None, help="output folder (default runs/<task>_K<K>_s<seed>)")
     p.add_argument("--resume", default=None, metavar="RUN_DIR", help="continue a run from its last checkpoint")
 

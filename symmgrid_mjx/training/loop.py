@@ -97,7 +97,8 @@ def make_setup(cfg: TrainConfig) -> Setup:
     rec = get_task(cfg.task)
     params = rec.params
     cameras = () if cfg.state_only else params.cameras
-    env_cfg = EnvConfig(task=cfg.task, image_size=cfg.image_size, cameras=cameras, graph_mode=cfg.graph_mode)
+    env_cfg = EnvConfig(task=cfg.task, image_size=cfg.image_size, cameras=cameras, graph_mode=cfg.graph_mode,
+                        impl=cfg.impl)
     devices = local_devices(cfg)
     render_devices = None
     check_graph_mode(cfg.graph_mode, on_this_host=False, sharded=len(devices) > 1)  # the Env checks the host
@@ -673,7 +674,8 @@ def main(args: argparse.Namespace) -> None:
         cfg = resolve_profile(over, "gpu" if platform == "gpu" else "cpu")
         if "run_dir" not in over:  # default name; a second run gets _2, _3, ... instead of mixing with the first
             cfg = dataclasses.replace(cfg, run_dir=_fresh_dir(f"runs/{cfg.task}_K{cfg.K}_W{cfg.width:g}_s{cfg.seed}"))
-        print(f"profile: {cfg.resolved_profile} (backend {platform}): {cfg.num_worlds} worlds, "
+        physics = "MuJoCo C" if cfg.impl == "c" else "MJX-Warp"
+        print(f"profile: {cfg.resolved_profile} (backend {platform}): {cfg.num_worlds} worlds ({physics}), "
               f"{cfg.image_size}^2 images, batch {cfg.batch_size}, {cfg.updates_per_iter} critic updates per "
               f"step of all worlds, {cfg.env_steps} env steps, eval {cfg.eval_episodes} episodes every "
               f"{cfg.eval_every}; run dir {cfg.run_dir}", flush=True)

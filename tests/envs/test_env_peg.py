@@ -200,7 +200,7 @@ def test_delayed_auto_reset_marks_the_reset_step(peg_batched):
     [
         ({"image_size": -1}, r"image_size=-1 is invalid; allowed: an integer in \[8, 1024\]"),
         ({"task": "peg"}, r"unknown task .peg.; allowed: cable_route, object_relocation, peg_insert, peg_reach"),
-        ({"impl": "cuda"}, r"impl='cuda' is invalid; allowed: warp, jax"),
+        ({"impl": "cuda"}, r"impl='cuda' is invalid; allowed: warp, jax, c"),
         ({"substeps": 10}, r"physics_dt \* substeps = 0.05 s; allowed: exactly the 0.1 s"),
         ({"cameras": ("side",)}, r"camera 'side' is invalid"),
         ({"controller": "stiff"}, r"controller='stiff' is invalid"),

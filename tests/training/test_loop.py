@@ -232,6 +232,11 @@ def test_profiles_pick_a_conv_lowering_the_agent_knows():
         resolve_profile({"conv_trunk": "patch8"}, "gpu")
     with pytest.raises(ValueError, match="graph_mode='cuda' is invalid; allowed: auto, warp, warp_staged"):
         resolve_profile({"graph_mode": "cuda"}, "gpu")
+    with pytest.raises(ValueError, match="impl='jax' is invalid; allowed: warp, c"):
+        resolve_profile({"impl": "jax"}, "cpu")
+    assert set(tc.IMPLS) <= set(envs_base.IMPLS)
+    assert resolve_profile({}, "cpu").impl == "c" and resolve_profile({}, "gpu").impl == "warp"
+    assert resolve_profile({"impl": "warp"}, "cpu").impl == "warp"
     for platform in ("cpu", "gpu"):  # auto: lax.conv for one agent, patch matmuls for vmapped seeds
         assert resolve_profile({}, platform).conv_lowering == "xla"
         assert resolve_profile({"num_seeds": 3}, platform).conv_lowering == "patches"
@@ -275,5 +280,5 @@ def test_graph_mode_reaches_the_training_and_eval_envs(tmp_path):
                                                  run_dir=str(tmp_path)), "cpu"))
     assert setup.eval_batched.env is not setup.env  # 16 eval episodes > 8 training worlds: its own env
     for env in (setup.env, setup.eval_batched.env):
-        assert env.config.graph_mode == "none"
+        assert env.config.graph_mode == "none" and env.backend == "mujoco-c"  # the CPU profile's impl
         assert env.mx.opt._impl.graph_mode == wp.JaxCallableGraphMode.NONE

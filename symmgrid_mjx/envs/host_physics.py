@@ -1,0 +1,108 @@
+"""MuJoCo C physics inside a jitted env step: `EnvConfig.impl="c"`.
+
+Owns `HostPhysics`: `step(d)` (one `mj_step`) and `forward(d)` (`mj_forward`) on an `mjx.Data`, each
+one `jax.pure_callback` into `mujoco.batch.Batch` (every world of the call on a thread pool). Jittable
+and vmappable (`vmap_method="broadcast_all"`: a vmapped call hands the callback all worlds at once).
+The env's controller, reward and observation stay in JAX, and cameras still render with `mjx.render`
+(Warp), so only the substep itself leaves XLA.
+
+Why: on a CPU, MJX-Warp runs MJWarp's Python step on every call (about 50-65 ms of kernel launches per
+substep at any world count, see benchmarks/RESULTS.md), while MuJoCo C steps this scene in tens of
+microseconds a world. On a GPU every call would copy the state to the host and back: use "warp" there.
+
+What a call carries: the integration state (`STATE_FIELDS`, float64 in C, float32 in `mjx.Data`, so it
+is rounded to float32 between substeps) in, and that state plus the derived fields the env, its
+tasks and the renderer read (`DERIVED_FIELDS`) out. As with `mjx.step`, derived fields describe the
+state before the step. Every other `mjx.Data` field keeps the value it had (contacts are not copied
+out). Results do not depend on the thread count or on how worlds are batched (`mujoco.batch`).
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import batch as mj_batch
+from mujoco import mjx
+
+STATE_FIELDS = ("time", "qpos", "qvel", "act", "qacc_warmstart", "ctrl", "mocap_pos", "mocap_quat")
+DERIVED_FIELDS = (
+    "qacc", "sensordata", "xpos", "xquat", "xmat", "geom_xpos", "geom_xmat", "site_xpos", "site_xmat",
+    "cam_xpos", "cam_xmat", "subtree_com", "qfrc_bias", "qfrc_actuator", "qfrc_constraint",
+)
+IMPL_FIELDS = ("light_xpos", "light_xdir")  # under the Warp impl these live in `d._impl`
+
+
+def _field(d: mjx.Data, name: str) -> jax.Array:
+    return getattr(d._impl, name) if name in IMPL_FIELDS else getattr(d, name)
+
+
+class HostPhysics:
+    """`step`/`forward` for one MuJoCo model on the host (see module docstring)."""
+
+    def __init__(self, m: mujoco.MjModel, nthread: int = 0) -> None:
+        """`nthread` threads for the worlds of a call (0: every CPU)."""
+        self.model = m
+        self.nthread = nthread
+        d = mujoco.MjData(m)
+        self.inputs = tuple(f for f in STATE_FIELDS if np.size(getattr(d, f)) or f == "time")
+        self.outputs = self.inputs + tuple(f for f in DERIVED_FIELDS + IMPL_FIELDS if np.size(getattr(d, f)))
+        self._batches: dict[int, tuple[mj_batch.Batch, dict[str, np.ndarray]]] = {}
+        self._lock = threading.Lock()
+
+    def _batch(self, n: int) -> tuple[mj_batch.Batch, dict[str, np.ndarray]]:
+        if n not in self._batches:  # a workspace per world count; all state is written on every call
+            b = mj_batch.Batch(self.model, nsim=n, nthread=self.nthread)
+            self._batches[n] = (b, {f: b.bind(f) for f in self.outputs})
+        return self._batches[n]
+
+    def _run(self, step: bool, shapes: dict[str, tuple[int, ...]], *arrays: np.ndarray) -> tuple[np.ndarray, ...]:
+        """The callback. `shapes`: each field's per-world shape in `mjx.Data` (xmat is (nbody, 3, 3) there,
+        (nbody, 9) in C); the arrays' leading dims are the worlds (broadcast, as vmap hands them over)."""
+        lead = np.broadcast_shapes(*(np.shape(a)[: np.ndim(a) - len(shapes[f])] for f, a in zip(
+            self.inputs, arrays, strict=True)))
+        n = math.prod(lead)
+        with self._lock:
+            b, views = self._batch(n)
+            for f, a in zip(self.inputs, arrays, strict=True):
+                views[f][...] = np.broadcast_to(np.asarray(a, np.float64), lead + shapes[f]).reshape(views[f].shape)
+            if step:
+                b.step()
+            else:
+                b.forward()
+            return tuple(np.asarray(views[f], np.float32).reshape(lead + shapes[f]) for f in self.outputs)
+
+    def _call(self, d: mjx.Data, step: bool) -> mjx.Data:
+        args = [_field(d, f) for f in self.inputs]
+        shapes = {f: tuple(_field(d, f).shape) for f in self.outputs}
+        out_types = tuple(jax.ShapeDtypeStruct(shapes[f], jnp.float32) for f in self.outputs)
+        out = jax.pure_callback(
+            lambda *a: self._run(step, shapes, *a), out_types, *args, vmap_method="broadcast_all"
+        )
+        vals = dict(zip(self.outputs, out, strict=True))
+        impl = {f: vals.pop(f) for f in IMPL_FIELDS if f in vals}
+        vals = {f: v.astype(getattr(d, f).dtype) for f, v in vals.items()}
+        if impl:
+            vals["_impl"] = d._impl.replace(**impl)
+        return d.replace(**vals)
+
+    def step(self, d: mjx.Data) -> mjx.Data:
+        """One `mj_step` of every world in `d` (as `mjx.step`)."""
+        return self._call(d, step=True)
+
+    def forward(self, d: mjx.Data) -> mjx.Data:
+        """`mj_forward` of every world in `d` (as `mjx.forward`)."""
+        return self._call(d, step=False)
+
+
+def physics_fns(impl: str, mx: Any, m: mujoco.MjModel, nthread: int = 0) -> tuple[Any, Any]:
+    """(step, forward) for `impl`: MJX's on the put model `mx`, or MuJoCo C's on `m` for "c"."""
+    if impl == "c":
+        host = HostPhysics(m, nthread)
+        return host.step, host.forward
+    return (lambda d: mjx.step(mx, d)), (lambda d: mjx.forward(mx, d))
