@@ -61,32 +61,43 @@ class HostPhysics:
             self._batches[n] = (b, {f: b.bind(f) for f in self.outputs})
         return self._batches[n]
 
-    def _run(self, step: bool, shapes: dict[str, tuple[int, ...]], *arrays: np.ndarray) -> tuple[np.ndarray, ...]:
-        """The callback. `shapes`: each field's per-world shape in `mjx.Data` (xmat is (nbody, 3, 3) there,
-        (nbody, 9) in C); the arrays' leading dims are the worlds (broadcast, as vmap hands them over)."""
-        lead = np.broadcast_shapes(*(np.shape(a)[: np.ndim(a) - len(shapes[f])] for f, a in zip(
-            self.inputs, arrays, strict=True)))
+    def _run(self, step: bool, sizes: tuple[int, ...], packed: np.ndarray) -> np.ndarray:
+        """The callback: `packed` (..., sum of the inputs' per-world sizes) float32, its leading dims the
+        worlds (as vmap hands them over); returns (..., sum of the outputs' sizes) float32. One array each
+        way: JAX's CPU callback costs about 20 us per array on top of ~0.5 ms a call."""
+        lead = packed.shape[:-1]
         n = math.prod(lead)
+        rows = np.asarray(packed, np.float64).reshape(n, -1)
         with self._lock:
             b, views = self._batch(n)
-            for f, a in zip(self.inputs, arrays, strict=True):
-                views[f][...] = np.broadcast_to(np.asarray(a, np.float64), lead + shapes[f]).reshape(views[f].shape)
+            at = 0
+            for f, k in zip(self.inputs, sizes, strict=False):
+                views[f][...] = rows[:, at : at + k].reshape(views[f].shape)
+                at += k
             if step:
                 b.step()
             else:
                 b.forward()
-            return tuple(np.asarray(views[f], np.float32).reshape(lead + shapes[f]) for f in self.outputs)
+            out = np.concatenate([views[f].reshape(n, -1) for f in self.outputs], axis=1, dtype=np.float32)
+        return out.reshape(lead + out.shape[1:])
 
     def _call(self, d: mjx.Data, step: bool) -> mjx.Data:
-        args = [_field(d, f) for f in self.inputs]
-        shapes = {f: tuple(_field(d, f).shape) for f in self.outputs}
-        out_types = tuple(jax.ShapeDtypeStruct(shapes[f], jnp.float32) for f in self.outputs)
-        out = jax.pure_callback(
-            lambda *a: self._run(step, shapes, *a), out_types, *args, vmap_method="broadcast_all"
+        lead = d.qpos.shape[:-1]  # worlds batched in `d` itself (vmap adds its own at call time)
+        fields = {f: _field(d, f) for f in self.outputs}
+        shapes = {f: tuple(x.shape[len(lead) :]) for f, x in fields.items()}
+        sizes = tuple(math.prod(shapes[f]) for f in self.outputs)
+        packed = jnp.concatenate(
+            [fields[f].reshape(lead + (-1,)).astype(jnp.float32) for f in self.inputs], axis=-1
         )
-        vals = dict(zip(self.outputs, out, strict=True))
+        out_type = jax.ShapeDtypeStruct(lead + (sum(sizes),), jnp.float32)
+        out = jax.pure_callback(
+            lambda a: self._run(step, sizes, a), out_type, packed, vmap_method="broadcast_all"
+        )
+        vals, at = {}, 0
+        for f, k in zip(self.outputs, sizes, strict=True):
+            vals[f] = out[..., at : at + k].reshape(lead + shapes[f]).astype(fields[f].dtype)
+            at += k
         impl = {f: vals.pop(f) for f in IMPL_FIELDS if f in vals}
-        vals = {f: v.astype(getattr(d, f).dtype) for f, v in vals.items()}
         if impl:
             vals["_impl"] = d._impl.replace(**impl)
         return d.replace(**vals)
