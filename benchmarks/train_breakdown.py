@@ -88,7 +88,7 @@ def bench(overrides: dict[str, Any], seeds: int, calls: int) -> dict[str, Any]:
             agent, info = loop.seed_updates(setup, agent, ts.online, ts.demo, jax.random.split(k, seeds))
             return agent, info["critic_loss"]
         n = cfg.iters_per_call
-        return jax.lax.scan(body, ts.agent, jax.random.split(key, n), unroll=loop.call_unroll(n, setup.agent_cfg))
+        return loop.scan_iters(body, ts.agent, jax.random.split(key, n), n, setup.agent_cfg)
 
     upd = jax.jit(updates_only)
     keys = iter(jax.random.split(jax.random.PRNGKey(1), calls + 1))
@@ -101,7 +101,7 @@ def bench(overrides: dict[str, Any], seeds: int, calls: int) -> dict[str, Any]:
     return {
         "seeds": seeds, "num_worlds": cfg.num_worlds, "image_size": cfg.image_size, "batch_size": cfg.batch_size,
         "updates_per_iter": cfg.updates_per_iter, "iters_per_call": cfg.iters_per_call, "K": cfg.K,
-        "conv_lowering": cfg.conv_lowering, "compute_dtype": cfg.compute_dtype,
+        "conv_lowering": cfg.conv_lowering, "compute_dtype": cfg.compute_dtype, "impl": cfg.impl,
         "online_capacity": cfg.online_capacity,
         "build_s": build_s, "collect_first_s": collect_first, "train_first_s": train_first,
         "updates_first_s": upd_first, "eval_first_s": eval_first,
@@ -127,8 +127,10 @@ def main() -> None:
     ap.add_argument("--conv-lowering", default=None, choices=("auto", *CONV_LOWERINGS),
                     help="default auto: the lowering auto picks for the largest seed count, for every row")
     ap.add_argument("--compute-dtype", default=None, choices=COMPUTE_DTYPES)
+    ap.add_argument("--impl", default=None, choices=("warp", "c"), help="the envs' physics (default: the profile's)")
     ap.add_argument("--calls", type=int, default=5, help="timed calls of each kind")
     ap.add_argument("--device-tag", default=None, help="file suffix; default from the JAX device")
+    ap.add_argument("--out", default=None, help="JSON path (default results/train_breakdown_<tag>.json)")
     args = ap.parse_args()
     try:
         seed_counts = [int(s) for s in args.seeds.split(",")]
@@ -137,12 +139,13 @@ def main() -> None:
     if any(s < 1 for s in seed_counts):
         ap.error(f"--seeds {args.seeds!r} is invalid; allowed: comma-separated positive integers")
     names = ("num_worlds", "image_size", "updates_per_iter", "iters_per_call", "batch_size", "online_capacity",
-             "K", "conv_lowering", "compute_dtype")
+             "K", "conv_lowering", "compute_dtype", "impl")
     overrides = {n: getattr(args, n) for n in names if getattr(args, n) is not None}
     if overrides.get("conv_lowering", "auto") == "auto":  # one lowering for every seed count: same program
         overrides["conv_lowering"] = auto_conv_lowering(max(seed_counts))
     tag = args.device_tag or jax.devices()[0].platform
-    out = ROOT / "benchmarks" / "results" / f"train_breakdown_{tag}.json"
+    ap_out = getattr(args, "out", None)
+    out = Path(ap_out) if ap_out else ROOT / "benchmarks" / "results" / f"train_breakdown_{tag}.json"
     rows: list[dict[str, Any]] = []
     for s in seed_counts:
         rows.append(bench(overrides, s, args.calls))

@@ -32,6 +32,7 @@ import dataclasses
 import json
 import os
 import time
+from collections.abc import Callable
 from functools import partial
 from pathlib import Path
 from typing import Any
@@ -193,10 +194,18 @@ def seed_updates(setup: Setup, agents: rlpd.RLPDAgent, online: replay.ReplayStat
     return jax.vmap(rlpd.update)(agents, batches)
 
 
-def call_unroll(n: int, agent_cfg: rlpd.AgentConfig) -> int:
-    """How far to unroll a scan of `n` training iterations: fully on CPU when the agent has convs (XLA:CPU
-    runs conv weight gradients ~20x slower inside a loop, see agents.rlpd), not at all elsewhere."""
-    return n if rlpd.cpu_unrolls(agent_cfg) else 1
+def scan_iters(body: Callable[[Any, Any], tuple[Any, Any]], carry: Any, xs: Any, n: int,
+               agent_cfg: rlpd.AgentConfig) -> tuple[Any, Any]:
+    """`lax.scan(body, carry, xs, length=n)`, written out straight-line on CPU for an agent with convs
+    (XLA:CPU runs conv weight gradients ~20x slower inside a loop, see agents.rlpd). A Python loop, not
+    `unroll=`: JAX keeps a one-trip while loop for n = 1 even with `unroll=True`."""
+    if not rlpd.cpu_unrolls(agent_cfg):
+        return jax.lax.scan(body, carry, xs, length=n)
+    outs = []
+    for i in range(n):
+        carry, out = body(carry, None if xs is None else jax.tree.map(lambda v, i=i: v[i], xs))
+        outs.append(out)
+    return carry, jax.tree.map(lambda *v: jnp.stack(v), *outs)
 
 
 def train_iter(setup: Setup, ts: TrainState, learn: bool) -> tuple[TrainState, dict[str, Any]]:
@@ -231,11 +240,10 @@ def train_iter(setup: Setup, ts: TrainState, learn: bool) -> tuple[TrainState, d
 
 
 def train_call(setup: Setup, ts: TrainState, learn: bool) -> tuple[TrainState, dict[str, Any]]:
-    """`iters_per_call` iterations under lax.scan (unrolled on CPU with convs, `call_unroll`); info leaves come back
-    as (S, iters, ...)."""
+    """`iters_per_call` iterations under lax.scan (straight-line on CPU with convs, `scan_iters`); info leaves
+    come back as (S, iters, ...)."""
     n = setup.cfg.iters_per_call
-    ts, info = jax.lax.scan(lambda t, _: train_iter(setup, t, learn), ts, None, length=n,
-                            unroll=call_unroll(n, setup.agent_cfg))
+    ts, info = scan_iters(lambda t, _: train_iter(setup, t, learn), ts, None, n, setup.agent_cfg)
     return ts, jax.tree.map(lambda x: jnp.moveaxis(x, 0, 1), info)
 
 

@@ -49,7 +49,17 @@ def test_auto_loops_unroll_on_cpu_only_with_convs() -> None:
     assert jax.default_backend() == "cpu"
     pixels, state = tiny_config(), tiny_config(image_keys=())
     assert rlpd.cpu_unrolls(pixels) and not rlpd.cpu_unrolls(state)
-    assert loop.call_unroll(8, pixels) == 8 and loop.call_unroll(8, state) == 1
+    def body(c, x):
+        return c * 2.0 + x, c
+
+    def iters(cfg, n):
+        return lambda c: loop.scan_iters(body, c, jnp.arange(n, dtype=jnp.float32), n, cfg)
+
+    for n in (1, 3):  # n = 1 too: lax.scan keeps a one-trip while loop there, even with unroll=True
+        straight, scanned = str(jax.make_jaxpr(iters(pixels, n))(1.0)), str(jax.make_jaxpr(iters(state, n))(1.0))
+        assert "scan[" not in straight and "while[" not in straight and "scan[" in scanned
+        for x, y in zip(jax.tree.leaves(iters(pixels, n)(1.0)), jax.tree.leaves(iters(state, n)(1.0)), strict=True):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     # "auto" updates: scanned for a state-only agent, straight-line with images.
     batches = _stack([make_batch(s) for s in range(4)])
     jaxpr = {k: str(jax.make_jaxpr(update)(tiny_agent(image_keys=keys, update_loop="auto"), batches))
