@@ -19,7 +19,8 @@ from symmgrid_mjx import serl
 
 PROFILES: dict[str, dict[str, Any]] = {
     "gpu": dict(num_worlds=64, image_size=128, batch_size=256, updates_per_iter=16, online_capacity=200_000,
-                eval_episodes=50, eval_every=4096, env_steps=60_000, iters_per_call=8, checkpoint_every=16384),
+                eval_episodes=50, eval_every=4096, env_steps=60_000, iters_per_call=8, checkpoint_every=16384,
+                conv_trunk="patch4"),  # 1.7-2.1x the default trunk's updates/s on an H100, learns as fast
     "cpu": dict(num_worlds=8, image_size=32, batch_size=64, updates_per_iter=4, online_capacity=20_000,
                 eval_episodes=8, eval_every=800, env_steps=4_000, iters_per_call=1, checkpoint_every=1600,
                 impl="c"),
@@ -170,7 +171,8 @@ def add_train_args(p: argparse.ArgumentParser) -> None:
                    help="online capacity counted in real transitions or virtual entries (x K^2, as the paper)")
     p.add_argument("--encoder", choices=("conv", "resnet10"), default=None)
     p.add_argument("--conv-trunk", choices=CONV_TRUNKS, default=None,
-                   help="conv encoder trunk: default (3x3 convs, stride 2) or patch4 (a 4x4/4 patchify stem)")
+                   help="conv encoder trunk: default (3x3 convs, stride 2; the CPU profile's) or patch4 (a 4x4/4 "
+                        "patchify stem; the GPU profile's)")
     p.add_argument("--compute-dtype", choices=("float32", "bfloat16"), default=None)
     p.add_argument("--conv-lowering", choices=("auto", *CONV_LOWERINGS), default=None,
                    help="how encoder convs become XLA ops (same function); auto (default): xla for one seed, "

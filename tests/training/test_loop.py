@@ -237,6 +237,7 @@ def test_profiles_pick_a_conv_lowering_the_agent_knows():
     assert set(tc.IMPLS) <= set(envs_base.IMPLS)
     assert resolve_profile({}, "cpu").impl == "c" and resolve_profile({}, "gpu").impl == "warp"
     assert resolve_profile({"impl": "warp"}, "cpu").impl == "warp"
+    assert resolve_profile({}, "gpu").conv_trunk == "patch4" and resolve_profile({}, "cpu").conv_trunk == "default"
     for platform in ("cpu", "gpu"):  # auto: lax.conv for one agent, patch matmuls for vmapped seeds
         assert resolve_profile({}, platform).conv_lowering == "xla"
         assert resolve_profile({"num_seeds": 3}, platform).conv_lowering == "patches"
