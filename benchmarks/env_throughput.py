@@ -292,8 +292,7 @@ def main() -> None:
                         rows[-1]["env_steps_per_s"] / base["env_steps_per_s"])
                 print(rows[-1], flush=True)
                 flush()
-            base = rows[-1 - (len(graph_modes) - 1)]
-            for im in impls[1:]:
+            for im in impls[1:]:  # against `base`, the first graph mode's row
                 rows.append(bench_mjx(n, (), 0, args.steps, repeats=args.repeats, impl=im))
                 rows[-1][f"speedup_vs_{impls[0]}"] = rows[-1]["env_steps_per_s"] / base["env_steps_per_s"]
                 print(rows[-1], flush=True)

@@ -144,8 +144,7 @@ def main() -> None:
     if overrides.get("conv_lowering", "auto") == "auto":  # one lowering for every seed count: same program
         overrides["conv_lowering"] = auto_conv_lowering(max(seed_counts))
     tag = args.device_tag or jax.devices()[0].platform
-    ap_out = getattr(args, "out", None)
-    out = Path(ap_out) if ap_out else ROOT / "benchmarks" / "results" / f"train_breakdown_{tag}.json"
+    out = Path(args.out) if args.out else ROOT / "benchmarks" / "results" / f"train_breakdown_{tag}.json"
     rows: list[dict[str, Any]] = []
     for s in seed_counts:
         rows.append(bench(overrides, s, args.calls))

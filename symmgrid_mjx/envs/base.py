@@ -282,7 +282,7 @@ class Env(BraxEnv):
             m_substep = copy.deepcopy(m)
             m_substep.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
             self.mx_substep = put(m_substep)
-        # (step, forward) of every substep but the last, and of the last: MJX's, or MuJoCo C's for "c".
+        # The physics of every substep but the last, and of the last: MJX's, or MuJoCo C's for "c".
         self._physics_substep = host_physics.physics_fns(config.impl, self.mx_substep, m_substep)
         self._physics_last = host_physics.physics_fns(config.impl, self.mx, m)
         kw: dict[str, Any] = {}
@@ -403,9 +403,9 @@ class Env(BraxEnv):
             self.task.finger_opening()
         )
         d = self._data0.replace(qpos=qpos, qvel=jnp.zeros_like(self._data0.qvel), ctrl=ctrl)
-        d = self._physics_substep[1](d)  # forward, for qfrc_bias only
+        d = self._physics_substep.forward(d)  # for qfrc_bias only
         # Hold still under bias compensation, so the reset wrench reads ~0 as on the robot.
-        d = self._physics_last[1](d.replace(ctrl=ctrl.at[:7].set(d.qfrc_bias[self.ids.arm_dof])))
+        d = self._physics_last.forward(d.replace(ctrl=ctrl.at[:7].set(d.qfrc_bias[self.ids.arm_dof])))
         tcp = self.tcp_pose7(d)
         info = {
             "reset_pose": tcp,  # RelativeFrame origin: the pose measured at reset
@@ -441,10 +441,10 @@ class Env(BraxEnv):
         carry = (d, info["controller"])
         if self.config.substeps > 1:
             carry, _ = jax.lax.scan(
-                lambda c, _: (substep(self._physics_substep[0], c), None), carry, None, length=self.config.substeps - 1,
-                unroll=self.config.unroll_substeps,
+                lambda c, _: (substep(self._physics_substep.step, c), None), carry, None,
+                length=self.config.substeps - 1, unroll=self.config.unroll_substeps,
             )
-        d, cs = substep(self._physics_last[0], carry)  # the last substep computes the sensors the observation reads
+        d, cs = substep(self._physics_last.step, carry)  # the last substep computes the sensors the observation reads
         info = {k: info[k] for k in _PHYSICS_INFO}
         info.update(controller=cs, gripper_cmd=opening, steps=info["steps"] + 1)
         info["reset_step"] = jnp.zeros((), jnp.float32)

@@ -21,7 +21,8 @@ from __future__ import annotations
 
 import math
 import threading
-from typing import Any
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -50,7 +51,7 @@ class HostPhysics:
         self.model = m
         self.nthread = nthread
         d = mujoco.MjData(m)
-        self.inputs = tuple(f for f in STATE_FIELDS if np.size(getattr(d, f)) or f == "time")
+        self.inputs = tuple(f for f in STATE_FIELDS if np.size(getattr(d, f)))
         self.outputs = self.inputs + tuple(f for f in DERIVED_FIELDS + IMPL_FIELDS if np.size(getattr(d, f)))
         self._batches: dict[int, tuple[mj_batch.Batch, dict[str, np.ndarray]]] = {}
         self._lock = threading.Lock()
@@ -71,7 +72,7 @@ class HostPhysics:
         with self._lock:
             b, views = self._batch(n)
             at = 0
-            for f, k in zip(self.inputs, sizes, strict=False):
+            for f, k in zip(self.inputs, sizes, strict=False):  # the inputs lead the outputs
                 views[f][...] = rows[:, at : at + k].reshape(views[f].shape)
                 at += k
             if step:
@@ -111,9 +112,16 @@ class HostPhysics:
         return self._call(d, step=False)
 
 
-def physics_fns(impl: str, mx: Any, m: mujoco.MjModel, nthread: int = 0) -> tuple[Any, Any]:
-    """(step, forward) for `impl`: MJX's on the put model `mx`, or MuJoCo C's on `m` for "c"."""
+class Physics(NamedTuple):
+    """An env's physics on `mjx.Data`: `step` (as `mjx.step`) and `forward` (as `mjx.forward`)."""
+
+    step: Callable[[mjx.Data], mjx.Data]
+    forward: Callable[[mjx.Data], mjx.Data]
+
+
+def physics_fns(impl: str, mx: Any, m: mujoco.MjModel, nthread: int = 0) -> Physics:
+    """`Physics` for `impl`: MJX's on the put model `mx`, or MuJoCo C's on `m` for "c"."""
     if impl == "c":
         host = HostPhysics(m, nthread)
-        return host.step, host.forward
-    return (lambda d: mjx.step(mx, d)), (lambda d: mjx.forward(mx, d))
+        return Physics(host.step, host.forward)
+    return Physics(lambda d: mjx.step(mx, d), lambda d: mjx.forward(mx, d))
