@@ -1,7 +1,7 @@
 """RLPD learner throughput: critic updates/s at batch 256, two cameras, 10 critics, default encoder.
 
 Modes (same agent, same batched DrQ augmentation, same fused target):
-  scan      one jitted, donated call = U critic updates under lax.scan + 1 actor/temperature update
+  scan      one jitted, donated call = U critic updates under lax.scan + U/ratio actor/temp updates
   unrolled  the same U + 1 updates as straight-line code in one call (no while loop: on XLA:CPU a
             conv weight gradient inside a while loop runs ~20x slower)
   naive     one jitted update per Python call (U critic calls, then 1 actor call): the baseline
@@ -80,12 +80,23 @@ def random_batches(u: int, b: int, res: int, seed: int = 0) -> dict[str, Any]:
     }
 
 
-def make_agent(res: int, dtype: str, utd: int, unroll: bool = False, **overrides: Any) -> RLPDAgent:
-    """The benchmarked agent; `overrides` are further AgentConfig fields (e.g. conv_lowering)."""
+def make_agent(res: int, dtype: str, ratio: int, unroll: bool = False, **overrides: Any) -> RLPDAgent:
+    """The benchmarked agent (critic:actor ratio `ratio`); `overrides` are further AgentConfig fields."""
     cfg = AgentConfig(**{"action_dim": ACTION_DIM, "image_keys": CAMERAS, "compute_dtype": dtype,
-                         "critic_actor_ratio": utd, "update_loop": "unroll" if unroll else "scan", **overrides})
+                         "critic_actor_ratio": ratio, "update_loop": "unroll" if unroll else "scan", **overrides})
     example = jax.tree.map(lambda x: x[0, :1], random_batches(1, 1, res)["observations"])
     return RLPDAgent.create(cfg, example, jax.random.PRNGKey(0))
+
+
+def parse_overrides(spec: str) -> dict[str, Any]:
+    """'conv_lowering=xla;conv_features=16,16' -> AgentConfig fields, typed like their defaults."""
+    defaults, out = AgentConfig(), {}
+    for item in filter(None, spec.split(";")):
+        k, v = item.split("=", 1)
+        kind = type(getattr(defaults, k))
+        out[k] = (tuple(int(x) for x in v.split(",")) if kind is tuple
+                  else v.lower() in ("1", "true") if kind is bool else kind(v))
+    return out
 
 
 def _block(tree: Any) -> None:
@@ -200,7 +211,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--device-tag", default=None, help="suffix of the JSON name (default: detected)")
     p.add_argument("--quick", action="store_true", help="few iterations (CPU smoke run)")
     p.add_argument("--batch", type=int, default=256)
-    p.add_argument("--utd", type=int, default=4, help="critic updates per jitted call (= critic:actor ratio)")
+    p.add_argument("--utd", type=int, default=4, help="critic updates per jitted call (U)")
+    p.add_argument("--ratio", type=int, default=None,
+                   help="critic updates per actor update (default: U; SERL's is 4); must divide U")
     p.add_argument("--resolutions", default="128,64")
     p.add_argument("--dtypes", default="float32,bfloat16")
     p.add_argument("--camera-batching", default="per_camera",
@@ -209,6 +222,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="comma list of pad_stem | s2d_stem | stem_patches | patches | xla (how convs are lowered; "
                         "same function)")
     p.add_argument("--trunks", default="default", help=f"comma list of conv-trunk variants: {', '.join(TRUNKS)}")
+    p.add_argument("--agent", default="",
+                   help="'|'-separated AgentConfig override sets, one row set each, e.g. "
+                        "'|optimizer_layout=flat;actor_embedding=reuse' (the empty set = the config as is)")
     p.add_argument("--K", type=int, default=27, help="grid size for the sampling rows")
     p.add_argument("--calls", type=int, default=None, help="timed scanned calls per row")
     p.add_argument("--modes", default=None,
@@ -221,6 +237,9 @@ def main(argv: list[str] | None = None) -> int:
     bad = [t for t in a.trunks.split(",") if t not in TRUNKS]
     if bad:
         p.error(f"--trunks {','.join(bad)} unknown; allowed: {', '.join(TRUNKS)}")
+    ratio = a.ratio or a.utd
+    if ratio < 1 or a.utd % ratio:
+        p.error(f"--ratio {ratio} invalid; allowed: a divisor of --utd {a.utd}")
     tag = a.device_tag or device_tag()
     quick_cpu = a.quick
     calls = a.calls or (1 if quick_cpu else 50)
@@ -237,13 +256,15 @@ def main(argv: list[str] | None = None) -> int:
           flush=True)
     for res in (int(r) for r in a.resolutions.split(",")):
         batches = random_batches(a.utd, a.batch, res)
-        variants = [(d, c, lw, tr) for d in a.dtypes.split(",") for tr in a.trunks.split(",")
-                    for c in a.camera_batching.split(",") for lw in a.conv_lowering.split(",")]
-        for dtype, cb, low, trunk in variants:
+        variants = [(d, c, lw, tr, ov) for d in a.dtypes.split(",") for tr in a.trunks.split(",")
+                    for c in a.camera_batching.split(",") for lw in a.conv_lowering.split(",")
+                    for ov in a.agent.split("|")]
+        for dtype, cb, low, trunk, ov in variants:
             base = {"batch": a.batch, "cameras": len(CAMERAS), "resolution": res, "dtype": dtype,
                     "num_critics": 10, "encoder": "conv", "trunk": trunk,
                     "trunk_overrides": {k: list(v) for k, v in TRUNKS[trunk].items()}, "utd": a.utd,
-                    "camera_batching": cb, "conv_lowering": low}
+                    "critic_actor_ratio": ratio, "camera_batching": cb, "conv_lowering": low,
+                    "agent_overrides": ov}
             best: dict[str, float] = {}
             for mode in modes:
                 if (mode == "sampling" and not sampling) or (quick_cpu and not a.modes and dtype != "float32"
@@ -252,7 +273,8 @@ def main(argv: list[str] | None = None) -> int:
                 # sampling rows reuse the faster of scan / unrolled measured just before
                 faster_unrolled = best.get("unrolled", 0.0) > best.get("scan", 0.0)
                 unroll = mode == "unrolled" or (mode == "sampling" and faster_unrolled)
-                agent = make_agent(res, dtype, a.utd, unroll, camera_batching=cb, conv_lowering=low, **TRUNKS[trunk])
+                agent = make_agent(res, dtype, ratio, unroll, camera_batching=cb, conv_lowering=low,
+                                   **{**TRUNKS[trunk], **parse_overrides(ov)})
                 k = a.K if mode == "sampling" else None
                 if mode == "sampling":
                     m = bench_scan_sampling(agent, res, a.batch, a.utd, a.K, calls, warmup, worlds, lane)
@@ -264,7 +286,7 @@ def main(argv: list[str] | None = None) -> int:
                 r = {**base, "mode": mode, "update_loop": "unroll" if unroll else "scan", "K": k,
                      "sampling_included": k is not None, **m}
                 rows.append(r)
-                print(f"  {res:>3}^2 {dtype:<8} {trunk:<8} {cb:<10} {low:<12} {mode:<5} K={k!s:<4} "
+                print(f"  {res:>3}^2 {dtype:<8} {trunk:<8} {cb:<10} {low:<12} {ov or '-':<12} {mode:<5} K={k!s:<4} "
                       f"{r['updates_per_s']:9.2f} critic upd/s"
                       f"  (compile {r['compile_s']:.1f} s, timed {r['timed_s']:.2f} s)", flush=True)
                 _write(rows)  # after every row: a run cut short keeps what it measured
@@ -287,7 +309,7 @@ def _write_payload(a: argparse.Namespace, argv: list[str] | None, tag: str, quic
         "cpu_count": os.cpu_count(),
         "quick": quick_cpu,
         "command": " ".join([Path(sys.argv[0]).name] + (argv if argv is not None else sys.argv[1:])),
-        "notes": ("updates_per_s = critic updates per second (batch rows each); scan: U critic + 1 actor "
+        "notes": ("updates_per_s = critic updates per second (batch rows each); scan: U critic + U/ratio actor "
                   "update per jitted call; naive: one jitted update per Python call; sampling rows also draw "
                   "the U 50/50 batches with K x K symmetric sampling inside the call"),
         "sampling_available": _buffer is not None,

@@ -29,9 +29,9 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import jax  # noqa: E402
 from _common import atomic_write_json, device_name  # noqa: E402
-from learner_throughput import device_tag, make_agent, random_batches  # noqa: E402
+from learner_throughput import device_tag, make_agent, parse_overrides, random_batches  # noqa: E402
 
-from symmgrid_mjx.agents import AgentConfig, update  # noqa: E402
+from symmgrid_mjx.agents import update  # noqa: E402
 
 
 def summarise_trace(trace_file: str, top: int) -> dict[str, Any]:
@@ -58,17 +58,6 @@ def summarise_trace(trace_file: str, top: int) -> dict[str, Any]:
     return out
 
 
-def _parse_overrides(spec: str) -> dict[str, Any]:
-    """'conv_lowering=xla;conv_features=16,16' -> AgentConfig fields, typed like their defaults."""
-    defaults, out = AgentConfig(), {}
-    for item in filter(None, spec.split(";")):
-        k, v = item.split("=", 1)
-        kind = type(getattr(defaults, k))
-        out[k] = (tuple(int(x) for x in v.split(",")) if kind is tuple
-                  else v.lower() in ("1", "true") if kind is bool else kind(v))
-    return out
-
-
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--res", type=int, default=128)
@@ -83,7 +72,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
     tag = a.device_tag or device_tag()
-    agent = make_agent(a.res, a.dtype, a.utd, **_parse_overrides(a.agent))
+    agent = make_agent(a.res, a.dtype, a.utd, **parse_overrides(a.agent))
     batches = random_batches(a.utd, a.batch, a.res)
     step = jax.jit(update, donate_argnums=0)
     if a.seeds > 1:  # independent agents and data per seed, one vmapped program (the training loop's layout)

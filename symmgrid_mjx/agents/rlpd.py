@@ -78,6 +78,13 @@ class AgentConfig:
     # scan otherwise. On XLA:CPU a conv's weight gradient inside a while loop ran ~20x slower than outside
     # one (jax 0.10, measured); a state-only agent has no convs, so unrolling would only cost compile time.
     update_loop: str = "auto"
+    # "tree": Adam per parameter leaf. "flat": Adam on one concatenated vector (optax.flatten): the same
+    # arithmetic in a few large kernels instead of one set per leaf (the critic has ~40 leaves).
+    optimizer_layout: str = "tree"
+    # What the round's actor update reads: "fresh" re-encodes the observations with the critic encoder
+    # after the round's last critic update; "reuse" takes the embedding that last critic update computed
+    # (same batch, same augmentation; encoder params one step older): one encoder pass fewer per round.
+    actor_embedding: str = "fresh"
 
     def __post_init__(self) -> None:
         for name in ("image_keys", "conv_features", "conv_strides", "conv_kernel_sizes", "hidden_dims"):
@@ -125,6 +132,8 @@ class AgentConfig:
         check("next_obs_encoder", self.next_obs_encoder in ("target", "online"), "target | online")
         check("augment_pad", isinstance(self.augment_pad, int) and self.augment_pad >= 0, "int >= 0")
         check("update_loop", self.update_loop in ("auto", "scan", "unroll"), "auto | scan | unroll")
+        check("optimizer_layout", self.optimizer_layout in ("tree", "flat"), "tree | flat")
+        check("actor_embedding", self.actor_embedding in ("fresh", "reuse"), "fresh | reuse")
 
     @property
     def target_entropy_value(self) -> float:
@@ -147,8 +156,8 @@ class AgentConfig:
         return cls(**dict(d))
 
 
-def _adam(lr: float) -> optax.GradientTransformation:
-    return optax.adam(lr)
+def _adam(lr: float, layout: str = "tree") -> optax.GradientTransformation:
+    return optax.flatten(optax.adam(lr)) if layout == "flat" else optax.adam(lr)
 
 
 def _inv_softplus(x: float) -> float:
@@ -205,8 +214,8 @@ def _create(config: AgentConfig, obs: dict[str, jax.Array], rng: jax.Array) -> R
         target_critic=jax.tree.map(jnp.copy, critic),
         actor=p["actor"],
         temp=temp,
-        critic_opt=_adam(config.critic_lr).init(critic),
-        actor_opt=_adam(config.actor_lr).init(p["actor"]),
+        critic_opt=_adam(config.critic_lr, config.optimizer_layout).init(critic),
+        actor_opt=_adam(config.actor_lr, config.optimizer_layout).init(p["actor"]),
         temp_opt=_adam(config.temp_lr).init(temp),
         rng=rng,
         step=jnp.zeros((), jnp.int32),
@@ -258,6 +267,12 @@ def critic_target(
 
 
 def _critic_step(agent: RLPDAgent, batch: Batch, key: jax.Array) -> tuple[RLPDAgent, Info]:
+    agent, info, _ = _critic_step_emb(agent, batch, key)
+    return agent, info
+
+
+def _critic_step_emb(agent: RLPDAgent, batch: Batch, key: jax.Array) -> tuple[RLPDAgent, Info, jax.Array]:
+    """One critic update; also returns the (pre-update, no-grad) embedding of the augmented obs."""
     cfg, net = agent.config, agent.config.network
     k_obs, k_next, k_act, k_sub = _aug_keys(key)
     obs = _augment(_select_obs(batch["observations"], cfg), k_obs, cfg)
@@ -267,27 +282,29 @@ def _critic_step(agent: RLPDAgent, batch: Batch, key: jax.Array) -> tuple[RLPDAg
     actions = jnp.asarray(batch["actions"], jnp.float32)
     target, tinfo = critic_target(agent, next_obs, rewards, masks, k_act, k_sub)
 
-    def loss_fn(critic: nets.Params) -> tuple[jax.Array, jax.Array]:
+    def loss_fn(critic: nets.Params) -> tuple[jax.Array, tuple[jax.Array, jax.Array]]:
         emb = nets.encode(net, critic["encoder"], obs)  # one pass shared by all heads
         qs = nets.critic_heads(net, critic["heads"], emb, actions)  # (E, B)
-        return jnp.mean((qs - target[None]) ** 2), qs
+        return jnp.mean((qs - target[None]) ** 2), (qs, emb)
 
-    (loss, qs), grads = jax.value_and_grad(loss_fn, has_aux=True)(agent.critic)
-    updates, opt = _adam(cfg.critic_lr).update(grads, agent.critic_opt, agent.critic)
+    (loss, (qs, emb)), grads = jax.value_and_grad(loss_fn, has_aux=True)(agent.critic)
+    updates, opt = _adam(cfg.critic_lr, cfg.optimizer_layout).update(grads, agent.critic_opt, agent.critic)
     critic = optax.apply_updates(agent.critic, updates)
     target_critic = optax.incremental_update(critic, agent.target_critic, cfg.tau)
     info = {"critic_loss": loss, "q": qs.mean(), "target_q": tinfo["target_q"],
             "critic_grad_norm": optax.tree.norm(grads)}
     agent = agent.replace(critic=critic, target_critic=target_critic, critic_opt=opt, step=agent.step + 1)
-    return agent, info
+    return agent, info, jax.lax.stop_gradient(emb)
 
 
 def _actor_step(
-    agent: RLPDAgent, batch: Batch, key_obs: jax.Array, key_act: jax.Array
+    agent: RLPDAgent, batch: Batch, key_obs: jax.Array, key_act: jax.Array, emb: jax.Array | None = None
 ) -> tuple[RLPDAgent, Info]:
+    """Actor + temperature update; `emb` (given) replaces the encoder pass over the batch's obs."""
     cfg, net = agent.config, agent.config.network
-    obs = _augment(_select_obs(batch["observations"], cfg), key_obs, cfg)
-    emb = jax.lax.stop_gradient(nets.encode(net, agent.critic["encoder"], obs))  # actor: no encoder grad
+    if emb is None:
+        obs = _augment(_select_obs(batch["observations"], cfg), key_obs, cfg)
+        emb = jax.lax.stop_gradient(nets.encode(net, agent.critic["encoder"], obs))  # actor: no encoder grad
     temperature = agent.temperature
 
     def actor_loss(actor: nets.Params) -> tuple[jax.Array, jax.Array]:
@@ -297,7 +314,7 @@ def _actor_step(
         return jnp.mean(temperature * logp - q), logp
 
     (a_loss, logp), a_grads = jax.value_and_grad(actor_loss, has_aux=True)(agent.actor)
-    a_updates, a_opt = _adam(cfg.actor_lr).update(a_grads, agent.actor_opt, agent.actor)
+    a_updates, a_opt = _adam(cfg.actor_lr, cfg.optimizer_layout).update(a_grads, agent.actor_opt, agent.actor)
     entropy = -jax.lax.stop_gradient(logp).mean()
 
     def temp_loss(raw: jax.Array) -> jax.Array:  # SERL's GEQ Lagrange multiplier on the entropy
@@ -365,11 +382,25 @@ def update(agent: RLPDAgent, batches: Batch) -> tuple[RLPDAgent, Info]:
     def critic_body(a: RLPDAgent, x: tuple[Batch, jax.Array]) -> tuple[RLPDAgent, Info]:
         return _critic_step(a, x[0], x[1])
 
+    reuse = cfg.actor_embedding == "reuse"
+
     def round_body(a: RLPDAgent, x: tuple[Batch, jax.Array]) -> tuple[RLPDAgent, tuple[Info, Info]]:
         rb, rk = x
-        a, c_info = loop(critic_body, a, (rb, rk[:ratio]), ratio)
         last = jax.tree.map(lambda v: v[-1], rb)
-        a, a_info = _actor_step(a, last, _aug_keys(rk[ratio - 1])[0], rk[ratio])
+        if not reuse:
+            a, c_info = loop(critic_body, a, (rb, rk[:ratio]), ratio)
+            a, a_info = _actor_step(a, last, _aug_keys(rk[ratio - 1])[0], rk[ratio])
+            return a, (c_info, a_info)
+        # the first ratio - 1 critic updates, then the last one, which also hands the actor its embedding
+        c_first = None
+        if ratio > 1:
+            first = jax.tree.map(lambda v: v[:ratio - 1], rb)
+            a, c_first = loop(critic_body, a, (first, rk[:ratio - 1]), ratio - 1)
+        a, c_last, emb = _critic_step_emb(a, last, rk[ratio - 1])
+        c_info = jax.tree.map(lambda v: v[None], c_last)
+        if c_first is not None:
+            c_info = jax.tree.map(lambda f, v: jnp.concatenate([f, v]), c_first, c_info)
+        a, a_info = _actor_step(a, last, _aug_keys(rk[ratio - 1])[0], rk[ratio], emb=emb)
         return a, (c_info, a_info)
 
     agent, (c_info, a_info) = loop(round_body, agent, (rounds, keys), n)

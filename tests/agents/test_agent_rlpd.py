@@ -73,6 +73,45 @@ def test_update_rejects_u_not_multiple_of_ratio() -> None:
         update(tiny_agent(), batches)
 
 
+def test_flat_optimizer_layout_is_the_same_adam() -> None:
+    batches = _stack([make_batch(s) for s in range(8)])
+    tree, _ = UPDATE(tiny_agent(), batches)
+    flat, _ = UPDATE(tiny_agent(optimizer_layout="flat"), batches)
+    assert len(jax.tree.leaves(flat.critic_opt)) < len(jax.tree.leaves(tree.critic_opt))  # one mu, one nu
+    for x, y in zip(jax.tree.leaves((tree.critic, tree.target_critic, tree.actor, tree.temp)),
+                    jax.tree.leaves((flat.critic, flat.target_critic, flat.actor, flat.temp)), strict=True):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-6)
+
+
+def test_reused_actor_embedding_is_the_last_critic_updates_own() -> None:
+    """actor_embedding="reuse": the critic updates are unchanged and the actor reads the embedding that the
+    round's last critic update computed (pre-update encoder, that update's augmentation)."""
+    fresh, reuse = tiny_agent(), tiny_agent(actor_embedding="reuse")
+    batches = _stack([make_batch(s) for s in range(4)])  # one round: 4 critic updates + 1 actor update
+    out_fresh, _ = UPDATE(fresh, batches)
+    out_reuse, info = UPDATE(reuse, batches)
+    assert int(out_reuse.step) == 4 and int(out_reuse.actor_step) == 1 and np.isfinite(float(info["actor_loss"]))
+    for x, y in zip(jax.tree.leaves(out_fresh.critic), jax.tree.leaves(out_reuse.critic), strict=True):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-7)
+    # By hand, with update()'s key recipe.
+    rng, key = jax.random.split(reuse.rng)
+    keys = jax.random.split(key, (1, 5))[0]
+    a = reuse.replace(rng=rng)
+    sub = [jax.tree.map(lambda v, i=i: v[i], rlpd._strip(batches)) for i in range(4)]
+    for i in range(3):
+        a, _ = rlpd._critic_step(a, sub[i], keys[i])
+    k_obs = rlpd._aug_keys(keys[3])[0]
+    obs = rlpd._augment(rlpd._select_obs(sub[3]["observations"], a.config), k_obs, a.config)
+    emb_pre = networks.encode(a.config.network, a.critic["encoder"], obs)
+    a, _, emb = rlpd._critic_step_emb(a, sub[3], keys[3])
+    np.testing.assert_allclose(np.asarray(emb), np.asarray(emb_pre), rtol=1e-5, atol=1e-6)
+    a, _ = rlpd._actor_step(a, sub[3], k_obs, keys[4], emb=emb_pre)
+    for x, y in zip(jax.tree.leaves(a.actor), jax.tree.leaves(out_reuse.actor), strict=True):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-6)
+    assert any(not np.allclose(x, y, rtol=0, atol=1e-7) for x, y in
+               zip(jax.tree.leaves(out_fresh.actor), jax.tree.leaves(out_reuse.actor), strict=True))
+
+
 def _with_constant_target_heads(agent: RLPDAgent, values: list[float]) -> RLPDAgent:
     heads = jax.tree.map(lambda x: x, agent.target_critic["heads"])
     out = heads["params"]["out"]
@@ -175,6 +214,8 @@ def test_bf16_compute_keeps_fp32_params_and_close_outputs() -> None:
         ("conv_lowering", "fft", "pad_stem | s2d_stem | stem_patches | patches | xla"),
         ("conv_strides", (2,), "as many as conv_features"),
         ("conv_kernel_sizes", (3, 3), "one for every layer, or as many as conv_features"),
+        ("optimizer_layout", "sharded", "tree | flat"),
+        ("actor_embedding", "stale", "fresh | reuse"),
     ],
 )
 def test_bad_config_one_line_error(field: str, value: object, allowed: str) -> None:
