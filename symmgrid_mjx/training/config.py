@@ -32,6 +32,8 @@ CONV_LOWERINGS = (  # = agents.networks.CONV_LOWERINGS (not imported: no jax her
     "patches", "stem_patches", "s2d_stem", "pad_stem", "xla")
 CONV_TRUNKS = ("default", "patch4")  # = the names of agents.networks.CONV_TRUNKS
 GRAPH_MODES = ("auto", "warp", "warp_staged", "warp_staged_ex", "jax", "none")  # = envs.base.GRAPH_MODES
+OPTIMIZER_LAYOUTS = ("tree", "flat")  # = AgentConfig.optimizer_layout's values
+ACTOR_EMBEDDINGS = ("fresh", "reuse")  # = AgentConfig.actor_embedding's values
 IMPLS = ("warp", "c")  # the envs' physics (EnvConfig.impl; "jax" cannot render)
 
 
@@ -75,6 +77,8 @@ class TrainConfig:
     conv_trunk: str = "default"  # a named variant of the conv encoder's trunk (agents.networks.CONV_TRUNKS)
     compute_dtype: str = "float32"
     conv_lowering: str = "auto"  # how encoder convs are lowered (same function; see agents/networks.py)
+    optimizer_layout: str = "tree"  # AgentConfig.optimizer_layout: Adam per leaf, or on one flat vector
+    actor_embedding: str = "fresh"  # AgentConfig.actor_embedding: re-encode for the actor, or reuse
     state_only: bool = False
     graph_mode: str = "auto"  # the envs' Warp launch mode on a GPU (EnvConfig.graph_mode)
     impl: str = "warp"  # the envs' physics (EnvConfig.impl): MJX-Warp, or "c" (MuJoCo C; the CPU profile's)
@@ -98,6 +102,10 @@ class TrainConfig:
             raise bad("conv_lowering", ", ".join(("auto", *CONV_LOWERINGS)))
         if self.conv_trunk not in CONV_TRUNKS:
             raise bad("conv_trunk", ", ".join(CONV_TRUNKS))
+        if self.optimizer_layout not in OPTIMIZER_LAYOUTS:
+            raise bad("optimizer_layout", ", ".join(OPTIMIZER_LAYOUTS))
+        if self.actor_embedding not in ACTOR_EMBEDDINGS:
+            raise bad("actor_embedding", ", ".join(ACTOR_EMBEDDINGS))
         if self.graph_mode not in GRAPH_MODES:
             raise bad("graph_mode", ", ".join(GRAPH_MODES))
         if self.impl not in IMPLS:
@@ -177,6 +185,11 @@ def add_train_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--conv-lowering", choices=("auto", *CONV_LOWERINGS), default=None,
                    help="how encoder convs become XLA ops (same function); auto (default): xla for one seed, "
                         "patches for seeds vmapped together")
+    p.add_argument("--optimizer-layout", choices=OPTIMIZER_LAYOUTS, default=None,
+                   help="Adam per parameter leaf (tree) or on one concatenated vector (flat; same arithmetic)")
+    p.add_argument("--actor-embedding", choices=ACTOR_EMBEDDINGS, default=None,
+                   help="the actor update re-encodes its batch (fresh) or reuses the embedding of the round's "
+                        "last critic update (reuse: one encoder pass fewer per round)")
     p.add_argument("--state-only", action="store_true", default=None, help="no cameras (smoke tests)")
     p.add_argument("--graph-mode", choices=GRAPH_MODES, default=None,
                    help="how the envs' Warp kernels are launched on a GPU (EnvConfig.graph_mode; auto: MJX's)")
