@@ -85,6 +85,12 @@ class AgentConfig:
     # after the round's last critic update; "reuse" takes the embedding that last critic update computed
     # (same batch, same augmentation; encoder params one step older): one encoder pass fewer per round.
     actor_embedding: str = "fresh"
+    # When the critic targets are computed. "per_update": each critic update's own, from the target
+    # critic and actor as they are then (SERL). "per_call": all U targets of an `update` call first, in one
+    # pass over U * B next observations, from the call's initial target critic and actor: target params up
+    # to U - 1 critic updates old (tau = 0.005: an EMA over ~200 updates) and the actor up to U / ratio - 1
+    # actor updates old. An approximation, for throughput; not SERL's default.
+    target_batching: str = "per_update"
 
     def __post_init__(self) -> None:
         for name in ("image_keys", "conv_features", "conv_strides", "conv_kernel_sizes", "hidden_dims"):
@@ -134,6 +140,7 @@ class AgentConfig:
         check("update_loop", self.update_loop in ("auto", "scan", "unroll"), "auto | scan | unroll")
         check("optimizer_layout", self.optimizer_layout in ("tree", "flat"), "tree | flat")
         check("actor_embedding", self.actor_embedding in ("fresh", "reuse"), "fresh | reuse")
+        check("target_batching", self.target_batching in ("per_update", "per_call"), "per_update | per_call")
 
     @property
     def target_entropy_value(self) -> float:
@@ -266,21 +273,36 @@ def critic_target(
     return jax.lax.stop_gradient(target), {"target_q": target.mean(), "next_q_subset": idx}
 
 
-def _critic_step(agent: RLPDAgent, batch: Batch, key: jax.Array) -> tuple[RLPDAgent, Info]:
-    agent, info, _ = _critic_step_emb(agent, batch, key)
+def _critic_step(
+    agent: RLPDAgent, batch: Batch, key: jax.Array, target: jax.Array | None = None
+) -> tuple[RLPDAgent, Info]:
+    agent, info, _ = _critic_step_emb(agent, batch, key, target)
     return agent, info
 
 
-def _critic_step_emb(agent: RLPDAgent, batch: Batch, key: jax.Array) -> tuple[RLPDAgent, Info, jax.Array]:
-    """One critic update; also returns the (pre-update, no-grad) embedding of the augmented obs."""
-    cfg, net = agent.config, agent.config.network
-    k_obs, k_next, k_act, k_sub = _aug_keys(key)
-    obs = _augment(_select_obs(batch["observations"], cfg), k_obs, cfg)
+def _batch_target(agent: RLPDAgent, batch: Batch, key: jax.Array) -> tuple[jax.Array, Info]:
+    """The critic target of one sub-batch under the critic-update key `key` (its next_obs augmentation,
+    next-action sample and head subset)."""
+    cfg = agent.config
+    _, k_next, k_act, k_sub = _aug_keys(key)
     next_obs = _augment(_select_obs(batch["next_observations"], cfg), k_next, cfg)
     rewards = jnp.asarray(batch["rewards"], jnp.float32)
     masks = jnp.asarray(batch["masks"], jnp.float32)
+    return critic_target(agent, next_obs, rewards, masks, k_act, k_sub)
+
+
+def _critic_step_emb(
+    agent: RLPDAgent, batch: Batch, key: jax.Array, target: jax.Array | None = None
+) -> tuple[RLPDAgent, Info, jax.Array]:
+    """One critic update (toward `target` if given, else its own); also returns the (pre-update, no-grad)
+    embedding of the augmented obs."""
+    cfg, net = agent.config, agent.config.network
+    obs = _augment(_select_obs(batch["observations"], cfg), _aug_keys(key)[0], cfg)
     actions = jnp.asarray(batch["actions"], jnp.float32)
-    target, tinfo = critic_target(agent, next_obs, rewards, masks, k_act, k_sub)
+    if target is None:
+        target, tinfo = _batch_target(agent, batch, key)
+    else:
+        tinfo = {"target_q": target.mean()}
 
     def loss_fn(critic: nets.Params) -> tuple[jax.Array, tuple[jax.Array, jax.Array]]:
         emb = nets.encode(net, critic["encoder"], obs)  # one pass shared by all heads
@@ -362,10 +384,15 @@ def update(agent: RLPDAgent, batches: Batch) -> tuple[RLPDAgent, Info]:
     if u % ratio:
         raise ValueError(f"leading batch axis U={u} must be a multiple of critic_actor_ratio={ratio}")
     n = u // ratio
-    rounds = jax.tree.map(lambda x: jnp.reshape(x, (n, ratio) + x.shape[1:]), batches)
     rng, key = jax.random.split(agent.rng)
     keys = jax.random.split(key, (n, ratio + 1))  # ratio critic keys + one actor-sample key per round
     agent = agent.replace(rng=rng)
+    targets = None
+    if cfg.target_batching == "per_call":  # every sub-batch's target from the initial agent, one pass
+        flat_keys = keys[:, :ratio].reshape((u,) + keys.shape[2:])
+        targets = jax.vmap(lambda b, k: _batch_target(agent, b, k)[0])(batches, flat_keys)  # (U, B)
+        targets = targets.reshape((n, ratio) + targets.shape[1:])
+    rounds = jax.tree.map(lambda x: jnp.reshape(x, (n, ratio) + x.shape[1:]), batches)
 
     unroll = cfg.update_loop == "unroll" or (cfg.update_loop == "auto" and cpu_unrolls(cfg))
 
@@ -379,31 +406,32 @@ def update(agent: RLPDAgent, batches: Batch) -> tuple[RLPDAgent, Info]:
             outs.append(out)
         return carry, jax.tree.map(lambda *v: jnp.stack(v), *outs)
 
-    def critic_body(a: RLPDAgent, x: tuple[Batch, jax.Array]) -> tuple[RLPDAgent, Info]:
-        return _critic_step(a, x[0], x[1])
+    def critic_body(a: RLPDAgent, x: tuple[Batch, jax.Array, jax.Array | None]) -> tuple[RLPDAgent, Info]:
+        return _critic_step(a, x[0], x[1], x[2])
 
     reuse = cfg.actor_embedding == "reuse"
 
-    def round_body(a: RLPDAgent, x: tuple[Batch, jax.Array]) -> tuple[RLPDAgent, tuple[Info, Info]]:
-        rb, rk = x
+    def round_body(a: RLPDAgent, x: tuple[Batch, jax.Array, Any]) -> tuple[RLPDAgent, tuple[Info, Info]]:
+        rb, rk, rt = x
         last = jax.tree.map(lambda v: v[-1], rb)
+        last_t = None if rt is None else rt[-1]
         if not reuse:
-            a, c_info = loop(critic_body, a, (rb, rk[:ratio]), ratio)
+            a, c_info = loop(critic_body, a, (rb, rk[:ratio], rt), ratio)
             a, a_info = _actor_step(a, last, _aug_keys(rk[ratio - 1])[0], rk[ratio])
             return a, (c_info, a_info)
         # the first ratio - 1 critic updates, then the last one, which also hands the actor its embedding
         c_first = None
         if ratio > 1:
-            first = jax.tree.map(lambda v: v[:ratio - 1], rb)
-            a, c_first = loop(critic_body, a, (first, rk[:ratio - 1]), ratio - 1)
-        a, c_last, emb = _critic_step_emb(a, last, rk[ratio - 1])
+            first = jax.tree.map(lambda v: v[:ratio - 1], (rb, rt))
+            a, c_first = loop(critic_body, a, (first[0], rk[:ratio - 1], first[1]), ratio - 1)
+        a, c_last, emb = _critic_step_emb(a, last, rk[ratio - 1], last_t)
         c_info = jax.tree.map(lambda v: v[None], c_last)
         if c_first is not None:
             c_info = jax.tree.map(lambda f, v: jnp.concatenate([f, v]), c_first, c_info)
         a, a_info = _actor_step(a, last, _aug_keys(rk[ratio - 1])[0], rk[ratio], emb=emb)
         return a, (c_info, a_info)
 
-    agent, (c_info, a_info) = loop(round_body, agent, (rounds, keys), n)
+    agent, (c_info, a_info) = loop(round_body, agent, (rounds, keys, targets), n)
     info = {k: jnp.mean(v) for k, v in {**c_info, **a_info}.items()}
     return agent, info
 

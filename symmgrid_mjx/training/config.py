@@ -34,6 +34,7 @@ CONV_TRUNKS = ("default", "patch4")  # = the names of agents.networks.CONV_TRUNK
 GRAPH_MODES = ("auto", "warp", "warp_staged", "warp_staged_ex", "jax", "none")  # = envs.base.GRAPH_MODES
 OPTIMIZER_LAYOUTS = ("tree", "flat")  # = AgentConfig.optimizer_layout's values
 ACTOR_EMBEDDINGS = ("fresh", "reuse")  # = AgentConfig.actor_embedding's values
+TARGET_BATCHINGS = ("per_update", "per_call")  # = AgentConfig.target_batching's values
 IMPLS = ("warp", "c")  # the envs' physics (EnvConfig.impl; "jax" cannot render)
 
 
@@ -79,6 +80,7 @@ class TrainConfig:
     conv_lowering: str = "auto"  # how encoder convs are lowered (same function; see agents/networks.py)
     optimizer_layout: str = "tree"  # AgentConfig.optimizer_layout: Adam per leaf, or on one flat vector
     actor_embedding: str = "fresh"  # AgentConfig.actor_embedding: re-encode for the actor, or reuse
+    target_batching: str = "per_update"  # AgentConfig.target_batching: per_call is an approximation
     state_only: bool = False
     graph_mode: str = "auto"  # the envs' Warp launch mode on a GPU (EnvConfig.graph_mode)
     impl: str = "warp"  # the envs' physics (EnvConfig.impl): MJX-Warp, or "c" (MuJoCo C; the CPU profile's)
@@ -106,6 +108,8 @@ class TrainConfig:
             raise bad("optimizer_layout", ", ".join(OPTIMIZER_LAYOUTS))
         if self.actor_embedding not in ACTOR_EMBEDDINGS:
             raise bad("actor_embedding", ", ".join(ACTOR_EMBEDDINGS))
+        if self.target_batching not in TARGET_BATCHINGS:
+            raise bad("target_batching", ", ".join(TARGET_BATCHINGS))
         if self.graph_mode not in GRAPH_MODES:
             raise bad("graph_mode", ", ".join(GRAPH_MODES))
         if self.impl not in IMPLS:
@@ -190,6 +194,9 @@ def add_train_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--actor-embedding", choices=ACTOR_EMBEDDINGS, default=None,
                    help="the actor update re-encodes its batch (fresh) or reuses the embedding of the round's "
                         "last critic update (reuse: one encoder pass fewer per round)")
+    p.add_argument("--target-batching", choices=TARGET_BATCHINGS, default=None,
+                   help="critic targets per update (per_update: SERL) or all U of a training call at once from "
+                        "its initial target critic and actor (per_call: an approximation, for throughput)")
     p.add_argument("--state-only", action="store_true", default=None, help="no cameras (smoke tests)")
     p.add_argument("--graph-mode", choices=GRAPH_MODES, default=None,
                    help="how the envs' Warp kernels are launched on a GPU (EnvConfig.graph_mode; auto: MJX's)")

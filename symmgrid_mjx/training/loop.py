@@ -131,6 +131,7 @@ def make_setup(cfg: TrainConfig) -> Setup:
         action_dim=params.action_dim, image_keys=tuple(cameras), encoder=cfg.encoder,
         compute_dtype=cfg.compute_dtype, critic_actor_ratio=cfg.critic_actor_ratio, conv_lowering=cfg.conv_lowering,
         optimizer_layout=cfg.optimizer_layout, actor_embedding=cfg.actor_embedding,
+        target_batching=cfg.target_batching,
         **nets.CONV_TRUNKS[cfg.conv_trunk],
     )
     return Setup(cfg, env, batched, online, demo, agent_cfg, tuple(cameras), per_dev, eval_batched, eval_worlds)

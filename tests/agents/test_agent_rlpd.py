@@ -112,6 +112,25 @@ def test_reused_actor_embedding_is_the_last_critic_updates_own() -> None:
                zip(jax.tree.leaves(out_fresh.actor), jax.tree.leaves(out_reuse.actor), strict=True))
 
 
+def test_per_call_targets_come_from_the_initial_agent() -> None:
+    """target_batching="per_call": every sub-batch's target is the one the call's initial agent gives it."""
+    agent = tiny_agent(target_batching="per_call")
+    batches = _stack([make_batch(s) for s in range(4)])  # one round: 4 critic updates + 1 actor update
+    out, _ = UPDATE(agent, batches)
+    rng, key = jax.random.split(agent.rng)
+    keys = jax.random.split(key, (1, 5))[0]
+    a = agent.replace(rng=rng)
+    sub = [jax.tree.map(lambda v, i=i: v[i], rlpd._strip(batches)) for i in range(4)]
+    targets = [rlpd._batch_target(a, sub[i], keys[i])[0] for i in range(4)]  # all from the initial agent
+    for i in range(4):
+        a, _ = rlpd._critic_step(a, sub[i], keys[i], targets[i])
+    a, _ = rlpd._actor_step(a, sub[3], rlpd._aug_keys(keys[3])[0], keys[4])
+    for x, y in zip(jax.tree.leaves((a.critic, a.actor)), jax.tree.leaves((out.critic, out.actor)), strict=True):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-6)
+    moved = rlpd._batch_target(a.replace(actor=out.actor), sub[3], keys[3])[0]  # a later agent's target differs
+    assert not np.allclose(np.asarray(moved), np.asarray(targets[3]), rtol=0, atol=1e-6)
+
+
 def _with_constant_target_heads(agent: RLPDAgent, values: list[float]) -> RLPDAgent:
     heads = jax.tree.map(lambda x: x, agent.target_critic["heads"])
     out = heads["params"]["out"]
@@ -216,6 +235,7 @@ def test_bf16_compute_keeps_fp32_params_and_close_outputs() -> None:
         ("conv_kernel_sizes", (3, 3), "one for every layer, or as many as conv_features"),
         ("optimizer_layout", "sharded", "tree | flat"),
         ("actor_embedding", "stale", "fresh | reuse"),
+        ("target_batching", "late", "per_update | per_call"),
     ],
 )
 def test_bad_config_one_line_error(field: str, value: object, allowed: str) -> None:
