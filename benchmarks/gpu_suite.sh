@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The GPU benchmark suite as run on the offline GPU host (after `source .c2/install.sh`, see
 # ../shared/device/README.md). Results land in benchmarks/results/*_<tag>.json and are copied to $OUT.
-#   bash benchmarks/gpu_suite.sh [env|env_quick|graph|graph_cb|cache_out|cache_in|profile_env|warm|solo|breakdown|buffer|learner|learner_variants|profile|study|study1|study27|studypair ...]     (default: env buffer learner)
+#   bash benchmarks/gpu_suite.sh [env|env_quick|graph|graph_cb|cache_out|cache_in|profile_env|warm|solo|breakdown|buffer|learner|learner_opts|learner_variants|profile|study|study1|study27|studypair ...]     (default: env buffer learner)
 set -uo pipefail
 export PYTHONUNBUFFERED=1  # no MUJOCO_GL: the GPU host lacks EGL libs for mujoco.Renderer (baseline renders then error out, recorded)
 TAG=$(nvidia-smi --query-gpu=name --format=csv,noheader | head -1 | grep -o 'H[0-9]\+' | tr 'A-Z' 'a-z')
@@ -48,6 +48,20 @@ for what in "$@"; do
     learner) timeout 150 python benchmarks/learner_throughput.py --device-tag "$TAG" --utd 8 \
            --modes scan,naive,sampling --calls 20 2>&1 | filt | tee "$OUT/learner.log"
          cp $R/learner_throughput_"$TAG".json "$OUT"/ ;;
+    learner_opts) # the learner's throughput options at the training profile's U = 16, SERL's ratio 4 (no Warp needed)
+         LT="timeout 200 python benchmarks/learner_throughput.py --device-tag $TAG --utd 16 --ratio 4 --calls 40 --resolutions 128"
+         $LT --modes scan --trunks patch4 --dtypes bfloat16 \
+           --agent "|optimizer_layout=flat|actor_embedding=reuse|target_batching=per_call|optimizer_layout=flat;actor_embedding=reuse|optimizer_layout=flat;actor_embedding=reuse;target_batching=per_call" \
+           --out $OUT/learner_opts_"$TAG"_patch4_bf16.json 2>&1 | filt | tee "$OUT/learner_opts.log"
+         $LT --modes scan --trunks patch4,default --dtypes float32 --agent "|optimizer_layout=flat;actor_embedding=reuse" \
+           --out $OUT/learner_opts_"$TAG"_fp32.json 2>&1 | filt | tee -a "$OUT/learner_opts.log"
+         $LT --modes scan --trunks default --dtypes bfloat16 --agent "|optimizer_layout=flat;actor_embedding=reuse;target_batching=per_call" \
+           --out $OUT/learner_opts_"$TAG"_default_bf16.json 2>&1 | filt | tee -a "$OUT/learner_opts.log"
+         $LT --modes sampling --resolutions 128,64 --trunks patch4 --dtypes bfloat16 --agent "|optimizer_layout=flat;actor_embedding=reuse" \
+           --out $OUT/learner_opts_"$TAG"_sampling.json 2>&1 | filt | tee -a "$OUT/learner_opts.log"
+         timeout 120 python benchmarks/profile_update.py --res 128 --dtype bfloat16 --utd 16 --top 60 --device-tag "$TAG" \
+           --agent "critic_actor_ratio=4;conv_kernel_sizes=4,3,3,3;conv_strides=4,2,2,1" \
+           --out $OUT/profile_update_"$TAG"_128_bf16_patch4_r4.json 2>&1 | filt | tail -4 | tee -a "$OUT/learner_opts.log" ;;
     warm) # builds Warp's kernels for the study's env (32 worlds, 64^2) so later runs find them cached
          timeout 300 python benchmarks/env_throughput.py --worlds 32 --res 64 --steps 2 --baseline-steps 0 \
            --skip-physics-only --device-tag warm > "$OUT/warm.log" 2>&1 ;;
