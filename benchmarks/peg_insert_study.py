@@ -61,6 +61,10 @@ def main() -> None:
     ap.add_argument("--compute-dtype", default="float32")
     ap.add_argument("--conv-trunk", default="default", help="conv encoder trunk variant (default | patch4)")
     ap.add_argument("--graph-mode", default="auto", help="EnvConfig.graph_mode of the envs (auto: MJX's)")
+    ap.add_argument("--optimizer-layout", default="tree", help="AgentConfig.optimizer_layout (tree | flat)")
+    ap.add_argument("--actor-embedding", default="fresh", help="AgentConfig.actor_embedding (fresh | reuse)")
+    ap.add_argument("--target-batching", default="per_update",
+                    help="AgentConfig.target_batching (per_update | per_call)")
     ap.add_argument("--threshold", type=float, default=0.9)
     ap.add_argument("--task", default="peg_insert")
     ap.add_argument("--runs-dir", default="runs/study")
@@ -104,6 +108,8 @@ def main() -> None:
         eval_every=args.eval_every, eval_episodes=args.eval_episodes, num_worlds=args.num_worlds,
         image_size=args.image_size, updates_per_iter=args.updates_per_iter, batch_size=args.batch_size,
         compute_dtype=args.compute_dtype, conv_trunk=args.conv_trunk, graph_mode=args.graph_mode,
+        optimizer_layout=args.optimizer_layout, actor_embedding=args.actor_embedding,
+        target_batching=args.target_batching,
         run_dir=f"{args.runs_dir}/{args.task}_K{K}",
         checkpoint_every=10**9,
     )) for K in k_values}  # all validated before the first K trains
