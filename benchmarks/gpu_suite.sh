@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The GPU benchmark suite as run on the offline GPU host (after `source .c2/install.sh`, see
 # ../shared/device/README.md). Results land in benchmarks/results/*_<tag>.json and are copied to $OUT.
-#   bash benchmarks/gpu_suite.sh [env|env_quick|graph|graph_cb|cache_out|cache_in|profile_env|warm|solo|breakdown|buffer|learner|learner_opts|learner_variants|profile|study|study1|study27|studypair ...]     (default: env buffer learner)
+#   bash benchmarks/gpu_suite.sh [env|env_quick|graph|graph_cb|cache_out|cache_in|profile_env|warm|solo|breakdown|buffer|learner|learner_opts|learner_lowering|learner_variants|profile|study|study1|study27|studypair ...]     (default: env buffer learner)
 set -uo pipefail
 export PYTHONUNBUFFERED=1  # no MUJOCO_GL: the GPU host lacks EGL libs for mujoco.Renderer (baseline renders then error out, recorded)
 TAG=$(nvidia-smi --query-gpu=name --format=csv,noheader | head -1 | grep -o 'H[0-9]\+' | tr 'A-Z' 'a-z')
@@ -62,6 +62,12 @@ for what in "$@"; do
          timeout 120 python benchmarks/profile_update.py --res 128 --dtype bfloat16 --utd 16 --top 60 --device-tag "$TAG" \
            --agent "critic_actor_ratio=4;conv_kernel_sizes=4,3,3,3;conv_strides=4,2,2,1" \
            --out $OUT/profile_update_"$TAG"_128_bf16_patch4_r4.json 2>&1 | filt | tail -4 | tee -a "$OUT/learner_opts.log" ;;
+    learner_lowering) # patch4 bf16 at U = 16, ratio 4: the stem's lowerings with and without flat + reuse, then K = 27 sampling
+         LT="timeout 200 python benchmarks/learner_throughput.py --device-tag $TAG --utd 16 --ratio 4 --calls 40 --resolutions 128 --trunks patch4 --dtypes bfloat16"
+         $LT --modes scan --conv-lowering ${LOW:-xla,pad_stem,stem_patches} --agent "|optimizer_layout=flat;actor_embedding=reuse" \
+           --out $OUT/learner_lowering_"$TAG".json 2>&1 | filt | tee "$OUT/learner_lowering.log"
+         $LT --modes sampling --conv-lowering ${SAMPLING_LOW:-xla} --agent "|optimizer_layout=flat;actor_embedding=reuse" \
+           --out $OUT/learner_lowering_"$TAG"_sampling.json 2>&1 | filt | tee -a "$OUT/learner_lowering.log" ;;
     warm) # builds Warp's kernels for the study's env (32 worlds, 64^2) so later runs find them cached
          timeout 300 python benchmarks/env_throughput.py --worlds 32 --res 64 --steps 2 --baseline-steps 0 \
            --skip-physics-only --device-tag warm > "$OUT/warm.log" 2>&1 ;;
@@ -94,7 +100,10 @@ for what in "$@"; do
            timeout ${STUDY_TIMEOUT:-200} python benchmarks/peg_insert_study.py --device-tag "$TAG" --K-values $KV \
              --seeds 1 --seed $SD --out $R/$NAME.json --runs-dir $RD $SOLO_ARGS > "$OUT/$NAME.log" 2>&1
            cp $R/$NAME.json "$OUT"/; cp $RD/*/metrics.jsonl "$OUT/${NAME}_metrics.jsonl"
-           grep -h "startup\|eval @" "$OUT/$NAME.log" | tail -12; done ;;
+           grep -h "startup\|eval @" "$OUT/$NAME.log" | tail -12
+           if [ -n "${SOLO_TAR:-}" ]; then  # a call returns at most 8 files: bundle each run's three
+             tar -C "$OUT" -rf "$OUT/$SOLO_TAR" "$NAME.json" "$NAME.log" "${NAME}_metrics.jsonl" \
+               && rm -f "$OUT/$NAME.json" "$OUT/$NAME.log" "$OUT/${NAME}_metrics.jsonl"; fi; done ;;
     study|study1|study27) KV=${what#study}; KV=${KV:-1,27}; NAME=peg_insert_study_"$TAG"_K${KV/,/_}
          timeout ${STUDY_TIMEOUT:-540} python benchmarks/peg_insert_study.py --device-tag "$TAG" --K-values "$KV" \
            --out $R/$NAME.json --runs-dir runs/study_K${KV/,/_} \
