@@ -68,11 +68,12 @@ def test_stacked_camera_batching_is_the_same_function() -> None:
     obs = {"wrist_1": r.integers(0, 256, (3, 16, 16, 3), dtype=np.uint8),
            "wrist_2": r.integers(0, 256, (3, 16, 16, 3), dtype=np.uint8),
            "state": r.normal(size=(3, 19)).astype(np.float32)}
-    params = nets.ObservationEncoder(per).init(jax.random.PRNGKey(0), obs)
+    shapes = jax.eval_shape(nets.ObservationEncoder(per).init, jax.random.PRNGKey(0), obs)
+    params = jax.tree.map(lambda s: (0.1 * r.normal(size=s.shape)).astype(s.dtype), shapes)  # no compiled init
 
-    def grads(cfg: nets.NetworkConfig):
+    def grads(cfg: nets.NetworkConfig):  # jitted: op by op, the conv gradients take many seconds
         f = lambda p: jnp.sum(nets.encode(cfg, p, obs) * jnp.arange(40.0))  # noqa: E731
-        return nets.encode(cfg, params, obs), jax.grad(f)(params)
+        return jax.jit(lambda p: (nets.encode(cfg, p, obs), jax.grad(f)(p)))(params)
 
     (e_per, g_per), (e_st, g_st) = grads(per), grads(stacked)
     assert e_per.shape == (3, 16 * 2 + 8)
@@ -81,7 +82,7 @@ def test_stacked_camera_batching_is_the_same_function() -> None:
     swapped = jax.tree.map(lambda x: x, params)
     p = swapped["params"]
     p["image_wrist_1"], p["image_wrist_2"] = p["image_wrist_2"], p["image_wrist_1"]
-    assert not np.allclose(nets.encode(stacked, swapped, obs), e_per, atol=1e-3)
+    assert not np.allclose(jax.jit(lambda q: nets.encode(stacked, q, obs))(swapped), e_per, atol=1e-3)
     for a, b in zip(jax.tree.leaves(g_per), jax.tree.leaves(g_st), strict=True):
         np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-4 * float(np.abs(a).max()) + 1e-6)
 
@@ -89,14 +90,14 @@ def test_stacked_camera_batching_is_the_same_function() -> None:
 def _same_params_and_outputs(conv: nn.Module, other: nn.Module, x: jax.Array, atol: float):
     """`other` (a lowering of `conv`) has the same params (tree, names, shapes, init) and, with non-zero
     params, the same outputs; returns those params and conv's output."""
-    p = conv.init(jax.random.PRNGKey(1), x)
-    p2 = other.init(jax.random.PRNGKey(1), x)
+    p = jax.jit(conv.init)(jax.random.PRNGKey(1), x)  # jitted: op by op, each slice compiles on its own
+    p2 = jax.jit(other.init)(jax.random.PRNGKey(1), x)
     assert jax.tree.structure(p) == jax.tree.structure(p2)
     for a, b in zip(jax.tree.leaves(p), jax.tree.leaves(p2), strict=True):
         np.testing.assert_array_equal(a, b)
     p = jax.tree.map(lambda v: v + 0.1, p)  # non-zero bias too
-    want = conv.apply(p, x)
-    got = other.apply(p, x)
+    want = jax.jit(conv.apply)(p, x)
+    got = jax.jit(other.apply)(p, x)
     assert got.shape == want.shape
     np.testing.assert_allclose(got, want, atol=atol)
     return p, want
@@ -127,8 +128,8 @@ def test_s2d_conv_equals_lax_conv(size: int, k: int, padding: object) -> None:
     s2d = nets.S2DConv(5, (k, k), (2, 2), padding=padding)
     p, want = _same_params_and_outputs(conv, s2d, x, atol=2e-5)
     w = jnp.cos(want)  # a fixed, non-uniform cotangent
-    g_want = jax.grad(lambda q: jnp.sum(conv.apply(q, x) * w))(p)
-    g_got = jax.grad(lambda q: jnp.sum(s2d.apply(q, x) * w))(p)
+    g_want = jax.jit(jax.grad(lambda q: jnp.sum(conv.apply(q, x) * w)))(p)
+    g_got = jax.jit(jax.grad(lambda q: jnp.sum(s2d.apply(q, x) * w)))(p)
     for a, b in zip(jax.tree.leaves(g_want), jax.tree.leaves(g_got), strict=True):
         np.testing.assert_allclose(b, a, rtol=1e-5, atol=2e-5)
 
@@ -142,8 +143,8 @@ def test_pad_conv_equals_lax_conv(cin: int, k: int, stride: int, padding: object
     pad = nets.PadConv(5, (k, k), (stride, stride), padding=padding)
     p, want = _same_params_and_outputs(conv, pad, x, atol=1e-5)
     w = jnp.cos(want)
-    g_want = jax.grad(lambda q: jnp.sum(conv.apply(q, x) * w))(p)
-    g_got = jax.grad(lambda q: jnp.sum(pad.apply(q, x) * w))(p)
+    g_want = jax.jit(jax.grad(lambda q: jnp.sum(conv.apply(q, x) * w)))(p)
+    g_got = jax.jit(jax.grad(lambda q: jnp.sum(pad.apply(q, x) * w)))(p)
     for a, b in zip(jax.tree.leaves(g_want), jax.tree.leaves(g_got), strict=True):
         np.testing.assert_allclose(b, a, rtol=1e-5, atol=2e-5)
 
@@ -181,7 +182,7 @@ def test_conv_lowerings_are_the_same_encoder(encoder: str, size: int, strides: t
         cfg = dataclasses.replace(base, conv_lowering=low)
         init = jax.eval_shape(nets.ObservationEncoder(cfg).init, jax.random.PRNGKey(0), obs)
         assert init == shapes  # same param names, shapes and dtypes
-        got, g_got = grads(cfg)
+        got, g_got = (want, g_want) if cfg == base else grads(cfg)  # "xla" is the reference: computed above
         np.testing.assert_allclose(got, want, atol=2e-5)
         for a, b in zip(jax.tree.leaves(g_want), jax.tree.leaves(g_got), strict=True):
             np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-4 * float(np.abs(a).max()) + 1e-6)
@@ -203,8 +204,8 @@ def test_patchify_stem_keeps_the_map_size_and_its_lowerings_agree() -> None:
     assert spatial(patch)["kernel"].shape == spatial(base)["kernel"].shape == (2, 2, 8, 8)
     trunk = jax.eval_shape(nets.ObservationEncoder(patch).init, jax.random.PRNGKey(0), obs)
     assert trunk["params"]["image_wrist_1"]["trunk"]["conv0"]["kernel"].shape == (4, 4, 3, 8)
-    params = nets.ObservationEncoder(patch).init(jax.random.PRNGKey(0), obs)
-    want = nets.encode(patch, params, obs)
+    params = jax.jit(nets.ObservationEncoder(patch).init)(jax.random.PRNGKey(0), obs)
+    want = jax.jit(lambda p: nets.encode(patch, p, obs))(params)
     for low in ("stem_patches", "patches"):
-        got = nets.encode(dataclasses.replace(patch, conv_lowering=low), params, obs)
+        got = jax.jit(lambda p, low=low: nets.encode(dataclasses.replace(patch, conv_lowering=low), p, obs))(params)
         np.testing.assert_allclose(got, want, atol=2e-5)

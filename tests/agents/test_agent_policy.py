@@ -17,9 +17,11 @@ from symmgrid_mjx.training import checkpoint as ckpt
 
 def _mean_action(agent, obs) -> np.ndarray:
     cfg = agent.config.network
-    emb = nets.encode(cfg, agent.critic["encoder"], obs)
-    mean, _ = nets.actor_dist(cfg, agent.actor, emb)
-    return np.tanh(np.asarray(mean))
+
+    def mean(encoder, actor, obs):  # jitted: op by op, the convs compile one primitive at a time
+        return nets.actor_dist(cfg, actor, nets.encode(cfg, encoder, obs))[0]
+
+    return np.tanh(np.asarray(jax.jit(mean)(agent.critic["encoder"], agent.actor, obs)))
 
 
 def test_deterministic_equals_squashed_mean_and_input_forms() -> None:

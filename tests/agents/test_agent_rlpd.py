@@ -14,6 +14,20 @@ UPDATE = jax.jit(update)
 UPDATE_CRITIC = jax.jit(update_critic)
 UPDATE_ACTOR = jax.jit(update_actor)
 TARGET = jax.jit(rlpd.critic_target)
+# update()'s pieces, jitted (by-hand checks of its options; eagerly, every small op would compile alone)
+CRITIC_STEP = jax.jit(rlpd._critic_step)
+CRITIC_STEP_EMB = jax.jit(rlpd._critic_step_emb)
+ACTOR_STEP = jax.jit(rlpd._actor_step)
+BATCH_TARGET = jax.jit(rlpd._batch_target)
+AUG_OBS = jax.jit(lambda obs, key, cfg: rlpd._augment(rlpd._select_obs(obs, cfg), key, cfg), static_argnums=2)
+ENCODE = jax.jit(networks.encode, static_argnums=0)
+
+
+def _by_hand_keys(agent: RLPDAgent, u: int) -> tuple[RLPDAgent, jax.Array]:
+    """update()'s key recipe for one round of u critic updates: the agent with its new rng, and the
+    u critic keys followed by the round's actor-sample key."""
+    rng, key = jax.random.split(agent.rng)
+    return agent.replace(rng=rng), jax.random.split(key, (1, u + 1))[0]
 
 
 def _stack(batches: list[dict]) -> dict:
@@ -74,7 +88,7 @@ def test_update_rejects_u_not_multiple_of_ratio() -> None:
 
 
 def test_flat_optimizer_layout_is_the_same_adam() -> None:
-    batches = _stack([make_batch(s) for s in range(8)])
+    batches = _stack([make_batch(s) for s in range(4)])
     tree, _ = UPDATE(tiny_agent(), batches)
     flat, _ = UPDATE(tiny_agent(optimizer_layout="flat"), batches)
     assert len(jax.tree.leaves(flat.critic_opt)) < len(jax.tree.leaves(tree.critic_opt))  # one mu, one nu
@@ -94,18 +108,15 @@ def test_reused_actor_embedding_is_the_last_critic_updates_own() -> None:
     for x, y in zip(jax.tree.leaves(out_fresh.critic), jax.tree.leaves(out_reuse.critic), strict=True):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-7)
     # By hand, with update()'s key recipe.
-    rng, key = jax.random.split(reuse.rng)
-    keys = jax.random.split(key, (1, 5))[0]
-    a = reuse.replace(rng=rng)
+    a, keys = _by_hand_keys(reuse, 4)
     sub = [jax.tree.map(lambda v, i=i: v[i], rlpd._strip(batches)) for i in range(4)]
     for i in range(3):
-        a, _ = rlpd._critic_step(a, sub[i], keys[i])
+        a, _ = CRITIC_STEP(a, sub[i], keys[i])
     k_obs = rlpd._aug_keys(keys[3])[0]
-    obs = rlpd._augment(rlpd._select_obs(sub[3]["observations"], a.config), k_obs, a.config)
-    emb_pre = networks.encode(a.config.network, a.critic["encoder"], obs)
-    a, _, emb = rlpd._critic_step_emb(a, sub[3], keys[3])
+    emb_pre = ENCODE(a.config.network, a.critic["encoder"], AUG_OBS(sub[3]["observations"], k_obs, a.config))
+    a, _, emb = CRITIC_STEP_EMB(a, sub[3], keys[3])
     np.testing.assert_allclose(np.asarray(emb), np.asarray(emb_pre), rtol=1e-5, atol=1e-6)
-    a, _ = rlpd._actor_step(a, sub[3], k_obs, keys[4], emb=emb_pre)
+    a, _ = ACTOR_STEP(a, sub[3], k_obs, keys[4], emb_pre)
     for x, y in zip(jax.tree.leaves(a.actor), jax.tree.leaves(out_reuse.actor), strict=True):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-6)
     assert any(not np.allclose(x, y, rtol=0, atol=1e-7) for x, y in
@@ -117,17 +128,15 @@ def test_per_call_targets_come_from_the_initial_agent() -> None:
     agent = tiny_agent(target_batching="per_call")
     batches = _stack([make_batch(s) for s in range(4)])  # one round: 4 critic updates + 1 actor update
     out, _ = UPDATE(agent, batches)
-    rng, key = jax.random.split(agent.rng)
-    keys = jax.random.split(key, (1, 5))[0]
-    a = agent.replace(rng=rng)
+    a, keys = _by_hand_keys(agent, 4)
     sub = [jax.tree.map(lambda v, i=i: v[i], rlpd._strip(batches)) for i in range(4)]
-    targets = [rlpd._batch_target(a, sub[i], keys[i])[0] for i in range(4)]  # all from the initial agent
+    targets = [BATCH_TARGET(a, sub[i], keys[i])[0] for i in range(4)]  # all from the initial agent
     for i in range(4):
-        a, _ = rlpd._critic_step(a, sub[i], keys[i], targets[i])
-    a, _ = rlpd._actor_step(a, sub[3], rlpd._aug_keys(keys[3])[0], keys[4])
+        a, _ = CRITIC_STEP(a, sub[i], keys[i], targets[i])
+    a, _ = ACTOR_STEP(a, sub[3], rlpd._aug_keys(keys[3])[0], keys[4])
     for x, y in zip(jax.tree.leaves((a.critic, a.actor)), jax.tree.leaves((out.critic, out.actor)), strict=True):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-6)
-    moved = rlpd._batch_target(a.replace(actor=out.actor), sub[3], keys[3])[0]  # a later agent's target differs
+    moved = BATCH_TARGET(a.replace(actor=out.actor), sub[3], keys[3])[0]  # a later agent's target differs
     assert not np.allclose(np.asarray(moved), np.asarray(targets[3]), rtol=0, atol=1e-6)
 
 

@@ -8,16 +8,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from train_testutil import NUM_SEEDS, TINY, one_transition
 
 from symmgrid_mjx import cli
 from symmgrid_mjx.training import checkpoint as ckpt
 from symmgrid_mjx.training import loop
 from symmgrid_mjx.training.config import TrainConfig, resolve_profile
-
-TINY = dict(task="peg_reach", state_only=True, num_worlds=8, K=3, width=0.05, batch_size=64,
-            updates_per_iter=8, iters_per_call=2, learning_starts=240, eval_episodes=8, eval_every=320,
-            env_steps=640, checkpoint_every=320, online_capacity=4000, demo_capacity=500, num_demos=4,
-            seed=1)  # a seed whose untrained policy fails (seed 0's initial actions happen to pass the goal)
 
 
 @pytest.fixture(scope="module")
@@ -97,15 +93,14 @@ def test_resume_continues_counters_and_rng_without_recompiling(tiny_run, tmp_pat
     assert summary["trace_counts"] == {"init": 1, "demos": 1, "collect": 1, "train": 1, "eval": 1}  # nothing retraced
 
 
-def test_seeds_vmapped_together_equal_seeds_run_alone(tiny_run):
-    """num_seeds=2 in one program gives each seed the same trajectory and parameters as running it alone."""
+def test_seeds_vmapped_together_equal_seeds_run_alone(tiny_run, multi_seed_trainer):
+    """num_seeds=4 in one program gives each seed the same trajectory and parameters as running it alone."""
     from symmgrid_mjx.buffer import replay
 
     cfg, _, _, alone = tiny_run  # compiled for one seed
-    both = loop.Trainer(loop.make_setup(TrainConfig.from_dict({**cfg.to_dict(), "num_seeds": 2})))
-    one = {"observations": {"state": jnp.zeros((1, 19))}, "actions": jnp.zeros((1, 6)), "rewards": jnp.ones(1),
-           "masks": jnp.zeros(1), "dones": jnp.ones(1, bool), "next_observations": {"state": jnp.zeros((1, 19))},
-           "reset_pose": jnp.array([[0.5, 0, 0.2, 1, 0, 0, 0.0]])}
+    both = multi_seed_trainer  # the tiny config with NUM_SEEDS seeds (shared with test_sharding)
+    assert {**both.setup.cfg.to_dict(), "num_seeds": 1, "run_dir": cfg.run_dir} == cfg.to_dict()
+    one = one_transition()
 
     def drive(trainer, seeds):  # `alone` reuses the run's precompiled programs (a plain jit call would recompile)
         ts = trainer.initial_state(seeds)
@@ -115,15 +110,14 @@ def test_seeds_vmapped_together_equal_seeds_run_alone(tiny_run):
         ts, _ = trainer.step(ts, True)
         return ts
 
-    together = drive(both, [0, 1])
-    for i in (0, 1):
+    together = drive(both, list(range(NUM_SEEDS)))
+    n = cfg.num_worlds  # env worlds are one flat, seed-major batch
+    for i in range(NUM_SEEDS):
         solo = drive(alone, [i])
-        n = cfg.num_worlds  # env worlds are one flat, seed-major batch
         np.testing.assert_allclose(together.env.obs["state"][i * n:(i + 1) * n], solo.env.obs["state"], atol=1e-4)
         for a, b in zip(jax.tree.leaves(together.agent.critic), jax.tree.leaves(solo.agent.critic), strict=True):
             np.testing.assert_allclose(a[i], b[0], atol=2e-4, rtol=1e-3)
-    n = cfg.num_worlds
-    assert not np.allclose(together.env.obs["state"][:n], together.env.obs["state"][n:])
+    assert not np.allclose(together.env.obs["state"][:n], together.env.obs["state"][n:2 * n])
 
 
 def _full_horizon_eval(setup, agents, keys):

@@ -1,0 +1,89 @@
+"""Shared pieces of tests/training: the tiny state-only reach config, one demo transition, and the
+multi-seed run sharded over 4 forced host devices (a subprocess: XLA_FLAGS must be set before JAX starts)."""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import jax.numpy as jnp
+
+TINY = dict(task="peg_reach", state_only=True, num_worlds=8, K=3, width=0.05, batch_size=64,
+            updates_per_iter=8, iters_per_call=2, learning_starts=240, eval_episodes=8, eval_every=320,
+            env_steps=640, checkpoint_every=320, online_capacity=4000, demo_capacity=500, num_demos=4,
+            seed=1)  # a seed whose untrained policy fails (seed 0's initial actions happen to pass the goal)
+NUM_SEEDS = 4  # the multi-seed trainer's (test_loop: vmapped = alone; test_sharding: 4 devices = 1 device)
+
+
+def one_transition() -> dict:
+    """One demo transition, so the demo buffer can be sampled before any demo rollout."""
+    return {"observations": {"state": jnp.zeros((1, 19))}, "actions": jnp.zeros((1, 6)), "rewards": jnp.ones(1),
+            "masks": jnp.zeros(1), "dones": jnp.ones(1, bool), "next_observations": {"state": jnp.zeros((1, 19))},
+            "reset_pose": jnp.array([[0.5, 0, 0.2, 1, 0, 0, 0.0]])}
+
+
+def multi_seed_config(cfg_dict: dict, **overrides):
+    """The tiny run's resolved config with NUM_SEEDS seeds (and `overrides`)."""
+    from symmgrid_mjx.training.config import TrainConfig
+
+    return TrainConfig.from_dict({**cfg_dict, "num_seeds": NUM_SEEDS, **overrides})
+
+
+def one_train_call(trainer) -> dict:
+    """init, one demo transition, one `train` call: the env state, the critic leaves' sums and the devices."""
+    import jax
+    import numpy as np
+
+    from symmgrid_mjx.buffer import replay
+
+    ts = trainer.initial_state()
+    ts = ts.replace(demo=jax.vmap(lambda d: replay.insert(trainer.setup.demo_spec, d, one_transition()))(ts.demo))
+    ts, _ = trainer.train(ts)  # policy steps of every world (inserted online) + the seeds' updates
+    return {"state": np.asarray(ts.env.obs["state"]).tolist(),
+            "critic": [float(np.asarray(x).sum()) for x in jax.tree.leaves(ts.agent.critic)],
+            "devices": sorted({str(d) for d in ts.env.obs["state"].devices()})}
+
+
+SCRIPT = textwrap.dedent("""
+    import json, sys
+    sys.path.insert(0, sys.argv[2])
+    import jax
+    from symmgrid_mjx.training import loop
+    from train_testutil import multi_seed_config, one_train_call
+    base = json.loads(sys.argv[1])
+    out = {"n_devices": len(jax.devices())}
+    out["4"] = one_train_call(loop.Trainer(loop.make_setup(multi_seed_config(base, num_devices=4))))
+    try:  # a graph mode that fails when sharded: refused up front, in one line
+        loop.make_setup(multi_seed_config(base, num_devices=4, graph_mode="warp_staged"))
+        out["staged_error"] = None
+    except ValueError as e:
+        out["staged_error"] = str(e)
+    print("RESULT" + json.dumps(out))
+""")
+
+
+class ShardedRun:
+    """SCRIPT for the multi-seed config `base` in a subprocess with 4 forced host devices, output to files
+    (no pipe to fill while nobody reads it)."""
+
+    def __init__(self, base: dict, log_dir: Path) -> None:
+        env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")
+        self.out, self.err = log_dir / "sharded.out", log_dir / "sharded.err"
+        with open(self.out, "w") as out, open(self.err, "w") as err:
+            self.proc = subprocess.Popen([sys.executable, "-c", SCRIPT, json.dumps(base), str(Path(__file__).parent)],
+                                         env=env, stdout=out, stderr=err, text=True)
+
+    def result(self, timeout: float = 600) -> tuple[int, str, str]:
+        """(returncode, stdout, stderr) once it has ended."""
+        try:
+            self.proc.wait(timeout=timeout)
+        finally:
+            self.kill()
+        return self.proc.returncode, self.out.read_text(), self.err.read_text()
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
