@@ -33,6 +33,9 @@ from symmgrid_mjx.agents import networks as nets
 from symmgrid_mjx.agents.augment import augment_observations
 
 Batch = Mapping[str, Any]
+OPTIMIZER_LAYOUTS = ("tree", "flat")
+ACTOR_EMBEDDINGS = ("fresh", "reuse")
+TARGET_BATCHINGS = ("per_update", "per_call")
 Info = dict[str, jax.Array]
 
 
@@ -138,9 +141,9 @@ class AgentConfig:
         check("next_obs_encoder", self.next_obs_encoder in ("target", "online"), "target | online")
         check("augment_pad", isinstance(self.augment_pad, int) and self.augment_pad >= 0, "int >= 0")
         check("update_loop", self.update_loop in ("auto", "scan", "unroll"), "auto | scan | unroll")
-        check("optimizer_layout", self.optimizer_layout in ("tree", "flat"), "tree | flat")
-        check("actor_embedding", self.actor_embedding in ("fresh", "reuse"), "fresh | reuse")
-        check("target_batching", self.target_batching in ("per_update", "per_call"), "per_update | per_call")
+        check("optimizer_layout", self.optimizer_layout in OPTIMIZER_LAYOUTS, " | ".join(OPTIMIZER_LAYOUTS))
+        check("actor_embedding", self.actor_embedding in ACTOR_EMBEDDINGS, " | ".join(ACTOR_EMBEDDINGS))
+        check("target_batching", self.target_batching in TARGET_BATCHINGS, " | ".join(TARGET_BATCHINGS))
 
     @property
     def target_entropy_value(self) -> float:

@@ -212,11 +212,14 @@ def test_new_run_refuses_a_dir_holding_a_run(tiny_run, tmp_path, monkeypatch, ca
 
 def test_profiles_pick_a_conv_lowering_the_agent_knows():
     from symmgrid_mjx.agents import networks as nets
+    from symmgrid_mjx.agents import rlpd
     from symmgrid_mjx.envs import base as envs_base
     from symmgrid_mjx.training import config as tc
 
     assert set(tc.CONV_LOWERINGS) == set(nets.CONV_LOWERINGS)
     assert set(tc.CONV_TRUNKS) == set(nets.CONV_TRUNKS)
+    assert (tc.OPTIMIZER_LAYOUTS, tc.ACTOR_EMBEDDINGS, tc.TARGET_BATCHINGS) == (
+        rlpd.OPTIMIZER_LAYOUTS, rlpd.ACTOR_EMBEDDINGS, rlpd.TARGET_BATCHINGS)
     assert tc.GRAPH_MODES == envs_base.GRAPH_MODES
     from symmgrid_mjx.agents import AgentConfig
 
@@ -226,6 +229,8 @@ def test_profiles_pick_a_conv_lowering_the_agent_knows():
         resolve_profile({"conv_trunk": "patch8"}, "gpu")
     with pytest.raises(ValueError, match="graph_mode='cuda' is invalid; allowed: auto, warp, warp_staged"):
         resolve_profile({"graph_mode": "cuda"}, "gpu")
+    with pytest.raises(ValueError, match="actor_embedding='stale' is invalid; allowed: fresh, reuse"):
+        resolve_profile({"actor_embedding": "stale"}, "gpu")
     with pytest.raises(ValueError, match="impl='jax' is invalid; allowed: warp, c"):
         resolve_profile({"impl": "jax"}, "cpu")
     assert set(tc.IMPLS) <= set(envs_base.IMPLS)
