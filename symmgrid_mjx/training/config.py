@@ -96,28 +96,14 @@ class TrainConfig:
             raise bad("K", "a positive integer (K=1 is the SERL baseline)")
         if not isinstance(self.width, int | float) or not 0 < self.width <= 1.0:
             raise bad("width", "a width in (0, 1.0] m")
-        if self.frame not in FRAMES:
-            raise bad("frame", ", ".join(FRAMES))
-        if self.out_of_box not in OUT_OF_BOX:
-            raise bad("out_of_box", ", ".join(OUT_OF_BOX))
-        if self.conv_lowering not in ("auto", *CONV_LOWERINGS):
-            raise bad("conv_lowering", ", ".join(("auto", *CONV_LOWERINGS)))
-        if self.conv_trunk not in CONV_TRUNKS:
-            raise bad("conv_trunk", ", ".join(CONV_TRUNKS))
-        if self.optimizer_layout not in OPTIMIZER_LAYOUTS:
-            raise bad("optimizer_layout", ", ".join(OPTIMIZER_LAYOUTS))
-        if self.actor_embedding not in ACTOR_EMBEDDINGS:
-            raise bad("actor_embedding", ", ".join(ACTOR_EMBEDDINGS))
-        if self.target_batching not in TARGET_BATCHINGS:
-            raise bad("target_batching", ", ".join(TARGET_BATCHINGS))
-        if self.graph_mode not in GRAPH_MODES:
-            raise bad("graph_mode", ", ".join(GRAPH_MODES))
-        if self.impl not in IMPLS:
-            raise bad("impl", ", ".join(IMPLS))
-        if self.capacity_unit not in CAPACITY_UNITS:
-            raise bad("capacity_unit", ", ".join(CAPACITY_UNITS))
-        if self.profile not in ("auto", "gpu", "cpu", "none"):
-            raise bad("profile", "auto, gpu, cpu, none")
+        choices = (("frame", FRAMES), ("out_of_box", OUT_OF_BOX), ("conv_lowering", ("auto", *CONV_LOWERINGS)),
+                   ("conv_trunk", CONV_TRUNKS), ("optimizer_layout", OPTIMIZER_LAYOUTS),
+                   ("actor_embedding", ACTOR_EMBEDDINGS), ("target_batching", TARGET_BATCHINGS),
+                   ("graph_mode", GRAPH_MODES), ("impl", IMPLS), ("capacity_unit", CAPACITY_UNITS),
+                   ("profile", ("auto", "gpu", "cpu", "none")))
+        for name, allowed in choices:
+            if getattr(self, name) not in allowed:
+                raise bad(name, ", ".join(allowed))
         for name in ("num_seeds", "num_worlds", "image_size", "batch_size", "updates_per_iter", "critic_actor_ratio",
                      "online_capacity", "demo_capacity", "env_steps", "eval_every", "eval_episodes",
                      "iters_per_call", "checkpoint_every"):
