@@ -69,8 +69,9 @@ for what in "$@"; do
          $LT --modes sampling --conv-lowering ${SAMPLING_LOW:-xla} --agent "|optimizer_layout=flat;actor_embedding=reuse" \
            --out $OUT/learner_lowering_"$TAG"_sampling.json 2>&1 | filt | tee -a "$OUT/learner_lowering.log" ;;
     warm) # builds Warp's kernels for the study's env (32 worlds, 64^2) so later runs find them cached
-         timeout 300 python benchmarks/env_throughput.py --worlds 32 --res 64 --steps 2 --baseline-steps 0 \
-           --skip-physics-only --device-tag warm > "$OUT/warm.log" 2>&1 ;;
+         t0=$SECONDS; timeout 300 python benchmarks/env_throughput.py --worlds 32 --res 64 --steps 2 --baseline-steps 0 \
+           --skip-physics-only --device-tag warm > "$OUT/warm.log" 2>&1
+         echo "warm: rc $? after $((SECONDS - t0)) s (Warp kernel build + one tiny env benchmark)" | tee -a "$OUT/warm.log" ;;
     learner_variants) timeout ${LEARNER_TIMEOUT:-240} python benchmarks/learner_throughput.py --device-tag "$TAG" --utd 8 \
            --modes scan --calls 20 --camera-batching ${CB:-per_camera} --conv-lowering ${LOW:-xla,stem_patches,patches} \
            --trunks ${TRUNKS:-default} --resolutions ${RES:-128,64} \

@@ -245,6 +245,11 @@ class Task:
     def privileged(self, d: mjx.Data) -> dict[str, jnp.ndarray]:
         return {}
 
+    def goal_distance(self, d: mjx.Data, tcp_pose7: jnp.ndarray, info: dict[str, Any]) -> jnp.ndarray:
+        """() m: how far the TCP is from where success needs it (default: SERL's target position), a
+        progress measure that moves before the sparse success does (the env's `goal_distance` metric)."""
+        return jnp.linalg.norm(tcp_pose7[:3] - jnp.asarray(self.params.target_pose[:3], jnp.float32))
+
 
 class Env(BraxEnv):
     """A single FR3 world with SERL's observation/action interface (see module docstring)."""
@@ -299,9 +304,7 @@ class Env(BraxEnv):
         # Nominal reset joint configuration (host, once): IK seed and nullspace target.
         p = self.params
         self._reset_pose7 = np.asarray(serl.pose6_to_pose7(jnp.asarray(p.reset_pose, jnp.float32)))
-        rot = np.asarray(serl.quat_xyzw_to_mat(self._reset_pose7[3:]))
-        q = fr3.ik(jnp.asarray(self._reset_pose7[:3]), jnp.asarray(rot), iters=300)
-        self.q_reset = np.asarray(q, np.float32)
+        self.q_reset = fr3.ik_pose7(self._reset_pose7)
         self.render_features = render_features(m, self._reset_data()) if config.prune_render else {}
         if self.cameras:
             res = config.image_size
@@ -530,7 +533,8 @@ class Env(BraxEnv):
         info = dict(info, truncation=jnp.where(fresh, 0.0, truncated.astype(jnp.float32)))
         info["tcp_pose"] = tcp
         info.update(self.task.privileged(d))
-        metrics = {"success": jnp.where(fresh, 0.0, success)}
+        metrics = {"success": jnp.where(fresh, 0.0, success),
+                   "goal_distance": self.task.goal_distance(d, tcp, info).astype(jnp.float32)}
         return d, obs, reward, done, dict(info, metrics=metrics)
 
     def _state(self, d: mjx.Data, info: dict[str, Any]) -> State:

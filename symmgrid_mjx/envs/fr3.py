@@ -11,6 +11,7 @@ All kinematics and linear-algebra functions are pure and jittable (single arm; v
 from __future__ import annotations
 
 import dataclasses
+import functools
 import importlib.resources
 import math
 import warnings
@@ -21,6 +22,8 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
+
+from symmgrid_mjx import serl
 
 # Modified (Craig) DH: a, d, alpha per joint; flange offset d = 0.107 (see assets/fr3.xml).
 DH_A = (0.0, 0.0, 0.0, 0.0825, -0.0825, 0.0, 0.088)
@@ -231,3 +234,21 @@ def ik(
 
     q, _ = jax.lax.scan(body, q0, None, length=iters)
     return q
+
+
+_ik_jit = jax.jit(ik, static_argnames=("iters",))
+
+
+@functools.lru_cache(maxsize=64)
+def _ik_cached(pose7: tuple[float, ...], iters: int) -> np.ndarray:
+    pose7_j = jnp.asarray(pose7, jnp.float32)
+    rot = serl.quat_xyzw_to_mat(pose7_j[3:])
+    q = np.asarray(_ik_jit(pose7_j[:3], rot, iters=iters), np.float32)
+    q.setflags(write=False)
+    return q
+
+
+def ik_pose7(pose7: np.ndarray, iters: int = 300) -> np.ndarray:
+    """Host-side IK of a TCP pose (x, y, z, qx, qy, qz, qw) from `Q_HOME`: jitted once, and memoized per
+    pose, since every env and fake robot of a task solves the same nominal reset pose (read-only result)."""
+    return _ik_cached(tuple(float(v) for v in np.asarray(pose7, np.float64).reshape(7)), int(iters))

@@ -67,7 +67,6 @@ JOINT_RESET_S = 1.0
 DEBUG_MODES = ("delay", "nan", "malformed", "none")
 
 _control = jax.jit(ctl.control, static_argnums=(0, 7))  # one compile per distinct ImpedanceParams
-_ik = jax.jit(fr3.ik, static_argnames=("iters",))
 _quat_to_euler = jax.jit(serl.quat_to_euler_xyz)
 
 
@@ -117,8 +116,7 @@ class FakeRobot:
         self._com_local = np.asarray(self.ids.hand_subtree_com_local, np.float32)
 
         reset7 = np.asarray(serl.pose6_to_pose7(jnp.asarray(self.task.reset_pose, jnp.float32)))
-        rot = serl.quat_xyzw_to_mat(jnp.asarray(reset7[3:]))
-        self.q_reset = np.asarray(_ik(jnp.asarray(reset7[:3]), rot, iters=300), np.float32)
+        self.q_reset = fr3.ik_pose7(reset7)
 
         self.lock = threading.RLock()
         self.params = ctl.COMPLIANCE

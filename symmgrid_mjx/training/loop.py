@@ -251,8 +251,9 @@ def train_call(setup: Setup, ts: TrainState, learn: bool) -> tuple[TrainState, d
 
 def eval_round(setup: Setup, agents: rlpd.RLPDAgent, keys: jax.Array):
     """One episode per world of the eval env (N = `eval_worlds` per seed) with the deterministic policy
-    (the very `policy_apply` deploy uses): success (S, N), episode length (S, N), and the frames of the
-    first local seed's world 0 (zeros after its episode ends). A `while_loop` that stops once every
+    (the very `policy_apply` deploy uses): success (S, N), episode length (S, N), the TCP's distance to
+    the goal when the episode ended (S, N; m, the env's `goal_distance`), and the frames of the first local
+    seed's world 0 (zeros after its episode ends). A `while_loop` that stops once every
     world's episode has ended, so a policy that succeeds early makes evaluation cheap."""
     s, n, env = keys.shape[0], setup.eval_worlds, setup.eval_batched
     horizon = setup.env.params.max_episode_steps
@@ -262,23 +263,25 @@ def eval_round(setup: Setup, agents: rlpd.RLPDAgent, keys: jax.Array):
     frames0 = {c: jnp.zeros((horizon,) + s0.obs[c].shape[1:], s0.obs[c].dtype) for c in setup.cameras}
 
     def cond(carry):
-        t, _, finished, _, _, _ = carry
+        t, _, finished, _, _, _, _ = carry
         return (t < horizon) & ~jnp.all(finished)
 
     def body(carry):
-        t, st, finished, succ, length, frames = carry
+        t, st, finished, succ, length, dist, frames = carry
         a = jax.vmap(lambda ag, o: pol.policy_apply(ag, o, deterministic=True))(agents, _by_seed(st.obs, s))
         st = env.step_worlds(st, _flat(a), _world_keys(setup, step_keys[t], n))
         ends = (st.done > 0) & ~finished
         succ = jnp.where(ends, st.metrics["success"] > 0, succ)
+        dist = jnp.where(ends, st.metrics["goal_distance"], dist)
         length = jnp.where(finished, length, length + 1)
         frames = {c: frames[c].at[t].set(jnp.where(finished[0], 0, st.obs[c][0])) for c in setup.cameras}
-        return t + 1, st, finished | ends, succ, length, frames
+        return t + 1, st, finished | ends, succ, length, dist, frames
 
     init = (jnp.zeros((), jnp.int32), s0, jnp.zeros(s * n, bool), jnp.zeros(s * n, bool),
-            jnp.zeros(s * n, jnp.int32), frames0)
-    _, _, _, succ, length, frames = jax.lax.while_loop(cond, body, init)
-    return succ.reshape(s, n), length.reshape(s, n), jax.tree.map(lambda x: x[None], frames)
+            jnp.zeros(s * n, jnp.int32), jnp.zeros(s * n, jnp.float32), frames0)
+    _, _, _, succ, length, dist, frames = jax.lax.while_loop(cond, body, init)
+    return (succ.reshape(s, n), length.reshape(s, n), dist.reshape(s, n),
+            jax.tree.map(lambda x: x[None], frames))
 
 
 class Trainer:
@@ -314,7 +317,7 @@ class Trainer:
                                donate_argnums=0)
         self.train = jax.jit(counted("train", shard(lambda ts: train_call(setup, ts, True), step_specs)),
                              donate_argnums=0)
-        self.evaluate = jax.jit(counted("eval", shard(lambda ag, k: eval_round(setup, ag, k), (seeds,) * 3)))
+        self.evaluate = jax.jit(counted("eval", shard(lambda ag, k: eval_round(setup, ag, k), (seeds,) * 4)))
         self.insert_demos = partial(replay.insert_episodes, setup.demo_spec)
         # Demos: one expert episode per eval-env world per call (one device; sharded envs collect on a fresh one).
         self.num_demos = setup.cfg.num_demos or setup.env.params.num_demos
@@ -435,8 +438,16 @@ def plot_curves(run_dir: Path, rows: list[dict[str, Any]]) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    fig, axes = plt.subplots(1, 3, figsize=(14, 3.6))
     seeds = sorted({r.get("seed", 0) for r in rows})
+    for i, sd in enumerate(seeds):  # the dense progress measure beside the sparse success
+        ev = [r for r in rows if "eval_goal_distance" in r and r.get("seed", 0) == sd]
+        axes[2].plot([r["env_steps"] for r in ev], [100 * r["eval_goal_distance"] for r in ev], "o-",
+                     color=f"C{i % 10}", label=f"eval s{sd}")
+    axes[2].set_xlabel("env steps")
+    axes[2].set_ylabel("final goal distance (cm)")
+    axes[2].set_ylim(bottom=0)
+    axes[2].grid(alpha=0.3)
     for ax, xkey, xlabel in ((axes[0], "env_steps", "env steps"), (axes[1], "wall_s", "wall-clock (s)")):
         for i, sd in enumerate(seeds):
             ev = [r for r in rows if "eval_success" in r and r.get("seed", 0) == sd]
@@ -466,20 +477,19 @@ def _policy_spec(setup: Setup, obs: dict[str, Any]) -> pol.PolicySpec:
 
 
 def evaluate(trainer: Trainer, agents, key: jax.Array, episodes: int, record: bool = False):
-    """Per seed: success rate over exactly `episodes` deterministic episodes and mean length (S,);
-    frames of seed 0, world 0 when `record`."""
+    """Per seed, over exactly `episodes` deterministic episodes (S,): success rate, mean length and mean
+    final goal distance (m); frames of seed 0, world 0 when `record`."""
     cfg = trainer.setup.cfg
-    succ, lens, frames = [], [], None
+    parts: list[tuple[np.ndarray, ...]] = []
+    frames = None
     for r in range(-(-episodes // trainer.setup.eval_worlds)):
         keys = jax.random.split(jax.random.fold_in(key, r), cfg.num_seeds)
-        s, ln, fr = trainer.eval_call(agents, keys)
+        *stats, fr = trainer.eval_call(agents, keys)
         if record and r == 0:
             frames = jax.tree.map(lambda x: np.asarray(x[0]), fr)
-        succ.append(np.asarray(s))
-        lens.append(np.asarray(ln))
-    succ = np.concatenate(succ, 1)[:, :episodes]
-    lens = np.concatenate(lens, 1)[:, :episodes]
-    return succ.mean(1), lens.mean(1), frames
+        parts.append(tuple(np.asarray(x) for x in stats))
+    succ, lens, dist = (np.concatenate(x, 1)[:, :episodes].mean(1) for x in zip(*parts, strict=True))
+    return succ, lens, dist, frames
 
 
 def _write_eval_gif(run_dir: Path, frames: dict[str, Any], cameras: tuple[str, ...]) -> None:
@@ -589,8 +599,8 @@ def run(
             if steps >= next_eval or steps >= cfg.env_steps:
                 record = steps >= cfg.env_steps or steps == 0
                 t0 = time.perf_counter()
-                sr, ln, frames = evaluate(trainer, ts.agent, jax.random.fold_in(eval_key, steps),
-                                          cfg.eval_episodes, record)
+                sr, ln, gd, frames = evaluate(trainer, ts.agent, jax.random.fold_in(eval_key, steps),
+                                              cfg.eval_episodes, record)
                 clock["eval_s"] += time.perf_counter() - t0
                 wall = time.perf_counter() - t_start + wall_offset
                 if "first_eval_s" not in startup:
@@ -599,7 +609,8 @@ def run(
                 for i, sd in enumerate(seeds):
                     log_file.write({"seed": sd, "env_steps": steps, "updates": int(ts.updates[i]), "wall_s": wall,
                                     "robot_minutes": steps / 10.0 / 60.0, "eval_success": float(sr[i]),
-                                    "eval_episode_len": float(ln[i]), "eval_episodes": cfg.eval_episodes,
+                                    "eval_episode_len": float(ln[i]), "eval_goal_distance": float(gd[i]),
+                                    "eval_episodes": cfg.eval_episodes,
                                     **clock})
                 log_file.flush()
                 plot_curves(run_dir, log_file.rows)
@@ -607,10 +618,11 @@ def run(
                     _write_eval_gif(run_dir, frames, setup.cameras)
                 seen = [r.value for r in recent if len(r)]
                 bar.set_postfix(eval=f"{sr.mean():.2f}", train=f"{np.mean(seen):.2f}" if seen else "-")
-                log(f"eval @ {steps} env steps, {wall:.0f} s: success {np.round(sr, 2).tolist()} "
-                    f"({cfg.eval_episodes} episodes per seed)")
+                log(f"eval @ {steps} env steps, {wall:.0f} s: success {np.round(sr, 2).tolist()}, final goal "
+                    f"distance {np.round(100 * gd, 1).tolist()} cm ({cfg.eval_episodes} episodes per seed)")
                 summary = {"env_steps": steps, "eval_success": float(sr.mean()),
-                           "eval_success_per_seed": [float(x) for x in sr], "wall_s": wall}
+                           "eval_success_per_seed": [float(x) for x in sr],
+                           "eval_goal_distance": float(gd.mean()), "wall_s": wall}
                 next_eval = steps + cfg.eval_every
                 if steps >= cfg.env_steps:
                     break

@@ -36,6 +36,10 @@ def test_reset_poses_within_bounds(peg_batched):
         assert np.all(np.abs(drz) <= TASK.random_rz + 1e-3)
         assert np.all(tcp[:, :3] >= np.array(TASK.box_low[:3]) - 1e-3)
         assert np.all(tcp[:, :3] <= np.array(TASK.box_high[:3]) + 1e-3)
+        gd = np.asarray(s.metrics["goal_distance"])  # the TCP's distance to SERL's target position
+        np.testing.assert_allclose(gd, np.linalg.norm(tcp[:, :3] - np.array(TASK.target_pose[:3]), axis=1),
+                                   atol=1e-5)
+        assert gd.min() >= TASK.reset_z_offset - 1e-3
         # RelativeFrame: the reset observation is the identity pose, and the arm is at rest.
         st = np.asarray(s.obs["state"])
         np.testing.assert_allclose(st[:, serl.STATE_SLICES["tcp_pose"]], 0.0, atol=1e-4)
@@ -174,6 +178,8 @@ def test_expert_succeeds_on_a_small_batch(peg_batched):
             break
     assert np.all(first_success >= 0), first_success
     assert np.all(np.asarray(s.done)[succ] == 1.0)
+    lim = np.linalg.norm(np.asarray(serl.REWARD_THRESHOLD[:3]))  # success bounds each xyz error
+    assert np.all(np.asarray(s.metrics["goal_distance"])[succ] < lim)
 
 
 def test_no_recompilation_across_steps(peg_env):

@@ -61,6 +61,8 @@ class PegReachTask(PegInsertTask):
     RADIUS = 0.015
 
     def reward(self, d: mjx.Data, tcp_pose7: jnp.ndarray, info: dict[str, Any]) -> dict[str, jnp.ndarray]:
-        goal = info["reset_pose"][:3] + jnp.asarray(self.GOAL_OFFSET)
-        ok = jnp.linalg.norm(tcp_pose7[:3] - goal) < self.RADIUS
+        ok = self.goal_distance(d, tcp_pose7, info) < self.RADIUS
         return {"success": ok.astype(jnp.float32)}
+
+    def goal_distance(self, d: mjx.Data, tcp_pose7: jnp.ndarray, info: dict[str, Any]) -> jnp.ndarray:
+        return jnp.linalg.norm(tcp_pose7[:3] - (info["reset_pose"][:3] + jnp.asarray(self.GOAL_OFFSET)))
