@@ -69,7 +69,9 @@ class ShardedRun:
     (no pipe to fill while nobody reads it)."""
 
     def __init__(self, base: dict, log_dir: Path) -> None:
-        env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")
+        # Appended: the parent's flags (tests/conftest.py) must hold here too for the results to compare.
+        flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=4".strip()
+        env = dict(os.environ, XLA_FLAGS=flags)
         self.out, self.err = log_dir / "sharded.out", log_dir / "sharded.err"
         with open(self.out, "w") as out, open(self.err, "w") as err:
             self.proc = subprocess.Popen([sys.executable, "-c", SCRIPT, json.dumps(base), str(Path(__file__).parent)],
