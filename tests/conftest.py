@@ -2,6 +2,7 @@
 cheaper XLA:CPU compile."""
 
 import os
+from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "osmesa")
 # XLA:CPU without LLVM's backend optimizations: the suite is mostly compiles of small programs, and this
@@ -16,3 +17,16 @@ try:
     wp.config.quiet = True
 except ImportError:  # pragma: no cover - warp is a hard dependency
     pass
+
+
+def pytest_collection_modifyitems(config, items) -> None:
+    """Under pytest-xdist (`-n 2 --dist loadgroup`, the README's test command), each test folder runs on
+    one worker, so a folder's session fixtures (compiled envs, the shared trainers) are built once."""
+    if not config.pluginmanager.hasplugin("xdist"):
+        return
+    import pytest
+
+    root = Path(__file__).parent
+    for item in items:
+        parts = Path(item.path).relative_to(root).parts
+        item.add_marker(pytest.mark.xdist_group(parts[0] if len(parts) > 1 else "top"))

@@ -618,8 +618,10 @@ def run(
                     _write_eval_gif(run_dir, frames, setup.cameras)
                 seen = [r.value for r in recent if len(r)]
                 bar.set_postfix(eval=f"{sr.mean():.2f}", train=f"{np.mean(seen):.2f}" if seen else "-")
-                log(f"eval @ {steps} env steps, {wall:.0f} s: success {np.round(sr, 2).tolist()}, final goal "
-                    f"distance {np.round(100 * gd, 1).tolist()} cm ({cfg.eval_episodes} episodes per seed)")
+                rate = np.round(sr.astype(np.float64), 2).tolist()
+                cm = np.round(100 * gd.astype(np.float64), 1).tolist()
+                log(f"eval @ {steps} env steps, {wall:.0f} s: success {rate}, final goal distance {cm} cm "
+                    f"({cfg.eval_episodes} episodes per seed)")
                 summary = {"env_steps": steps, "eval_success": float(sr.mean()),
                            "eval_success_per_seed": [float(x) for x in sr],
                            "eval_goal_distance": float(gd.mean()), "wall_s": wall}
