@@ -22,8 +22,8 @@ PROFILES: dict[str, dict[str, Any]] = {
                 eval_episodes=50, eval_every=4096, env_steps=60_000, iters_per_call=8, checkpoint_every=16384,
                 conv_trunk="patch4"),  # 1.7-2.1x the default trunk's updates/s on an H100, learns as fast
     "cpu": dict(num_worlds=8, image_size=32, batch_size=64, updates_per_iter=4, online_capacity=20_000,
-                eval_episodes=8, eval_every=800, env_steps=4_000, iters_per_call=1, checkpoint_every=1600,
-                impl="c"),
+                eval_episodes=8, eval_every=800, env_steps=8_000, iters_per_call=1, checkpoint_every=1600,
+                impl="c"),  # 8,000 steps: 9.5 min on 2 cores, eval success 0 -> 0.38 (4,000 stopped at 0)
 }
 FRAMES = ("relative", "base")
 OUT_OF_BOX = ("keep", "resample")  # the buffer's "mask" needs masked losses, which RLPD lacks
