@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The GPU benchmark suite as run on the offline GPU host (after `source .c2/install.sh`, see
 # ../shared/device/README.md). Results land in benchmarks/results/*_<tag>.json and are copied to $OUT.
-#   bash benchmarks/gpu_suite.sh [env|env_quick|graph|graph_cb|cache_out|cache_in|profile_env|warm|solo|breakdown|buffer|learner|learner_opts|learner_lowering|learner_variants|profile|study|study1|study27|studypair ...]     (default: env buffer learner)
+#   bash benchmarks/gpu_suite.sh [env|env_quick|graph|graph_cb|cache_out|cache_in|profile_env|warm|solo|breakdown|buffer|learner|learner_target|learner_opts|learner_lowering|learner_variants|profile|study|study1|study27|studypair ...]     (default: env buffer learner)
 set -uo pipefail
 export PYTHONUNBUFFERED=1  # no MUJOCO_GL: the GPU host lacks EGL libs for mujoco.Renderer (baseline renders then error out, recorded)
 TAG=$(nvidia-smi --query-gpu=name --format=csv,noheader | head -1 | grep -o 'H[0-9]\+' | tr 'A-Z' 'a-z')
@@ -62,6 +62,12 @@ for what in "$@"; do
          timeout 120 python benchmarks/profile_update.py --res 128 --dtype bfloat16 --utd 16 --top 60 --device-tag "$TAG" \
            --agent "critic_actor_ratio=4;conv_kernel_sizes=4,3,3,3;conv_strides=4,2,2,1" \
            --out $OUT/profile_update_"$TAG"_128_bf16_patch4_r4.json 2>&1 | filt | tail -4 | tee -a "$OUT/learner_opts.log" ;;
+    learner_target) # the issue-4 target row alone (~2 min): patch4 bf16, 128^2, U = 16, ratio 4, as is and with
+                    # flat + reuse, critic updates alone and with K = 27 sampling inside the call
+         timeout 300 python benchmarks/learner_throughput.py --device-tag $TAG --utd 16 --ratio 4 --calls 40 \
+           --resolutions 128 --trunks patch4 --dtypes bfloat16 --modes scan,sampling \
+           --agent "|optimizer_layout=flat;actor_embedding=reuse" \
+           --out $OUT/learner_target_"$TAG".json 2>&1 | filt | tee "$OUT/learner_target.log" ;;
     learner_lowering) # patch4 bf16 at U = 16, ratio 4: the stem's lowerings with and without flat + reuse, then K = 27 sampling
          LT="timeout 200 python benchmarks/learner_throughput.py --device-tag $TAG --utd 16 --ratio 4 --calls 40 --resolutions 128 --trunks patch4 --dtypes bfloat16"
          $LT --modes scan --conv-lowering ${LOW:-xla,pad_stem,stem_patches} --agent "|optimizer_layout=flat;actor_embedding=reuse" \

@@ -333,9 +333,14 @@ def gripper_command(action: jnp.ndarray, task: TaskParams) -> jnp.ndarray:
     return jnp.where(g <= -0.5, -1, jnp.where(g >= 0.5, 1, 0)).astype(jnp.int32)
 
 
-def pose_reward(tcp_pose7: jnp.ndarray, task: TaskParams) -> jnp.ndarray:
-    """SERL's sparse pose reward: |[xyz, |euler|] - target| < threshold elementwise (base frame)."""
+def pose_error(tcp_pose7: jnp.ndarray, task: TaskParams) -> jnp.ndarray:
+    """(..., 6) what SERL's pose reward thresholds: |[xyz, |euler|] - target| (m, rad; base frame)."""
     e = jnp.abs(quat_to_euler_xyz(tcp_pose7[..., 3:7]))
     pose6 = jnp.concatenate([tcp_pose7[..., :3], e], -1)
-    ok = jnp.all(jnp.abs(pose6 - jnp.asarray(task.target_pose)) < jnp.asarray(REWARD_THRESHOLD), -1)
+    return jnp.abs(pose6 - jnp.asarray(task.target_pose, pose6.dtype))
+
+
+def pose_reward(tcp_pose7: jnp.ndarray, task: TaskParams) -> jnp.ndarray:
+    """SERL's sparse pose reward: `pose_error` < threshold elementwise."""
+    ok = jnp.all(pose_error(tcp_pose7, task) < jnp.asarray(REWARD_THRESHOLD), -1)
     return ok.astype(jnp.float32)

@@ -250,6 +250,12 @@ class Task:
         progress measure that moves before the sparse success does (the env's `goal_distance` metric)."""
         return jnp.linalg.norm(tcp_pose7[:3] - jnp.asarray(self.params.target_pose[:3], jnp.float32))
 
+    def goal_angle(self, d: mjx.Data, tcp_pose7: jnp.ndarray, info: dict[str, Any]) -> jnp.ndarray:
+        """() rad: the largest of the three angle errors SERL's pose reward thresholds at 0.2 rad
+        (|euler| against the target's; the env's `goal_angle` metric). With `goal_distance` it says which
+        condition an episode that ends near the goal but without success missed."""
+        return jnp.max(serl.pose_error(tcp_pose7, self.params)[3:])
+
 
 class Env(BraxEnv):
     """A single FR3 world with SERL's observation/action interface (see module docstring)."""
@@ -534,7 +540,8 @@ class Env(BraxEnv):
         info["tcp_pose"] = tcp
         info.update(self.task.privileged(d))
         metrics = {"success": jnp.where(fresh, 0.0, success),
-                   "goal_distance": self.task.goal_distance(d, tcp, info).astype(jnp.float32)}
+                   "goal_distance": self.task.goal_distance(d, tcp, info).astype(jnp.float32),
+                   "goal_angle": self.task.goal_angle(d, tcp, info).astype(jnp.float32)}
         return d, obs, reward, done, dict(info, metrics=metrics)
 
     def _state(self, d: mjx.Data, info: dict[str, Any]) -> State:

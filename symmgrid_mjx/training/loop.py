@@ -249,12 +249,16 @@ def train_call(setup: Setup, ts: TrainState, learn: bool) -> tuple[TrainState, d
     return ts, jax.tree.map(lambda x: jnp.moveaxis(x, 0, 1), info)
 
 
+EVAL_METRICS = ("success", "goal_distance", "goal_angle")  # env metrics eval records as each episode ends
+
+
 def eval_round(setup: Setup, agents: rlpd.RLPDAgent, keys: jax.Array):
     """One episode per world of the eval env (N = `eval_worlds` per seed) with the deterministic policy
-    (the very `policy_apply` deploy uses): success (S, N), episode length (S, N), the TCP's distance to
-    the goal when the episode ended (S, N; m, the env's `goal_distance`), and the frames of the first local
-    seed's world 0 (zeros after its episode ends). A `while_loop` that stops once every
-    world's episode has ended, so a policy that succeeds early makes evaluation cheap."""
+    (the very `policy_apply` deploy uses). Returns ({name: (S, N)}, frames): `episode_len` and, as each
+    episode ended, the env metrics of `EVAL_METRICS` (success in {0, 1}; the TCP's distance (m) and
+    angle error (rad) to the goal), and the frames of the first local seed's world 0 (zeros after its
+    episode ends). A `while_loop` that stops once every world's episode has ended, so a policy that
+    succeeds early makes evaluation cheap."""
     s, n, env = keys.shape[0], setup.eval_worlds, setup.eval_batched
     horizon = setup.env.params.max_episode_steps
     ks = jax.vmap(lambda k: jax.random.split(k, horizon + 1))(keys)  # (S, T + 1, 2)
@@ -263,25 +267,24 @@ def eval_round(setup: Setup, agents: rlpd.RLPDAgent, keys: jax.Array):
     frames0 = {c: jnp.zeros((horizon,) + s0.obs[c].shape[1:], s0.obs[c].dtype) for c in setup.cameras}
 
     def cond(carry):
-        t, _, finished, _, _, _, _ = carry
+        t, _, finished, _, _, _ = carry
         return (t < horizon) & ~jnp.all(finished)
 
     def body(carry):
-        t, st, finished, succ, length, dist, frames = carry
+        t, st, finished, ended, length, frames = carry
         a = jax.vmap(lambda ag, o: pol.policy_apply(ag, o, deterministic=True))(agents, _by_seed(st.obs, s))
         st = env.step_worlds(st, _flat(a), _world_keys(setup, step_keys[t], n))
         ends = (st.done > 0) & ~finished
-        succ = jnp.where(ends, st.metrics["success"] > 0, succ)
-        dist = jnp.where(ends, st.metrics["goal_distance"], dist)
+        ended = {k: jnp.where(ends, st.metrics[k].astype(jnp.float32), v) for k, v in ended.items()}
         length = jnp.where(finished, length, length + 1)
         frames = {c: frames[c].at[t].set(jnp.where(finished[0], 0, st.obs[c][0])) for c in setup.cameras}
-        return t + 1, st, finished | ends, succ, length, dist, frames
+        return t + 1, st, finished | ends, ended, length, frames
 
-    init = (jnp.zeros((), jnp.int32), s0, jnp.zeros(s * n, bool), jnp.zeros(s * n, bool),
-            jnp.zeros(s * n, jnp.int32), jnp.zeros(s * n, jnp.float32), frames0)
-    _, _, _, succ, length, dist, frames = jax.lax.while_loop(cond, body, init)
-    return (succ.reshape(s, n), length.reshape(s, n), dist.reshape(s, n),
-            jax.tree.map(lambda x: x[None], frames))
+    init = (jnp.zeros((), jnp.int32), s0, jnp.zeros(s * n, bool),
+            {k: jnp.zeros(s * n, jnp.float32) for k in EVAL_METRICS}, jnp.zeros(s * n, jnp.int32), frames0)
+    _, _, _, ended, length, frames = jax.lax.while_loop(cond, body, init)
+    stats = {"episode_len": length, **ended}
+    return ({k: v.reshape(s, n) for k, v in stats.items()}, jax.tree.map(lambda x: x[None], frames))
 
 
 class Trainer:
@@ -317,7 +320,7 @@ class Trainer:
                                donate_argnums=0)
         self.train = jax.jit(counted("train", shard(lambda ts: train_call(setup, ts, True), step_specs)),
                              donate_argnums=0)
-        self.evaluate = jax.jit(counted("eval", shard(lambda ag, k: eval_round(setup, ag, k), (seeds,) * 4)))
+        self.evaluate = jax.jit(counted("eval", shard(lambda ag, k: eval_round(setup, ag, k), (seeds,) * 2)))
         self.insert_demos = partial(replay.insert_episodes, setup.demo_spec)
         # Demos: one expert episode per eval-env world per call (one device; sharded envs collect on a fresh one).
         self.num_demos = setup.cfg.num_demos or setup.env.params.num_demos
@@ -438,16 +441,19 @@ def plot_curves(run_dir: Path, rows: list[dict[str, Any]]) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 3, figsize=(14, 3.6))
+    fig, axes = plt.subplots(1, 4, figsize=(18, 3.6))
     seeds = sorted({r.get("seed", 0) for r in rows})
-    for i, sd in enumerate(seeds):  # the dense progress measure beside the sparse success
-        ev = [r for r in rows if "eval_goal_distance" in r and r.get("seed", 0) == sd]
-        axes[2].plot([r["env_steps"] for r in ev], [100 * r["eval_goal_distance"] for r in ev], "o-",
-                     color=f"C{i % 10}", label=f"eval s{sd}")
-    axes[2].set_xlabel("env steps")
-    axes[2].set_ylabel("final goal distance (cm)")
-    axes[2].set_ylim(bottom=0)
-    axes[2].grid(alpha=0.3)
+    # the dense progress measures beside the sparse success
+    for ax, key, scale, ylabel in ((axes[2], "eval_goal_distance", 100.0, "final goal distance (cm)"),
+                                   (axes[3], "eval_goal_angle", 180.0 / np.pi, "final goal angle (deg)")):
+        for i, sd in enumerate(seeds):
+            ev = [r for r in rows if key in r and r.get("seed", 0) == sd]
+            ax.plot([r["env_steps"] for r in ev], [scale * r[key] for r in ev], "o-", color=f"C{i % 10}",
+                    label=f"eval s{sd}")
+        ax.set_xlabel("env steps")
+        ax.set_ylabel(ylabel)
+        ax.set_ylim(bottom=0)
+        ax.grid(alpha=0.3)
     for ax, xkey, xlabel in ((axes[0], "env_steps", "env steps"), (axes[1], "wall_s", "wall-clock (s)")):
         for i, sd in enumerate(seeds):
             ev = [r for r in rows if "eval_success" in r and r.get("seed", 0) == sd]
@@ -477,19 +483,20 @@ def _policy_spec(setup: Setup, obs: dict[str, Any]) -> pol.PolicySpec:
 
 
 def evaluate(trainer: Trainer, agents, key: jax.Array, episodes: int, record: bool = False):
-    """Per seed, over exactly `episodes` deterministic episodes (S,): success rate, mean length and mean
-    final goal distance (m); frames of seed 0, world 0 when `record`."""
+    """Per seed, the means over exactly `episodes` deterministic episodes of `eval_round`'s stats
+    ({name: (S,)}: success rate, episode length, final goal distance (m) and angle (rad)), and the
+    frames of seed 0, world 0 when `record`."""
     cfg = trainer.setup.cfg
-    parts: list[tuple[np.ndarray, ...]] = []
+    parts: list[dict[str, np.ndarray]] = []
     frames = None
     for r in range(-(-episodes // trainer.setup.eval_worlds)):
         keys = jax.random.split(jax.random.fold_in(key, r), cfg.num_seeds)
-        *stats, fr = trainer.eval_call(agents, keys)
+        stats, fr = trainer.eval_call(agents, keys)
         if record and r == 0:
             frames = jax.tree.map(lambda x: np.asarray(x[0]), fr)
-        parts.append(tuple(np.asarray(x) for x in stats))
-    succ, lens, dist = (np.concatenate(x, 1)[:, :episodes].mean(1) for x in zip(*parts, strict=True))
-    return succ, lens, dist, frames
+        parts.append({k: np.asarray(v) for k, v in stats.items()})
+    means = {k: np.concatenate([p[k] for p in parts], 1)[:, :episodes].mean(1) for k in parts[0]}
+    return means, frames
 
 
 def _write_eval_gif(run_dir: Path, frames: dict[str, Any], cameras: tuple[str, ...]) -> None:
@@ -599,8 +606,9 @@ def run(
             if steps >= next_eval or steps >= cfg.env_steps:
                 record = steps >= cfg.env_steps or steps == 0
                 t0 = time.perf_counter()
-                sr, ln, gd, frames = evaluate(trainer, ts.agent, jax.random.fold_in(eval_key, steps),
-                                              cfg.eval_episodes, record)
+                ev, frames = evaluate(trainer, ts.agent, jax.random.fold_in(eval_key, steps),
+                                      cfg.eval_episodes, record)
+                sr, gd, ga = ev["success"], ev["goal_distance"], ev["goal_angle"]
                 clock["eval_s"] += time.perf_counter() - t0
                 wall = time.perf_counter() - t_start + wall_offset
                 if "first_eval_s" not in startup:
@@ -608,8 +616,8 @@ def run(
                     log("startup: " + ", ".join(f"{k} {v:.1f}" for k, v in startup.items()))
                 for i, sd in enumerate(seeds):
                     log_file.write({"seed": sd, "env_steps": steps, "updates": int(ts.updates[i]), "wall_s": wall,
-                                    "robot_minutes": steps / 10.0 / 60.0, "eval_success": float(sr[i]),
-                                    "eval_episode_len": float(ln[i]), "eval_goal_distance": float(gd[i]),
+                                    "robot_minutes": steps / 10.0 / 60.0,
+                                    **{f"eval_{k}": float(v[i]) for k, v in ev.items()},
                                     "eval_episodes": cfg.eval_episodes,
                                     **clock})
                 log_file.flush()
@@ -620,11 +628,13 @@ def run(
                 bar.set_postfix(eval=f"{sr.mean():.2f}", train=f"{np.mean(seen):.2f}" if seen else "-")
                 rate = np.round(sr.astype(np.float64), 2).tolist()
                 cm = np.round(100 * gd.astype(np.float64), 1).tolist()
-                log(f"eval @ {steps} env steps, {wall:.0f} s: success {rate}, final goal distance {cm} cm "
-                    f"({cfg.eval_episodes} episodes per seed)")
+                deg = np.round(np.degrees(ga.astype(np.float64)), 1).tolist()
+                log(f"eval @ {steps} env steps, {wall:.0f} s: success {rate}, final goal distance {cm} cm, "
+                    f"angle {deg} deg ({cfg.eval_episodes} episodes per seed)")
                 summary = {"env_steps": steps, "eval_success": float(sr.mean()),
                            "eval_success_per_seed": [float(x) for x in sr],
-                           "eval_goal_distance": float(gd.mean()), "wall_s": wall}
+                           "eval_goal_distance": float(gd.mean()), "eval_goal_angle": float(ga.mean()),
+                           "wall_s": wall}
                 next_eval = steps + cfg.eval_every
                 if steps >= cfg.env_steps:
                     break

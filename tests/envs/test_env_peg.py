@@ -40,6 +40,10 @@ def test_reset_poses_within_bounds(peg_batched):
         np.testing.assert_allclose(gd, np.linalg.norm(tcp[:, :3] - np.array(TASK.target_pose[:3]), axis=1),
                                    atol=1e-5)
         assert gd.min() >= TASK.reset_z_offset - 1e-3
+        # goal_angle: the largest |euler| error SERL's reward thresholds; the reset's yaw draw shows in it
+        ang = np.abs(np.abs(e) - np.array(TASK.target_pose[3:])).max(1)
+        np.testing.assert_allclose(np.asarray(s.metrics["goal_angle"]), ang, atol=1e-4)
+        assert np.all(np.asarray(s.metrics["goal_angle"]) >= np.abs(drz) - 0.03)
         # RelativeFrame: the reset observation is the identity pose, and the arm is at rest.
         st = np.asarray(s.obs["state"])
         np.testing.assert_allclose(st[:, serl.STATE_SLICES["tcp_pose"]], 0.0, atol=1e-4)
@@ -180,6 +184,7 @@ def test_expert_succeeds_on_a_small_batch(peg_batched):
     assert np.all(np.asarray(s.done)[succ] == 1.0)
     lim = np.linalg.norm(np.asarray(serl.REWARD_THRESHOLD[:3]))  # success bounds each xyz error
     assert np.all(np.asarray(s.metrics["goal_distance"])[succ] < lim)
+    assert np.all(np.asarray(s.metrics["goal_angle"])[succ] < serl.REWARD_THRESHOLD[3])
 
 
 def test_no_recompilation_across_steps(peg_env):

@@ -58,8 +58,8 @@ def test_run_dir_contents(tiny_run):
     assert steps == sorted(steps) and steps[-1] == cfg.env_steps
     assert any("critic_loss" in r for r in rows)
     header = (run_dir / "metrics.csv").read_text().splitlines()[0].split(",")
-    assert {"env_steps", "eval_success", "eval_goal_distance", "wall_s", "robot_minutes",
-            "train_success"} <= set(header)
+    assert {"env_steps", "eval_success", "eval_episode_len", "eval_goal_distance", "eval_goal_angle", "wall_s",
+            "robot_minutes", "train_success"} <= set(header)
     assert (run_dir / "learning_curve.png").stat().st_size > 1000
     assert (run_dir / "demos.npz").is_file()
     assert ckpt.latest_checkpoint(run_dir).name == f"ckpt_{cfg.env_steps:010d}"
@@ -135,19 +135,20 @@ def _full_horizon_eval(setup, agents, keys):
     st = env.reset_worlds(loop._world_keys(setup, ks[:, 0], n))
 
     def body(carry, k):
-        st, finished, succ, length, dist = carry
+        st, finished, succ, length, dist, angle = carry
         a = jax.vmap(lambda ag, o: pol.policy_apply(ag, o, deterministic=True))(agents, loop._by_seed(st.obs, s))
         st = env.step_worlds(st, loop._flat(a), loop._world_keys(setup, k, n))
         ends = (st.done > 0) & ~finished
-        succ = jnp.where(ends, st.metrics["success"] > 0, succ)
+        succ = jnp.where(ends, st.metrics["success"], succ)
         dist = jnp.where(ends, st.metrics["goal_distance"], dist)
+        angle = jnp.where(ends, st.metrics["goal_angle"], angle)
         length = jnp.where(finished, length, length + 1)
-        return (st, finished | ends, succ, length, dist), None
+        return (st, finished | ends, succ, length, dist, angle), None
 
-    init = (st, jnp.zeros(s * n, bool), jnp.zeros(s * n, bool), jnp.zeros(s * n, jnp.int32),
-            jnp.zeros(s * n, jnp.float32))
-    (_, _, succ, length, dist), _ = jax.lax.scan(body, init, jnp.moveaxis(ks[:, 1:], 1, 0))
-    return succ.reshape(s, n), length.reshape(s, n), dist.reshape(s, n)
+    z = jnp.zeros(s * n, jnp.float32)
+    init = (st, jnp.zeros(s * n, bool), z, jnp.zeros(s * n, jnp.int32), z, z)
+    (_, _, succ, length, dist, angle), _ = jax.lax.scan(body, init, jnp.moveaxis(ks[:, 1:], 1, 0))
+    return {"success": succ, "episode_len": length, "goal_distance": dist, "goal_angle": angle}
 
 
 def test_early_exit_eval_equals_a_full_horizon_rollout(tiny_run):
@@ -156,11 +157,15 @@ def test_early_exit_eval_equals_a_full_horizon_rollout(tiny_run):
     target = {"agent": ts.agent, "rng": ts.rng, "env_steps": ts.env_steps, "updates": ts.updates}
     agents = ckpt.restore_checkpoint(run_dir, target)[0]["agent"]
     keys = jax.random.split(jax.random.PRNGKey(3), 1)
-    succ, length, dist, _ = trainer.eval_call(agents, keys)
-    ref_succ, ref_len, ref_dist = jax.jit(lambda a, k: _full_horizon_eval(trainer.setup, a, k))(agents, keys)
-    np.testing.assert_array_equal(np.asarray(succ), np.asarray(ref_succ))
-    np.testing.assert_array_equal(np.asarray(length), np.asarray(ref_len))
-    np.testing.assert_allclose(np.asarray(dist), np.asarray(ref_dist), atol=1e-6)
+    stats, _ = trainer.eval_call(agents, keys)
+    ref = jax.jit(lambda a, k: _full_horizon_eval(trainer.setup, a, k))(agents, keys)
+    assert set(stats) == set(ref) and all(v.shape == (1, trainer.setup.eval_worlds) for v in stats.values())
+    for k in ("success", "episode_len"):
+        np.testing.assert_array_equal(np.asarray(stats[k]).ravel(), np.asarray(ref[k]))
+    for k in ("goal_distance", "goal_angle"):
+        np.testing.assert_allclose(np.asarray(stats[k]).ravel(), np.asarray(ref[k]), atol=1e-6)
+    succ, length, dist = stats["success"] > 0, stats["episode_len"], stats["goal_distance"]
+    assert np.all(np.asarray(stats["goal_angle"]) == 0)  # the reach task's success has no angle condition
     # success <=> ended within the reach task's 1.5 cm radius (its goal_distance is its success test)
     np.testing.assert_array_equal(np.asarray(succ), np.asarray(dist) < 0.015)
     horizon = trainer.setup.env.params.max_episode_steps
@@ -181,11 +186,14 @@ def test_eval_env_runs_all_episodes_in_one_round(tiny_run):
     calls = []
     compiled = wide.evaluate
     wide.evaluate = lambda *a: calls.append(1) or compiled(*a)
-    succ, length, dist, _ = loop.evaluate(wide, agents, jax.random.PRNGKey(4), episodes=12)
+    ev, _ = loop.evaluate(wide, agents, jax.random.PRNGKey(4), episodes=12)
+    succ, dist = ev["success"], ev["goal_distance"]
+    assert set(ev) == {"success", "episode_len", "goal_distance", "goal_angle"}
     assert dist.shape == (1,) and 0 < dist[0] < 0.2
     assert len(calls) == 1 and succ.shape == (1,) and 0.5 <= succ[0] <= 1.0  # 12 episodes, one round
     assert np.isclose(succ[0] * 12, round(succ[0] * 12))  # a rate over exactly 12 episodes
-    s_wide, l_wide, _, _ = compiled(agents, jax.random.split(jax.random.PRNGKey(3), 1))
+    st_wide, _ = compiled(agents, jax.random.split(jax.random.PRNGKey(3), 1))
+    s_wide, l_wide = st_wide["success"], st_wide["episode_len"]
     horizon = wide.setup.env.params.max_episode_steps
     assert s_wide.shape == l_wide.shape == (1, 12) and 0 < int(l_wide.min()) <= int(l_wide.max()) <= horizon
     # (equality with a full-horizon rollout is checked for the training-sized env above; same code path)

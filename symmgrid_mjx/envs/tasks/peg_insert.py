@@ -66,3 +66,6 @@ class PegReachTask(PegInsertTask):
 
     def goal_distance(self, d: mjx.Data, tcp_pose7: jnp.ndarray, info: dict[str, Any]) -> jnp.ndarray:
         return jnp.linalg.norm(tcp_pose7[:3] - (info["reset_pose"][:3] + jnp.asarray(self.GOAL_OFFSET)))
+
+    def goal_angle(self, d: mjx.Data, tcp_pose7: jnp.ndarray, info: dict[str, Any]) -> jnp.ndarray:
+        return jnp.zeros((), jnp.float32)  # its success has no angle condition
