@@ -133,9 +133,10 @@ def bench_mjx(nworld: int, cameras: tuple[str, ...], res: int, steps: int, prune
 def bench_cpu_mujoco(render: bool, res: int, steps: int) -> dict:
     import mujoco
 
-    from symmgrid_mjx.envs import fr3
+    from symmgrid_mjx.envs import assets
+    from symmgrid_mjx.robot import fr3
 
-    m = fr3.compile_scene("peg_insert", "peg_insert_tool")
+    m = assets.compile_scene("peg_insert", "peg_insert_tool")
     d = mujoco.MjData(m)
     env_q = None
     try:

@@ -112,14 +112,14 @@ class Renderer:
 
 
 def _textured_table_model() -> Any:
-    """The peg scene (as `fr3.compile_scene`) with a 5 cm grey checker texture on the table."""
+    """The peg scene (as `assets.compile_scene`) with a 5 cm grey checker texture on the table."""
     import warnings
 
     import mujoco
 
-    from symmgrid_mjx.envs import fr3
+    from symmgrid_mjx.envs import assets
 
-    root = fr3.asset_dir()
+    root = assets.asset_dir()
     spec = mujoco.MjSpec.from_file(str(root / "peg_insert.xml"))
     tspec = mujoco.MjSpec.from_file(str(root / "peg_insert_tool.xml"))
     with warnings.catch_warnings():

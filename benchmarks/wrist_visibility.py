@@ -30,8 +30,8 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 from _common import atomic_write_json, header  # noqa: E402
 
-from symmgrid_mjx import serl  # noqa: E402
-from symmgrid_mjx.envs import EnvConfig, culling, fr3, make_env  # noqa: E402
+from symmgrid_mjx.envs import EnvConfig, culling, make_env  # noqa: E402
+from symmgrid_mjx.robot import fr3, serl  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -33,9 +33,9 @@ from brax.envs.base import Env as BraxEnv
 from brax.envs.base import State
 from mujoco import mjx
 
-from symmgrid_mjx import serl
-from symmgrid_mjx.envs import controller as ctl
-from symmgrid_mjx.envs import culling, fr3, host_physics
+from symmgrid_mjx.envs import assets, culling, host_physics
+from symmgrid_mjx.robot import controller as ctl
+from symmgrid_mjx.robot import fr3, serl
 
 IMPLS = ("warp", "jax", "c")
 GRAPH_MODES = ("auto", "warp", "warp_staged", "warp_staged_ex", "jax", "none")
@@ -274,11 +274,11 @@ class Env(BraxEnv):
         self.config = config
         self.params = config.params
         self.num_worlds = num_worlds
-        m = fr3.compile_scene(task_cls.scene, task_cls.tool)
+        m = assets.compile_scene(task_cls.scene, task_cls.tool)
         m.opt.timestep = config.physics_dt
         self.mj_model = m
         self.task = task_cls(m, self.params)
-        self.ids = fr3.ModelIds.from_model(m)
+        self.ids = assets.ModelIds.from_model(m)
         self.impedance = CONTROLLERS[config.controller]
         mjx_impl = "warp" if config.impl == "c" else config.impl  # "c": Warp's Data layout and renderer
 

@@ -10,8 +10,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from symmgrid_mjx import serl
-from symmgrid_mjx.envs import fr3
+from symmgrid_mjx.robot import fr3, serl
 
 
 def _to_policy_action(a_base: jnp.ndarray, tcp7: jnp.ndarray) -> jnp.ndarray:

@@ -5,8 +5,8 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable
 
-from symmgrid_mjx import serl
 from symmgrid_mjx.envs.base import BatchedEnv, Env, EnvConfig, Task
+from symmgrid_mjx.robot import serl
 
 
 @dataclasses.dataclass(frozen=True)

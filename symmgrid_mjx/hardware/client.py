@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from symmgrid_mjx.envs import controller as ctl
+from symmgrid_mjx.robot import controller as ctl
 
 TOKEN_HEADER = "X-Symmgrid-Token"
 READ_ROUTES = frozenset({

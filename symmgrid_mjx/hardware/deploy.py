@@ -25,8 +25,8 @@ from typing import Any
 
 import numpy as np
 
-from symmgrid_mjx import serl
 from symmgrid_mjx.fileio import atomic_write_npz
+from symmgrid_mjx.robot import serl
 
 
 class _ArgParser(argparse.ArgumentParser):

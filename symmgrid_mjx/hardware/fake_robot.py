@@ -1,6 +1,6 @@
 """A simulated FR3 behind SERL's franka_server HTTP API (spec/SERL_INTERFACE.md §1), for tests and demos.
 
-Owns: `FakeRobot` (a CPU MuJoCo `mj_step` simulation of the task scene from `fr3.compile_scene`,
+Owns: `FakeRobot` (a CPU MuJoCo `mj_step` simulation of the task scene from `assets.compile_scene`,
 stepped in real time at 5 ms in a background thread with the jitted JAX impedance controller of
 `envs.controller` on every substep; a watchdog; simulated cameras via `mujoco.Renderer` in a render
 thread) and the HTTP front end (`ThreadingHTTPServer`, every route POST, 127.0.0.1 by default,
@@ -51,10 +51,13 @@ import jax.numpy as jnp  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
-from symmgrid_mjx import serl  # noqa: E402
-from symmgrid_mjx.envs import controller as ctl  # noqa: E402
-from symmgrid_mjx.envs import fr3  # noqa: E402
+from symmgrid_mjx.envs import assets  # noqa: E402
 from symmgrid_mjx.hardware.client import TOKEN_HEADER, impedance_from_serl, impedance_to_serl  # noqa: E402
+from symmgrid_mjx.robot import controller as ctl  # noqa: E402
+from symmgrid_mjx.robot import (
+    fr3,  # noqa: E402
+    serl,  # noqa: E402
+)
 
 # Scenes with a CPU twin here: task -> (scene, tool, per-finger opening at reset). The peg is held in
 # the closed hand (opening = peg radius, as envs/tasks/peg_insert.py's `finger_opening`).
@@ -106,10 +109,10 @@ class FakeRobot:
             raise ValueError(f"task {task!r} has no simulated scene; allowed: {', '.join(sorted(SCENES))}")
         self.task = serl.get_task_params(task)
         scene, tool, self.finger_reset = SCENES[task]
-        m = fr3.compile_scene(scene, tool)
+        m = assets.compile_scene(scene, tool)
         m.opt.timestep = physics_dt
         self.m, self.d = m, mujoco.MjData(m)
-        self.ids = fr3.ModelIds.from_model(m)
+        self.ids = assets.ModelIds.from_model(m)
         self.dt, self.image_size, self.watchdog_s = physics_dt, image_size, watchdog_s
         self.cameras = tuple(m.camera(i).name for i in range(m.ncam))
         self._hand_mg = np.float32(self.ids.hand_subtree_mass * np.linalg.norm(m.opt.gravity))

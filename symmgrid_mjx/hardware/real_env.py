@@ -4,7 +4,7 @@ Owns the robot-side episode loop: the observation dict the policy sees (`state` 
 `serl.flat_state` relative to the pose measured at reset, one (128, 128, 3) uint8 RGB image per task
 camera), the action semantics (`serl.commanded_pose` + safety box, `serl.gripper_command`), 10 Hz
 pacing, SERL's reset (PRECISION params, move to the randomised reset pose, COMPLIANCE), the episode
-limit and the reward (`serl.pose_reward` for peg insertion). All pose math is `symmgrid_mjx.serl`'s,
+limit and the reward (`serl.pose_reward` for peg insertion). All pose math is `symmgrid_mjx.robot.serl`'s,
 jitted once here; task configs are `serl.TASK_PARAMS`. A non-finite action is never sent: the env
 holds the measured pose and raises `NonFiniteActionError`.
 """
@@ -19,10 +19,10 @@ import gymnasium as gym
 import jax
 import numpy as np
 
-from symmgrid_mjx import serl
-from symmgrid_mjx.envs import controller as ctl
 from symmgrid_mjx.hardware.cameras import CameraSource, OpenCVCamera, RobotImageCamera, process_frame
 from symmgrid_mjx.hardware.client import FrankaClient, RobotError, RobotState
+from symmgrid_mjx.robot import controller as ctl
+from symmgrid_mjx.robot import serl
 
 # SERL's wrapper math, jitted once per process (the TaskParams argument is static and hashable).
 _flat_state = jax.jit(serl.flat_state)

@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from symmgrid_mjx import serl
+from symmgrid_mjx.robot import serl
 from symmgrid_mjx.symmetry.grid import Frame, SymmetryConfig
 from symmgrid_mjx.symmetry.homography import (
     inverse_shift_homographies,

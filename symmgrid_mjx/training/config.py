@@ -15,7 +15,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from symmgrid_mjx import serl
+from symmgrid_mjx.robot import serl
 
 PROFILES: dict[str, dict[str, Any]] = {
     "gpu": dict(num_worlds=64, image_size=128, batch_size=256, updates_per_iter=16, online_capacity=200_000,

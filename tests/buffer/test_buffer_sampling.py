@@ -8,7 +8,6 @@ import pytest
 from conftest import LAYOUT, SHAPES, Stream, cfg, stamp, unstamp
 from scipy import stats
 
-from symmgrid_mjx import serl
 from symmgrid_mjx.buffer import (
     ReplaySpec,
     init,
@@ -20,6 +19,7 @@ from symmgrid_mjx.buffer import (
     sample_mixed,
     size,
 )
+from symmgrid_mjx.robot import serl
 from symmgrid_mjx.symmetry import apply_copy
 
 

@@ -6,7 +6,8 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from symmgrid_mjx.envs import fr3
+from symmgrid_mjx.envs import assets
+from symmgrid_mjx.robot import fr3
 
 Q_HOME = np.array([0, -math.pi / 4, 0, -3 * math.pi / 4, 0, math.pi / 2, math.pi / 4])
 
@@ -44,7 +45,7 @@ def _mj_tcp(m, q):
 
 
 def test_home_fk_matches_independent_dh_within_1mm():
-    m = fr3.compile_scene("peg_insert", "peg_insert_tool")
+    m = assets.compile_scene("peg_insert", "peg_insert_tool")
     want = _independent_dh(Q_HOME)
     pos, rot = _mj_tcp(m, Q_HOME)
     assert np.linalg.norm(pos - want[:3, 3]) < 1e-3
@@ -54,7 +55,7 @@ def test_home_fk_matches_independent_dh_within_1mm():
 
 
 def test_analytic_fk_and_jacobian_match_mujoco_at_random_q():
-    m = fr3.compile_scene("peg_insert", "peg_insert_tool")
+    m = assets.compile_scene("peg_insert", "peg_insert_tool")
     rng = np.random.default_rng(0)
     lo, hi = np.array(fr3.Q_LOW), np.array(fr3.Q_HIGH)
     for _ in range(5):
@@ -72,7 +73,7 @@ def test_analytic_fk_and_jacobian_match_mujoco_at_random_q():
 
 
 def test_ik_reaches_the_reset_pose():
-    from symmgrid_mjx import serl
+    from symmgrid_mjx.robot import serl
 
     pose7 = serl.pose6_to_pose7(jnp.asarray(serl.PEG_INSERT.reset_pose, jnp.float32))
     rot = serl.quat_xyzw_to_mat(pose7[3:])
@@ -84,9 +85,9 @@ def test_ik_reaches_the_reset_pose():
 
 
 def test_asset_dir_and_model_facts():
-    root = fr3.asset_dir()
+    root = assets.asset_dir()
     assert (root / "fr3.xml").is_file()
-    m = fr3.compile_scene("peg_insert", "peg_insert_tool")
+    m = assets.compile_scene("peg_insert", "peg_insert_tool")
     np.testing.assert_allclose(m.actuator_ctrlrange[:7, 1], fr3.TORQUE_LIMIT)
     np.testing.assert_allclose(m.jnt_range[:7, 0], fr3.Q_LOW)
     assert {m.camera(i).name for i in range(m.ncam)} == {"wrist_1", "wrist_2", "front"}

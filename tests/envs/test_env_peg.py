@@ -12,10 +12,10 @@ import pytest
 from mujoco import mjx
 from scipy.spatial.transform import Rotation as R
 
-from symmgrid_mjx import serl
-from symmgrid_mjx.envs import EnvConfig, fr3, get_task, make_env
+from symmgrid_mjx.envs import EnvConfig, get_task, make_env
 from symmgrid_mjx.envs.base import camera_clearance, render_features
 from symmgrid_mjx.envs.experts import peg_insert_expert
+from symmgrid_mjx.robot import fr3, serl
 
 NUM_WORLDS = 4  # matches conftest.NUM_WORLDS
 

@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 from hw_testutil import TOKEN, ServerProc, free_port
 
-from symmgrid_mjx.envs import controller as ctl
-from symmgrid_mjx.envs import fr3
 from symmgrid_mjx.hardware.client import FrankaClient, RobotError, impedance_from_serl, impedance_to_serl
+from symmgrid_mjx.robot import controller as ctl
+from symmgrid_mjx.robot import fr3
 
 
 @pytest.fixture(scope="module")

@@ -13,10 +13,10 @@ import pytest
 from hw_testutil import ServerProc, free_port, save_tiny_policy
 
 from symmgrid_mjx import policy as pol
-from symmgrid_mjx import serl
 from symmgrid_mjx.hardware.cameras import CameraError, OpenCVCamera, process_frame
 from symmgrid_mjx.hardware.client import FrankaClient, RobotError
 from symmgrid_mjx.hardware.real_env import NonFiniteActionError, RealFrankaEnv, env_spec_dict
+from symmgrid_mjx.robot import serl
 
 TASK = serl.PEG_INSERT
 

@@ -7,7 +7,7 @@ import pytest
 from scipy import stats
 from scipy.spatial.transform import Rotation as R
 
-from symmgrid_mjx import serl
+from symmgrid_mjx.robot import serl
 from symmgrid_mjx.symmetry import (
     PositionEntry,
     SymmetryConfig,

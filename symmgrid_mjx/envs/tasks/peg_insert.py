@@ -12,8 +12,8 @@ import jax.numpy as jnp
 import mujoco
 from mujoco import mjx
 
-from symmgrid_mjx import serl
 from symmgrid_mjx.envs.base import Task
+from symmgrid_mjx.robot import serl
 
 PEG_RADIUS = 0.01
 PEG_TIP_BELOW_TCP = 0.03

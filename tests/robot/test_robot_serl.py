@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation as R
 
-from symmgrid_mjx import serl
+from symmgrid_mjx.robot import serl
 
 
 def _rand_pose7(rng):

@@ -11,10 +11,8 @@ clipped to its range; the equilibrium pose low-pass filtered towards the command
 saturated at the FR3's torque limits. The integral terms (Ki) are kept as parameters; with SERL's
 defaults they are 0 for COMPLIANCE. PRECISION's small Ki is applied to a leaky error integral.
 
-`solve="unrolled"` (the default) computes it with `fr3.small_matmul`/`fr3.spd_solve`: elementwise ops
-only, so the whole cycle fuses into few XLA kernels (no `dot`, no LAPACK/cuBLAS solve). `"lapack"`
-is the earlier formulation (`@` matmuls, `jnp.linalg.solve`, the 7x7 nullspace projector formed),
-kept as the benchmarks' same-run baseline; both give the same torques to float32 rounding.
+The small matmuls and the 6x6 solve are `fr3.small_matmul`/`fr3.spd_solve`: elementwise ops only, so
+the whole cycle fuses into few XLA kernels (no `dot`, no LAPACK/cuBLAS solve on every substep).
 """
 
 from __future__ import annotations
@@ -24,11 +22,7 @@ import dataclasses
 import jax.numpy as jnp
 from flax import struct
 
-from symmgrid_mjx import serl
-from symmgrid_mjx.envs import fr3
-
-SOLVES = ("unrolled", "lapack")
-
+from symmgrid_mjx.robot import fr3, serl
 
 @dataclasses.dataclass(frozen=True)
 class ImpedanceParams:
@@ -108,12 +102,9 @@ def _slerp_toward(q: jnp.ndarray, q_target: jnp.ndarray, alpha: float, matmul: f
     return out / jnp.sqrt(matmul(out, out))
 
 
-def _nullspace_torque(jac: jnp.ndarray, v: jnp.ndarray, solve: str) -> jnp.ndarray:
+def _nullspace_torque(jac: jnp.ndarray, v: jnp.ndarray) -> jnp.ndarray:
     """(I - J^T (J^T)^+) v with (J^T)^+ = (J J^T + 1e-6 I)^-1 J: `v`'s part that moves no task axis."""
     jjt_damping = 1e-6 * jnp.eye(6, dtype=jac.dtype)
-    if solve == "lapack":  # the earlier formulation: the projector formed, LU solve with 7 right-hand sides
-        jt_pinv = jnp.linalg.solve(jac @ jac.T + jjt_damping, jac)
-        return (jnp.eye(7, dtype=jac.dtype) - jac.T @ jt_pinv) @ v
     mm = fr3.small_matmul
     return v - mm(jac.T, fr3.spd_solve(mm(jac, jac.T) + jjt_damping, mm(jac, v)))
 
@@ -128,12 +119,9 @@ def control(
     bias: jnp.ndarray,
     dt: float,
     q_nullspace: jnp.ndarray | None = None,
-    solve: str = "unrolled",
 ) -> tuple[jnp.ndarray, ControllerState]:
-    """One control cycle: joint torques (7,) and the new controller state. `solve`: see module docstring."""
-    if solve not in SOLVES:
-        raise ValueError(f"solve={solve!r} is invalid; allowed: {', '.join(SOLVES)}")
-    mm = jnp.matmul if solve == "lapack" else fr3.small_matmul
+    """One control cycle: joint torques (7,) and the new controller state."""
+    mm = fr3.small_matmul
     ms = dt * 1000.0
     alpha = 1.0 - (1.0 - p.filter_per_ms) ** ms
     eq_pos = (1 - alpha) * cs.eq_pos + alpha * target_pos
@@ -160,7 +148,7 @@ def control(
 
     q_ns = jnp.asarray(fr3.Q_HOME, q.dtype) if q_nullspace is None else q_nullspace
     k_ns = p.nullspace_stiffness
-    tau_ns = _nullspace_torque(jac, k_ns * (q_ns - q) - 2.0 * jnp.sqrt(k_ns) * dq, solve)
+    tau_ns = _nullspace_torque(jac, k_ns * (q_ns - q) - 2.0 * jnp.sqrt(k_ns) * dq)
     k1 = p.joint1_nullspace_stiffness
     joint1 = jnp.asarray((1.0,) + (0.0,) * 6, q.dtype)  # a one-hot constant: no scatter for `.at[0].add`
     tau_ns = tau_ns + joint1 * (k1 * (q_ns[0] - q[0]) - 2.0 * jnp.sqrt(k1) * dq[0])

@@ -1,7 +1,6 @@
-"""The FR3 digital twin's model side: assets, kinematic constants, analytic FK/Jacobian and IK.
+"""The FR3's kinematics, shared by the simulation and the robot adapter (no MuJoCo here).
 
-Owns: locating `assets/` (checkout or installed wheel), compiling a task scene with its held tool,
-the FR3's modified-DH table (the same numbers `assets/fr3.xml` is built from), forward kinematics
+Owns: the FR3's modified-DH table (the same numbers `assets/fr3.xml` is built from), forward kinematics
 and the geometric Jacobian of the TCP in `jax.numpy`, a damped-least-squares IK used at reset, and
 the small fixed-size linear algebra the kinematics and the controller share (`small_matmul`,
 `spd_solve`: elementwise ops only, so XLA fuses them; no `dot`, LAPACK or cuBLAS call).
@@ -10,20 +9,15 @@ All kinematics and linear-algebra functions are pure and jittable (single arm; v
 
 from __future__ import annotations
 
-import dataclasses
 import functools
-import importlib.resources
 import math
-import warnings
 from collections.abc import Callable
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
 
-from symmgrid_mjx import serl
+from symmgrid_mjx.robot import serl
 
 # Modified (Craig) DH: a, d, alpha per joint; flange offset d = 0.107 (see assets/fr3.xml).
 DH_A = (0.0, 0.0, 0.0, 0.0825, -0.0825, 0.0, 0.088)
@@ -81,76 +75,6 @@ def spd_solve(a: jnp.ndarray, b: jnp.ndarray) -> jnp.ndarray:
     for i in reversed(range(n)):
         x[i] = (m[i, n:] - sum(m[i, k] * x[k] for k in range(i + 1, n))) / piv[i]
     return jnp.stack([x[i] for i in range(n)]).reshape(b.shape)
-
-
-def asset_dir() -> Path:
-    """`assets/` from an installed wheel (symmgrid_mjx/assets) or from the checkout."""
-    try:
-        packaged = Path(str(importlib.resources.files("symmgrid_mjx.assets")))
-        if (packaged / "fr3.xml").is_file():
-            return packaged
-    except ModuleNotFoundError:
-        pass
-    here = Path(__file__).resolve().parents[2] / "assets"
-    if (here / "fr3.xml").is_file():
-        return here
-    raise FileNotFoundError(f"symmgrid_mjx assets not found (looked in the package and in {here})")
-
-
-def compile_scene(scene: str, tool: str | None = None) -> mujoco.MjModel:
-    """Compile `assets/<scene>.xml`, attaching `assets/<tool>.xml`'s first body at the `tcp` site."""
-    root = asset_dir()
-    path = root / f"{scene}.xml"
-    if not path.is_file():
-        raise FileNotFoundError(f"scene {scene!r} not found at {path}")
-    spec = mujoco.MjSpec.from_file(str(path))
-    if tool is not None:
-        tspec = mujoco.MjSpec.from_file(str(root / f"{tool}.xml"))
-        body = tspec.worldbody.first_body()
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            spec.site("tcp").attach_body(body, "tool/", "")
-    return spec.compile()
-
-
-@dataclasses.dataclass(frozen=True)
-class ModelIds:
-    """Indices cached as NumPy/ints once per compiled model."""
-
-    arm_qpos: np.ndarray
-    arm_dof: np.ndarray
-    finger_qpos: np.ndarray
-    gripper_actuator: int
-    tcp_site: int
-    flange_site: int
-    hand_body: int
-    force_adr: int
-    torque_adr: int
-    hand_subtree_mass: float
-    hand_subtree_com_local: np.ndarray  # in the flange (hand) frame, fingers closed
-
-    @classmethod
-    def from_model(cls, m: mujoco.MjModel) -> ModelIds:
-        jnt = [m.joint(n) for n in ARM_JOINTS]
-        fingers = [m.joint("fr3_finger_joint1"), m.joint("fr3_finger_joint2")]
-        hand = m.body("fr3_hand").id
-        d = mujoco.MjData(m)
-        d.qpos[[int(j.qposadr[0]) for j in jnt]] = Q_HOME
-        mujoco.mj_forward(m, d)
-        com_local = d.xmat[hand].reshape(3, 3).T @ (d.subtree_com[hand] - d.xpos[hand])
-        return cls(
-            arm_qpos=np.array([int(j.qposadr[0]) for j in jnt]),
-            arm_dof=np.array([int(j.dofadr[0]) for j in jnt]),
-            finger_qpos=np.array([int(j.qposadr[0]) for j in fingers]),
-            gripper_actuator=m.actuator("fr3_gripper").id,
-            tcp_site=m.site("tcp").id,
-            flange_site=m.site("flange").id,
-            hand_body=hand,
-            force_adr=int(m.sensor("flange_force").adr[0]),
-            torque_adr=int(m.sensor("flange_torque").adr[0]),
-            hand_subtree_mass=float(m.body_subtreemass[hand]),
-            hand_subtree_com_local=com_local,
-        )
 
 
 def _dh(a: float, d: float, alpha: float, theta: jnp.ndarray) -> jnp.ndarray:

@@ -8,9 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from symmgrid_mjx import serl
-from symmgrid_mjx.envs import controller as ctl
-from symmgrid_mjx.envs import fr3
+from symmgrid_mjx.robot import controller as ctl
+from symmgrid_mjx.robot import fr3, serl
 
 EPS32 = float(np.finfo(np.float32).eps)
 LO, HI = np.array(fr3.Q_LOW), np.array(fr3.Q_HIGH)
@@ -114,13 +113,12 @@ def _reference_torque(p, cs, target_pos, target_quat, q, dq, bias, dt, q_ns):
 
 
 @pytest.mark.parametrize("params", [ctl.COMPLIANCE, ctl.PRECISION])
-def test_controller_torque_matches_lapack_path_and_numpy(params):
+def test_controller_torque_matches_numpy(params):
     # An unbounded torque rate, so the rate limit does not hide the task and nullspace torques.
     params = dataclasses.replace(params, torque_rate_per_ms=1e6)
     rng = np.random.default_rng(2)
     dt = 0.005
-    run = {s: jax.jit(lambda cs, tp, tq, q, dq, b, q_ns, s=s: ctl.control(params, cs, tp, tq, q, dq, b, dt, q_ns,
-                                                                          solve=s)) for s in ctl.SOLVES}
+    run = jax.jit(lambda cs, tp, tq, q, dq, b, q_ns: ctl.control(params, cs, tp, tq, q, dq, b, dt, q_ns))
     n_checked = 0
     for i in range(40):
         q = rng.uniform(LO, HI).astype(np.float32)
@@ -139,21 +137,15 @@ def test_controller_torque_matches_lapack_path_and_numpy(params):
         q_ns = (q + 0.3 * rng.normal(size=7)).astype(np.float32)
         args = (cs, jnp.asarray(tpos, jnp.float32), jnp.asarray(tquat), jnp.asarray(q), jnp.asarray(dq),
                 jnp.asarray(bias), jnp.asarray(q_ns))
-        (tau_new, cs_new), (tau_old, cs_old) = run["unrolled"](*args), run["lapack"](*args)
+        tau_new, cs_new = run(*args)
         ref = _reference_torque(params, cs, tpos, tquat.astype(np.float64), q.astype(np.float64),
                                 dq.astype(np.float64), bias, dt, q_ns.astype(np.float64))
         scale = 1e-4 * max(1.0, np.abs(ref).max())
-        np.testing.assert_allclose(np.asarray(tau_new), np.asarray(tau_old), rtol=0, atol=scale)
         np.testing.assert_allclose(np.asarray(tau_new), ref, rtol=0, atol=scale)
-        # cs.tau is the torque before gravity: float32 rounding of the two solves, at the torque's scale
-        np.testing.assert_allclose(np.asarray(cs_new.tau), np.asarray(cs_old.tau), rtol=0, atol=scale)
-        for name in ("eq_pos", "eq_quat", "err_int"):
-            np.testing.assert_allclose(np.asarray(getattr(cs_new, name)), np.asarray(getattr(cs_old, name)),
-                                       rtol=1e-5, atol=1e-5)
+        # cs.tau is the commanded torque before the bias (gravity + Coriolis) is added
+        np.testing.assert_allclose(np.asarray(cs_new.tau), ref - bias, rtol=0, atol=scale)
         n_checked += 1
     assert n_checked == 40
-    with pytest.raises(ValueError, match="solve='qr' is invalid; allowed: unrolled, lapack"):
-        ctl.control(params, cs, *args[1:-1], dt, solve="qr")
 
 
 def test_ik_reaches_the_reset_pose():

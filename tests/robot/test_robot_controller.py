@@ -6,14 +6,14 @@ import mujoco
 import numpy as np
 import pytest
 
-from symmgrid_mjx import serl
-from symmgrid_mjx.envs import controller as ctl
-from symmgrid_mjx.envs import fr3
+from symmgrid_mjx.envs import assets
+from symmgrid_mjx.robot import controller as ctl
+from symmgrid_mjx.robot import fr3, serl
 
 
 @pytest.fixture(scope="module")
 def arm():
-    m = fr3.compile_scene("peg_insert", "peg_insert_tool")
+    m = assets.compile_scene("peg_insert", "peg_insert_tool")
     m.opt.timestep = 0.005
     pose7 = serl.pose6_to_pose7(jnp.asarray(serl.PEG_INSERT.reset_pose, jnp.float32))
     q0 = np.asarray(fr3.ik(pose7[:3], serl.quat_xyzw_to_mat(pose7[3:]), iters=200))

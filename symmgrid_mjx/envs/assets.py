@@ -1,0 +1,84 @@
+"""The simulated FR3's MuJoCo model: locating `assets/`, compiling a task scene with its held tool, and
+the model indices every env and the fake robot cache once per compiled model (`ModelIds`)."""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.resources
+import warnings
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from symmgrid_mjx.robot.fr3 import ARM_JOINTS, Q_HOME
+
+
+def asset_dir() -> Path:
+    """`assets/` from an installed wheel (symmgrid_mjx/assets) or from the checkout."""
+    try:
+        packaged = Path(str(importlib.resources.files("symmgrid_mjx.assets")))
+        if (packaged / "fr3.xml").is_file():
+            return packaged
+    except ModuleNotFoundError:
+        pass
+    here = Path(__file__).resolve().parents[2] / "assets"
+    if (here / "fr3.xml").is_file():
+        return here
+    raise FileNotFoundError(f"symmgrid_mjx assets not found (looked in the package and in {here})")
+
+
+def compile_scene(scene: str, tool: str | None = None) -> mujoco.MjModel:
+    """Compile `assets/<scene>.xml`, attaching `assets/<tool>.xml`'s first body at the `tcp` site."""
+    root = asset_dir()
+    path = root / f"{scene}.xml"
+    if not path.is_file():
+        raise FileNotFoundError(f"scene {scene!r} not found at {path}")
+    spec = mujoco.MjSpec.from_file(str(path))
+    if tool is not None:
+        tspec = mujoco.MjSpec.from_file(str(root / f"{tool}.xml"))
+        body = tspec.worldbody.first_body()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            spec.site("tcp").attach_body(body, "tool/", "")
+    return spec.compile()
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelIds:
+    """Indices cached as NumPy/ints once per compiled model."""
+
+    arm_qpos: np.ndarray
+    arm_dof: np.ndarray
+    finger_qpos: np.ndarray
+    gripper_actuator: int
+    tcp_site: int
+    flange_site: int
+    hand_body: int
+    force_adr: int
+    torque_adr: int
+    hand_subtree_mass: float
+    hand_subtree_com_local: np.ndarray  # in the flange (hand) frame, fingers closed
+
+    @classmethod
+    def from_model(cls, m: mujoco.MjModel) -> ModelIds:
+        jnt = [m.joint(n) for n in ARM_JOINTS]
+        fingers = [m.joint("fr3_finger_joint1"), m.joint("fr3_finger_joint2")]
+        hand = m.body("fr3_hand").id
+        d = mujoco.MjData(m)
+        d.qpos[[int(j.qposadr[0]) for j in jnt]] = Q_HOME
+        mujoco.mj_forward(m, d)
+        com_local = d.xmat[hand].reshape(3, 3).T @ (d.subtree_com[hand] - d.xpos[hand])
+        return cls(
+            arm_qpos=np.array([int(j.qposadr[0]) for j in jnt]),
+            arm_dof=np.array([int(j.dofadr[0]) for j in jnt]),
+            finger_qpos=np.array([int(j.qposadr[0]) for j in fingers]),
+            gripper_actuator=m.actuator("fr3_gripper").id,
+            tcp_site=m.site("tcp").id,
+            flange_site=m.site("flange").id,
+            hand_body=hand,
+            force_adr=int(m.sensor("flange_force").adr[0]),
+            torque_adr=int(m.sensor("flange_torque").adr[0]),
+            hand_subtree_mass=float(m.body_subtreemass[hand]),
+            hand_subtree_com_local=com_local,
+        )
