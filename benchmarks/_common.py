@@ -1,20 +1,55 @@
-"""Helpers shared by the benchmark scripts: the device name and header recorded in every JSON, atomic writes."""
+"""Helpers shared by the benchmark scripts: the run fields every results JSON carries, atomic writes.
+
+Every JSON in benchmarks/results/ starts with `benchmark`, `command`, `device`, `date` and `git_commit`
+(what `python benchmarks/report.py` prints for each run); `write_result` adds them and writes atomically:
+
+    from _common import write_result
+    write_result(RESULTS / f"my_bench_{tag}.json", "my_bench", {"rows": rows})
+"""
 
 from __future__ import annotations
 
 import datetime
 import json
 import os
-import platform
+import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
-import jax
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def device_name() -> str:
+    """The JAX device kind, e.g. "NVIDIA H100 80GB HBM3", or "cpu (2 cores)"."""
+    import jax
+
     d = jax.devices()[0]
-    return d.device_kind if d.platform != "cpu" else f"cpu ({os.cpu_count()} cores, {platform.processor() or 'x86'})"
+    return d.device_kind if d.platform != "cpu" else f"cpu ({os.cpu_count()} cores)"
+
+
+def command() -> str:
+    """This process's command line as a user at the repo root types it: `python benchmarks/x.py --flag v`."""
+    script = Path(sys.argv[0])
+    try:
+        script = script.resolve().relative_to(ROOT)
+    except ValueError:
+        pass
+    return " ".join(["python", script.as_posix(), *sys.argv[1:]])
+
+
+def git_commit() -> str | None:
+    """The short hash of the checkout's HEAD, or None outside git."""
+    try:
+        out = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
+                             text=True, timeout=10, check=False)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return out.stdout.strip() or None
+
+
+def utc_date() -> str:
+    return datetime.datetime.now(datetime.UTC).date().isoformat()
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
@@ -23,17 +58,25 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
     os.replace(tmp, path)
 
 
-def header(benchmark: str) -> dict[str, str]:
-    """The fields every benchmark JSON starts with: benchmark, device, date, jax version, the command line,
-    and XLA_FLAGS (None when unset), since flags such as XLA's command-buffer set change the timings."""
-    return {"benchmark": benchmark, "device": device_name(), "date": datetime.date.today().isoformat(),
-            "jax": jax.__version__, "command": " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]),
-            "xla_flags": os.environ.get("XLA_FLAGS")}
+def header(benchmark: str) -> dict[str, Any]:
+    """The fields every benchmark JSON starts with: benchmark, command, device, date (UTC), git_commit, the jax
+    version and XLA_FLAGS (None when unset), since flags such as XLA's command-buffer set change the timings."""
+    import jax
+
+    return {"benchmark": benchmark, "command": command(), "device": device_name(), "date": utc_date(),
+            "git_commit": git_commit(), "jax": jax.__version__, "xla_flags": os.environ.get("XLA_FLAGS")}
 
 
 def atomic_write_json(path: Path, payload: dict) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(path, (json.dumps(payload, indent=2) + "\n").encode())
+
+
+def write_result(path: Path, benchmark: str, payload: dict[str, Any]) -> dict[str, Any]:
+    """Write `payload` to `path` atomically, after `header(benchmark)` (payload keys win); returns the document."""
+    doc = {**header(benchmark), **payload}
+    atomic_write_json(Path(path), doc)
+    return doc
 
 
 _WARP_CAPTURES = [0]

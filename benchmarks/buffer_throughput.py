@@ -10,7 +10,6 @@ benchmarks/results/buffer_throughput_<device-tag>.json atomically.
 from __future__ import annotations
 
 import argparse
-import datetime
 import json
 import os
 import sys
@@ -25,6 +24,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from _common import write_result  # noqa: E402
 from baselines.host_buffer import HostSymmetricBuffer  # noqa: E402
 
 from symmgrid_mjx.buffer import ReplaySpec, init, insert_sequence, sample  # noqa: E402
@@ -155,14 +155,11 @@ def main() -> None:
     p.add_argument("--out-dir", default=str(Path(__file__).resolve().parent / "results"))
     args = p.parse_args()
     tag = args.device_tag or device_tag()
-    dev = jax.devices()[0]
     ours = bench_ours("relative", args)
     ours_base = bench_ours("base", args)
     warp = bench_warp(args)
     base = bench_baseline(args)
     result = {
-        "device": dev.device_kind if dev.platform != "cpu" else "cpu",
-        "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
         "K": args.K, "width": args.width, "batch": args.batch,
         "ours_per_s": ours["per_s"], "baseline_per_s": base["per_s"], "ratio": ours["per_s"] / base["per_s"],
         "extras": {
@@ -177,10 +174,7 @@ def main() -> None:
         },
     }
     out = Path(args.out_dir) / f"buffer_throughput_{tag}.json"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(result, indent=2) + "\n")
-    os.replace(tmp, out)
+    result = write_result(out, "buffer_throughput", result)
     keys = ("device", "K", "batch", "ours_per_s", "baseline_per_s", "ratio")
     print(json.dumps({k: result[k] for k in keys}))
     print(f"wrote {out}")

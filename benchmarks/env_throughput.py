@@ -4,13 +4,10 @@ One env-step = one 10 Hz policy step with all its physics substeps (20 x 5 ms), 
 controller on every substep, the SERL observation, and (with cameras) wrist_1 + wrist_2 rendered by
 `mjx.render`. Actions are random in [-1, 1] so the arm moves. Compile time is reported apart.
 
-Each camera row also times the render alone (`render_ms`); `--render-baseline` adds, per camera row,
-the same row with every shading term compiled in (`EnvConfig(prune_render=False)`), for the speed-up of
-the exact render pruning; `--cull-baseline` adds the row with every geom in the render's BVH
-(`EnvConfig(cull_hidden_geoms=False)`), for the speed-up of hidden-geom culling. `--graph-modes
-auto,warp_staged,...` times each physics-only row and each default camera row once per
-`EnvConfig.graph_mode` (speed-ups against the first); `--impls warp,c` does the same per
-`EnvConfig.impl` ("c": MuJoCo C physics through one host callback per substep, for CPU hosts).
+Each camera row also times the render alone (`render_ms`) and records how many geoms hidden-geom
+culling drops and on which share of the steps the guard let it. `--impls warp,c` times each
+physics-only row and each camera row once per `EnvConfig.impl` (speed-ups against the first; "c":
+MuJoCo C physics through one host callback per substep, for CPU hosts).
 The timed loop steps the donated state forward, as
 training does: `--repeats` blocks of `--steps` steps, the median block reported (every block kept);
 `--loops python,scan` times each default camera row both with one jitted call per step and with each
@@ -40,15 +37,13 @@ RESULTS = Path(__file__).resolve().parent / "results"
 
 
 
-def bench_mjx(nworld: int, cameras: tuple[str, ...], res: int, steps: int, prune_render: bool = True,
-              physics: tuple[float, int] = (0.005, 20), repeats: int = 1, graph_mode: str = "auto",
-              loop: str = "python", cull: bool = True, impl: str = "warp") -> dict:
+def bench_mjx(nworld: int, cameras: tuple[str, ...], res: int, steps: int, physics: tuple[float, int] = (0.005, 20),
+              repeats: int = 1, loop: str = "python", impl: str = "warp") -> dict:
     from symmgrid_mjx.envs import BatchedEnv, EnvConfig, make_env
 
     t0 = time.perf_counter()
-    cfg = EnvConfig(task="peg_insert", image_size=res or 128, cameras=cameras, prune_render=prune_render,
-                    physics_dt=physics[0], substeps=physics[1], graph_mode=graph_mode, cull_hidden_geoms=cull,
-                    impl=impl)
+    cfg = EnvConfig(task="peg_insert", image_size=res or 128, cameras=cameras, physics_dt=physics[0],
+                    substeps=physics[1], impl=impl)
     env = make_env(cfg, num_worlds=nworld)
     be = BatchedEnv(env)
     key = jax.random.PRNGKey(0)
@@ -105,14 +100,12 @@ def bench_mjx(nworld: int, cameras: tuple[str, ...], res: int, steps: int, prune
         "compile_s": compile_s,
         "steps_timed": steps * repeats,
         "repeats": repeats,
-        "graph_mode": graph_mode,
         "loop": loop,
         # CUDA graphs Warp captured per timed step (0 when every call replays; always 0 on CPU)
         "warp_captures_per_step": None if captures is None else (captures - captures0) / (steps * repeats),
         "block_env_steps_per_s": [nworld * steps / b for b in blocks],
     }
     if cameras:
-        row["cull_hidden_geoms"] = cull
         row["culled_geoms"] = int(env.culled_geoms.size)
         # share of the timed steps rendered with the culled BVH (the rest fell back to every geom)
         row["culled_render_fraction"] = float(sum(float(jnp.sum(jnp.asarray(n))) for n in culled)) / (steps * repeats)
@@ -125,8 +118,7 @@ def bench_mjx(nworld: int, cameras: tuple[str, ...], res: int, steps: int, prune
         jax.block_until_ready(out)
         row["render_ms"] = 1e3 * (time.perf_counter() - t0) / steps
         row["step_ms"] = 1e3 * dt / steps
-        row["prune_render"] = prune_render
-        row["render_features"] = env.render_features or "all"
+        row["render_features"] = env.render_features
     return row
 
 
@@ -201,8 +193,6 @@ def _choose_gl() -> None:
 
 def main() -> None:
     _choose_gl()
-    from symmgrid_mjx.envs.base import check_graph_mode
-
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--worlds", default="16,64", help="comma-separated world counts")
     ap.add_argument("--res", default="64,128", help="comma-separated camera resolutions")
@@ -214,13 +204,6 @@ def main() -> None:
     ap.add_argument("--alt-physics", default=None, metavar="DTxN", type=_physics_setting,
                     help="also time the largest world count at this physics setting, e.g. 0.01x10 "
                          "(benchmarks/physics_stability.py checks its accuracy); the default is 0.005x20")
-    ap.add_argument("--render-baseline", action="store_true",
-                    help="also time each camera row with every shading term compiled in (prune_render=False)")
-    ap.add_argument("--cull-baseline", action="store_true",
-                    help="also time each camera row with every geom in the BVH (cull_hidden_geoms=False)")
-    ap.add_argument("--graph-modes", default="auto",
-                    help="EnvConfig.graph_mode values, each timed for every MJX row; the first is the baseline "
-                         "(e.g. auto,warp_staged,jax)")
     ap.add_argument("--impls", default="warp",
                     help="EnvConfig.impl values, each timed for the physics-only and default camera rows; the "
                          "first is the baseline (e.g. warp,c)")
@@ -233,14 +216,6 @@ def main() -> None:
     ap.add_argument("--out", default=None, help="JSON path (default results/env_throughput_<tag>.json)")
     ap.add_argument("--gl", default=None, help="MUJOCO_GL for the baseline renderer (osmesa/egl)")
     args = ap.parse_args()
-    graph_modes = [g for g in args.graph_modes.split(",") if g]
-    if not graph_modes:
-        ap.error("--graph-modes is empty; allowed: comma-separated EnvConfig.graph_mode values")
-    for g in graph_modes:
-        try:
-            check_graph_mode(g)
-        except ValueError as e:
-            ap.error(f"--graph-modes: {e}")
     impls = [x for x in args.impls.split(",") if x]
     if not impls or any(x not in ("warp", "c") for x in impls):
         ap.error(f"--impls={args.impls!r} is invalid; allowed: a comma-separated subset of warp,c")
@@ -283,52 +258,20 @@ def main() -> None:
         rows.append(bench_cpu_mujoco(False, 0, args.baseline_steps))
         flush()
     for n in worlds:
-        if not args.skip_physics_only:
-            for g in graph_modes:
-                rows.append(bench_mjx(n, (), 0, args.steps, repeats=args.repeats, graph_mode=g, impl=impls[0]))
-                if g == graph_modes[0]:
+        for res in ([] if args.skip_physics_only else [0]) + resolutions:
+            cams = ("wrist_1", "wrist_2") if res else ()
+            base = None
+            # the baseline impl first; camera rows also under each further loop, all against the first row
+            variants = [(impls[0], lp) for lp in (loops if res else loops[:1])] + [(im, loops[0]) for im in impls[1:]]
+            for im, lp in variants:
+                rows.append(bench_mjx(n, cams, res, args.steps, repeats=args.repeats, loop=lp, impl=im))
+                if base is None:
                     base = rows[-1]
                 else:
-                    rows[-1][f"speedup_vs_{graph_modes[0]}_python"] = (
+                    rows[-1][f"speedup_vs_{impls[0]}_{loops[0]}"] = (
                         rows[-1]["env_steps_per_s"] / base["env_steps_per_s"])
                 print(rows[-1], flush=True)
                 flush()
-            for im in impls[1:]:  # against `base`, the first graph mode's row
-                rows.append(bench_mjx(n, (), 0, args.steps, repeats=args.repeats, impl=im))
-                rows[-1][f"speedup_vs_{impls[0]}"] = rows[-1]["env_steps_per_s"] / base["env_steps_per_s"]
-                print(rows[-1], flush=True)
-                flush()
-        for res in resolutions:
-            # (prune_render, cull_hidden_geoms, name): the baselines first, then the default row
-            variants = [(False, True, "unpruned")] if args.render_baseline else []
-            variants += [(True, False, "unculled")] if args.cull_baseline else []
-            refs = {}
-            for prune, cull, name in variants + [(True, True, None)]:
-                rows.append(bench_mjx(n, ("wrist_1", "wrist_2"), res, args.steps, prune_render=prune,
-                                      repeats=args.repeats, graph_mode=graph_modes[0], loop=loops[0], cull=cull,
-                                      impl=impls[0]))
-                print(rows[-1], flush=True)
-                if name:
-                    refs[name] = rows[-1]
-                for ref_name, ref in refs.items() if name is None else ():  # the default row against each
-                    rows[-1][f"render_speedup_vs_{ref_name}"] = ref["render_ms"] / rows[-1]["render_ms"]
-                    rows[-1][f"step_speedup_vs_{ref_name}"] = rows[-1]["env_steps_per_s"] / ref["env_steps_per_s"]
-                flush()
-                if name is None:  # the default row under the other graph modes and loops, against it
-                    base = rows[-1]
-                    for g, lp in [(g, lp) for g in graph_modes for lp in loops][1:]:
-                        rows.append(bench_mjx(n, ("wrist_1", "wrist_2"), res, args.steps, repeats=args.repeats,
-                                              graph_mode=g, loop=lp, impl=impls[0]))
-                        rows[-1][f"speedup_vs_{graph_modes[0]}_{loops[0]}"] = (
-                            rows[-1]["env_steps_per_s"] / base["env_steps_per_s"])
-                        print(rows[-1], flush=True)
-                        flush()
-                    for im in impls[1:]:
-                        rows.append(bench_mjx(n, ("wrist_1", "wrist_2"), res, args.steps, repeats=args.repeats,
-                                              loop=loops[0], impl=im))
-                        rows[-1][f"speedup_vs_{impls[0]}"] = rows[-1]["env_steps_per_s"] / base["env_steps_per_s"]
-                        print(rows[-1], flush=True)
-                        flush()
     if args.alt_physics:
         for res in ([0] if not args.skip_physics_only else []) + resolutions:
             cams = ("wrist_1", "wrist_2") if res else ()

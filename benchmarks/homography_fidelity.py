@@ -64,7 +64,7 @@ class Renderer:
         self.cam = m.camera("front").id
         self.fovy = float(m.cam_fovy[self.cam])
         keys = jnp.stack([jax.random.PRNGKey(seed)] * chunk)
-        self.data, _ = jax.jit(jax.vmap(self.env._physics_reset))(keys)  # the same state in every world
+        self.data, _ = jax.jit(jax.vmap(self.env.physics_reset))(keys)  # the same state in every world
         self.cam_xpos = np.asarray(self.data.cam_xpos[0, self.cam], np.float64)
         self.cam_xmat = np.asarray(self.data.cam_xmat[0, self.cam], np.float64)
         self._rc = mjx.create_render_context(

@@ -1,14 +1,15 @@
 """RLPD learner throughput: critic updates/s at batch 256, two cameras, 10 critics, default encoder.
 
-Modes (same agent, same batched DrQ augmentation, same fused target):
-  scan      one jitted, donated call = U critic updates under lax.scan + U/ratio actor/temp updates
-  unrolled  the same U + 1 updates as straight-line code in one call (no while loop: on XLA:CPU a
-            conv weight gradient inside a while loop runs ~20x slower)
+Modes (same agent, same batched DrQ augmentation):
+  update    one jitted, donated `rlpd.update` call = U critic + U/ratio actor/temp updates (lax.scan; on
+            XLA:CPU straight-line, `rlpd.cpu_unrolls`; each row records which as `update_loop`)
   naive     one jitted update per Python call (U critic calls, then 1 actor call): the baseline
-  sampling  (when `symmgrid_mjx.buffer` imports) the faster of scan/unrolled, and the call also draws
-            the U 50/50 batches from on-device replay with K x K symmetric sampling (K = --K, 27)
-Compile time is measured separately (lower + compile); steady state is timed over whole calls after
-a warm-up, ending with block_until_ready. Needs only jax, flax, optax and numpy (no mujoco/brax).
+  sampling  (when `symmgrid_mjx.buffer` imports) `update`, and the call also draws the U 50/50 batches
+            from on-device replay with K x K symmetric sampling (K = --K, 27)
+Rows vary the dtype, the conv trunk, the conv lowering (what the trainer picks from the seeds per device)
+and `--agent` override sets (the empty set is the baseline). Compile time is measured separately (lower +
+compile); steady state is timed over whole calls after a warm-up, ending with block_until_ready. Needs only
+jax, flax, optax and numpy (no mujoco/brax).
 
   python benchmarks/learner_throughput.py --device-tag h100
   python benchmarks/learner_throughput.py --quick            # CPU smoke run (a few minutes)
@@ -18,6 +19,7 @@ Writes benchmarks/results/learner_throughput_<device-tag>.json atomically.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime
 import functools
 import os
@@ -37,7 +39,15 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from _common import atomic_write_json  # noqa: E402
 
-from symmgrid_mjx.agents import AgentConfig, RLPDAgent, update, update_actor, update_critic  # noqa: E402
+from symmgrid_mjx.agents import (  # noqa: E402
+    AgentConfig,
+    NetworkConfig,
+    RLPDAgent,
+    rlpd,
+    update,
+    update_actor,
+    update_critic,
+)
 from symmgrid_mjx.agents import networks as nets  # noqa: E402
 
 try:  # another engineer's module; optional here
@@ -49,7 +59,8 @@ except ImportError as e:  # e.g. no cv2 on the host
 else:
     _BUFFER_ERR = None
 
-TRUNKS = nets.CONV_TRUNKS  # conv-trunk variants (AgentConfig overrides); "default" is the default encoder
+TRUNKS = tuple(nets.CONV_TRUNKS)  # NetworkConfig.conv_trunk values; "default" is the default encoder
+LOWERINGS = nets.CONV_LOWERINGS
 CAMERAS = ("wrist_1", "wrist_2")
 STATE_DIM, ACTION_DIM = 19, 6
 
@@ -80,22 +91,53 @@ def random_batches(u: int, b: int, res: int, seed: int = 0) -> dict[str, Any]:
     }
 
 
-def make_agent(res: int, dtype: str, ratio: int, unroll: bool = False, **overrides: Any) -> RLPDAgent:
-    """The benchmarked agent (critic:actor ratio `ratio`); `overrides` are further AgentConfig fields."""
-    cfg = AgentConfig(**{"action_dim": ACTION_DIM, "image_keys": CAMERAS, "compute_dtype": dtype,
-                         "critic_actor_ratio": ratio, "update_loop": "unroll" if unroll else "scan", **overrides})
+def make_config(dtype: str, ratio: int, overrides: dict[str, Any] | None = None) -> AgentConfig:
+    """The benchmarked config (critic:actor ratio `ratio`); `overrides` as `parse_overrides` returns them."""
+    net = {"action_dim": ACTION_DIM, "image_keys": CAMERAS, "compute_dtype": dtype}
+    agent: dict[str, Any] = {"critic_actor_ratio": ratio}
+    for k, v in (overrides or {}).items():
+        if k.startswith("network."):
+            net[k.removeprefix("network.")] = v
+        else:
+            agent[k] = v
+    return AgentConfig(network=NetworkConfig(**net), **agent)
+
+
+def make_agent(res: int, dtype: str, ratio: int, overrides: dict[str, Any] | None = None) -> RLPDAgent:
+    """The benchmarked agent at resolution `res` (see `make_config`)."""
+    cfg = make_config(dtype, ratio, overrides)
     example = jax.tree.map(lambda x: x[0, :1], random_batches(1, 1, res)["observations"])
     return RLPDAgent.create(cfg, example, jax.random.PRNGKey(0))
 
 
+def _parse_value(default: Any, v: str) -> Any:
+    if isinstance(default, bool):
+        return v.lower() in ("1", "true")
+    if isinstance(default, tuple):
+        items = [x for x in v.split(",") if x]
+        return tuple(int(x) for x in items) if all(x.lstrip("-").isdigit() for x in items) else tuple(items)
+    if default is None:  # target_entropy
+        return None if v == "None" else float(v)
+    return type(default)(v)
+
+
 def parse_overrides(spec: str) -> dict[str, Any]:
-    """'conv_lowering=xla;conv_features=16,16' -> AgentConfig fields, typed like their defaults."""
-    defaults, out = AgentConfig(), {}
+    """'network.conv_features=16,16;critic_actor_ratio=2' -> {"network.conv_features": (16, 16),
+    "critic_actor_ratio": 2}, typed like the defaults. A NetworkConfig field may also be named without
+    "network." (no AgentConfig field shares a name with one)."""
+    agent_defaults, net_defaults, out = AgentConfig(), NetworkConfig(), {}
+    net_names = {f.name for f in dataclasses.fields(NetworkConfig)}
+    agent_names = {f.name for f in dataclasses.fields(AgentConfig)} - {"network"}
     for item in filter(None, spec.split(";")):
         k, v = item.split("=", 1)
-        kind = type(getattr(defaults, k))
-        out[k] = (tuple(int(x) for x in v.split(",")) if kind is tuple
-                  else v.lower() in ("1", "true") if kind is bool else kind(v))
+        name = k.removeprefix("network.")
+        if name in net_names and (k.startswith("network.") or name not in agent_names):
+            out[f"network.{name}"] = _parse_value(getattr(net_defaults, name), v)
+        elif k in agent_names:
+            out[k] = _parse_value(getattr(agent_defaults, k), v)
+        else:
+            raise ValueError(f"override {k!r} is invalid; allowed: {', '.join(sorted(agent_names))}, "
+                             f"network.<{'|'.join(sorted(net_names))}>")
     return out
 
 
@@ -103,7 +145,7 @@ def _block(tree: Any) -> None:
     jax.block_until_ready(tree)
 
 
-def bench_scan(agent: RLPDAgent, batches: dict, calls: int, warmup: int) -> dict[str, float]:
+def bench_update(agent: RLPDAgent, batches: dict, calls: int, warmup: int) -> dict[str, float]:
     u = int(batches["rewards"].shape[0])
     step = jax.jit(update, donate_argnums=0)
     t = time.perf_counter()
@@ -176,7 +218,7 @@ def make_buffers(res: int, k: int, worlds: int, lane: int) -> tuple[Any, Any]:
     return spec, state
 
 
-def bench_scan_sampling(
+def bench_sampling(
     agent: RLPDAgent, res: int, batch: int, u: int, k: int, calls: int, warmup: int, worlds: int, lane: int
 ) -> dict[str, float]:
     spec, state = make_buffers(res, k, worlds, lane)
@@ -216,77 +258,89 @@ def main(argv: list[str] | None = None) -> int:
                    help="critic updates per actor update (default: U; SERL's is 4); must divide U")
     p.add_argument("--resolutions", default="128,64")
     p.add_argument("--dtypes", default="float32,bfloat16")
-    p.add_argument("--camera-batching", default="per_camera",
-                   help="comma list of per_camera | stacked (cameras as one vmapped conv stack)")
     p.add_argument("--conv-lowering", default="xla",
-                   help="comma list of pad_stem | s2d_stem | stem_patches | patches | xla (how convs are lowered; "
-                        "same function)")
+                   help=f"comma list of {', '.join(LOWERINGS)} (NetworkConfig.conv_lowering: the trainer uses "
+                        "patches for seeds vmapped together; same function)")
     p.add_argument("--trunks", default="default", help=f"comma list of conv-trunk variants: {', '.join(TRUNKS)}")
     p.add_argument("--agent", default="",
-                   help="'|'-separated AgentConfig override sets, one row set each, e.g. "
-                        "'|optimizer_layout=flat;actor_embedding=reuse' (the empty set = the config as is)")
+                   help="'|'-separated override sets, one row set each, e.g. '|critic_actor_ratio=2;"
+                        "network.conv_features=16,16,16,16' (the empty set = the baseline)")
     p.add_argument("--K", type=int, default=27, help="grid size for the sampling rows")
-    p.add_argument("--calls", type=int, default=None, help="timed scanned calls per row")
+    p.add_argument("--calls", type=int, default=None, help="timed update calls per row")
     p.add_argument("--modes", default=None,
-                   help="default scan,unrolled,naive,sampling; with --quick: unrolled,naive,sampling (the "
-                        "rolled scan runs ~20x slower on XLA:CPU) and bf16 rows unrolled only. "
-                        "scan (lax.scan), unrolled (straight-line), naive (one update per call), "
-                        "sampling (K x K buffer sampling inside the call)")
+                   help="comma list of update (one rlpd.update call), naive (one update per call), sampling "
+                        "(K x K buffer sampling inside the call); default all, with --quick bf16 rows update only")
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
-    bad = [t for t in a.trunks.split(",") if t not in TRUNKS]
-    if bad:
-        p.error(f"--trunks {','.join(bad)} unknown; allowed: {', '.join(TRUNKS)}")
+    for flag, value, allowed in (("--trunks", a.trunks, TRUNKS), ("--conv-lowering", a.conv_lowering, LOWERINGS)):
+        bad = [t for t in value.split(",") if t not in allowed]
+        if bad:
+            p.error(f"{flag} {','.join(bad)} is invalid; allowed: {', '.join(allowed)}")
+    try:
+        override_sets = [(ov, parse_overrides(ov)) for ov in a.agent.split("|")]
+    except ValueError as e:
+        p.error(str(e))
     ratio = a.ratio or a.utd
     if ratio < 1 or a.utd % ratio:
         p.error(f"--ratio {ratio} invalid; allowed: a divisor of --utd {a.utd}")
+    variants = []  # (dtype, override string, overrides): every config is validated before the first row
+    for dtype in a.dtypes.split(","):
+        for trunk in a.trunks.split(","):
+            for low in a.conv_lowering.split(","):
+                for ov, overrides in override_sets:
+                    overrides = {"network.conv_trunk": trunk, "network.conv_lowering": low, **overrides}
+                    try:
+                        cfg = make_config(dtype, ratio, overrides)
+                    except ValueError as e:
+                        p.error(f"--agent {ov!r} with trunk {trunk}, lowering {low}: {e}")
+                    if a.utd % cfg.critic_actor_ratio:
+                        p.error(f"--agent {ov!r}: critic_actor_ratio must divide --utd {a.utd}")
+                    variants.append((dtype, ov, overrides))
     tag = a.device_tag or device_tag()
     quick_cpu = a.quick
     calls = a.calls or (1 if quick_cpu else 50)
     warmup = 0 if quick_cpu else 3  # compile is separate (lower + compile); quick skips the warm-up call
     naive_rounds = calls
     worlds, lane = (16, 8) if quick_cpu else (64, 32)
-    default_modes = "unrolled,naive,sampling" if quick_cpu else "scan,unrolled,naive,sampling"
-    modes = (a.modes or default_modes).split(",")
+    modes = (a.modes or "update,naive,sampling").split(",")
+    if any(m not in ("update", "naive", "sampling") for m in modes):
+        p.error(f"--modes {a.modes} is invalid; allowed: update, naive, sampling")
     sampling = _buffer is not None
     rows: list[dict[str, Any]] = []
+    baselines: set[tuple[int, str]] = set()
     dev = jax.devices()[0]
     _write = functools.partial(_write_payload, a, argv, tag, quick_cpu, dev)
     print(f"device {dev.platform}:{dev.device_kind} tag={tag} batch={a.batch} U={a.utd} calls={calls}",
           flush=True)
     for res in (int(r) for r in a.resolutions.split(",")):
         batches = random_batches(a.utd, a.batch, res)
-        variants = [(d, c, lw, tr, ov) for d in a.dtypes.split(",") for tr in a.trunks.split(",")
-                    for c in a.camera_batching.split(",") for lw in a.conv_lowering.split(",")
-                    for ov in a.agent.split("|")]
-        for dtype, cb, low, trunk, ov in variants:
+        for dtype, ov, overrides in variants:
+            cfg = make_config(dtype, ratio, overrides)
+            net = cfg.network
+            trunk, low = net.conv_trunk, net.conv_lowering
             base = {"batch": a.batch, "cameras": len(CAMERAS), "resolution": res, "dtype": dtype,
-                    "num_critics": 10, "encoder": "conv", "trunk": trunk,
-                    "trunk_overrides": {k: list(v) for k, v in TRUNKS[trunk].items()}, "utd": a.utd,
-                    "critic_actor_ratio": ratio, "camera_batching": cb, "conv_lowering": low,
-                    "agent_overrides": ov}
-            best: dict[str, float] = {}
+                    "num_critics": cfg.num_critics, "encoder": net.encoder, "trunk": trunk,
+                    "conv_layers": [list(x) for x in net.conv_layers], "utd": a.utd,
+                    "critic_actor_ratio": cfg.critic_actor_ratio, "conv_lowering": low, "agent_overrides": ov,
+                    "update_loop": "unroll" if rlpd.cpu_unrolls(cfg) else "scan"}
             for mode in modes:
                 if (mode == "sampling" and not sampling) or (quick_cpu and not a.modes and dtype != "float32"
-                                                            and mode != "unrolled"):
+                                                            and mode != "update"):
                     continue
-                # sampling rows reuse the faster of scan / unrolled measured just before
-                faster_unrolled = best.get("unrolled", 0.0) > best.get("scan", 0.0)
-                unroll = mode == "unrolled" or (mode == "sampling" and faster_unrolled)
-                agent = make_agent(res, dtype, ratio, unroll, camera_batching=cb, conv_lowering=low,
-                                   **{**TRUNKS[trunk], **parse_overrides(ov)})
+                agent = make_agent(res, dtype, ratio, overrides)  # fresh per row: the calls donate it
                 k = a.K if mode == "sampling" else None
                 if mode == "sampling":
-                    m = bench_scan_sampling(agent, res, a.batch, a.utd, a.K, calls, warmup, worlds, lane)
+                    m = bench_sampling(agent, res, a.batch, a.utd, a.K, calls, warmup, worlds, lane)
                 elif mode == "naive":
                     m = bench_naive(agent, batches, naive_rounds, warmup)
                 else:
-                    m = bench_scan(agent, batches, calls, warmup)
-                best[mode] = m["updates_per_s"]
-                r = {**base, "mode": mode, "update_loop": "unroll" if unroll else "scan", "K": k,
-                     "sampling_included": k is not None, **m}
+                    m = bench_update(agent, batches, calls, warmup)
+                r = {**base, "mode": mode, "K": k, "sampling_included": k is not None, **m}
+                if not ov and (res, dtype) not in baselines:  # report.py compares the group's rows with this one
+                    baselines.add((res, dtype))
+                    r["baseline"] = True
                 rows.append(r)
-                print(f"  {res:>3}^2 {dtype:<8} {trunk:<8} {cb:<10} {low:<12} {ov or '-':<12} {mode:<5} K={k!s:<4} "
+                print(f"  {res:>3}^2 {dtype:<8} {trunk:<8} {low:<8} {ov or '-':<12} {mode:<8} K={k!s:<4} "
                       f"{r['updates_per_s']:9.2f} critic upd/s"
                       f"  (compile {r['compile_s']:.1f} s, timed {r['timed_s']:.2f} s)", flush=True)
                 _write(rows)  # after every row: a run cut short keeps what it measured
@@ -309,8 +363,8 @@ def _write_payload(a: argparse.Namespace, argv: list[str] | None, tag: str, quic
         "cpu_count": os.cpu_count(),
         "quick": quick_cpu,
         "command": " ".join([Path(sys.argv[0]).name] + (argv if argv is not None else sys.argv[1:])),
-        "notes": ("updates_per_s = critic updates per second (batch rows each); scan: U critic + U/ratio actor "
-                  "update per jitted call; naive: one jitted update per Python call; sampling rows also draw "
+        "notes": ("updates_per_s = critic updates per second (batch rows each); update: U critic + U/ratio "
+                  "actor updates per jitted call; naive: one jitted update per Python call; sampling rows also draw "
                   "the U 50/50 batches with K x K symmetric sampling inside the call"),
         "sampling_available": _buffer is not None,
         "sampling_unavailable_reason": _BUFFER_ERR,

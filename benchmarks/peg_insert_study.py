@@ -8,29 +8,35 @@ the nAUC ratio K=27 / K=1 of the seed means. Curves with SEM bands go to a PNG.
 
     python benchmarks/peg_insert_study.py --seeds 3 --env-steps 60000 --device-tag h100
     python benchmarks/peg_insert_study.py --combine a.json b.json --out c.json   # K values run apart
-Writes benchmarks/results/peg_insert_study_<device-tag>.json (atomically) and ..._curves.png.
+Writes benchmarks/results/peg_insert_study_<device-tag>.json (atomically) and its _curves.png (named in the
+JSON's `figures`, shown by RESULTS.md); each K's run dir (metrics, logs, demos) goes under --runs-dir (runs/).
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
-import datetime
 import json
 import os
+import sys
 from pathlib import Path
 
-import jax
 import numpy as np
 
-from symmgrid_mjx.training.config import TrainConfig
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import header, utc_date  # noqa: E402
+
+from symmgrid_mjx.training.config import TrainConfig  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
 def _eval_curves(run_dir: Path, metrics_file: bool = False) -> dict[int, dict[str, np.ndarray]]:
     path = run_dir if metrics_file else run_dir / "metrics.jsonl"
-    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    return _curves([json.loads(line) for line in path.read_text().splitlines() if line.strip()])
+
+
+def _curves(rows: list[dict]) -> dict[int, dict[str, np.ndarray]]:
+    """Per seed, the eval rows' env steps, wall-clock and eval success (metrics.jsonl rows or progress rows)."""
     out: dict[int, dict[str, list]] = {}
     for r in rows:
         if "eval_success" in r:
@@ -44,7 +50,9 @@ def _eval_curves(run_dir: Path, metrics_file: bool = False) -> dict[int, dict[st
 
 
 def main() -> None:
-    from symmgrid_mjx.training import loop
+    import jax
+
+    from symmgrid_mjx.training import logs, runner
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--K-values", default="1,27")
@@ -59,15 +67,10 @@ def main() -> None:
     ap.add_argument("--updates-per-iter", type=int, default=16)
     ap.add_argument("--batch-size", type=int, default=256)
     ap.add_argument("--compute-dtype", default="float32")
-    ap.add_argument("--conv-trunk", default="default", help="conv encoder trunk variant (default | patch4)")
-    ap.add_argument("--graph-mode", default="auto", help="EnvConfig.graph_mode of the envs (auto: MJX's)")
-    ap.add_argument("--optimizer-layout", default="tree", help="AgentConfig.optimizer_layout (tree | flat)")
-    ap.add_argument("--actor-embedding", default="fresh", help="AgentConfig.actor_embedding (fresh | reuse)")
-    ap.add_argument("--target-batching", default="per_update",
-                    help="AgentConfig.target_batching (per_update | per_call)")
+    ap.add_argument("--conv-trunk", default=None, help="conv encoder trunk variant (default: the GPU profile's)")
     ap.add_argument("--threshold", type=float, default=0.9)
     ap.add_argument("--task", default="peg_insert")
-    ap.add_argument("--runs-dir", default="runs/study")
+    ap.add_argument("--runs-dir", default="runs/study", help="each K's run dir goes here (git-ignored runs/)")
     ap.add_argument("--device-tag", default=None)
     ap.add_argument("--combine", nargs="+", default=None, metavar="JSON",
                     help="merge these study JSONs (K entries, or single-seed runs of one K) into --out and re-plot, "
@@ -87,11 +90,9 @@ def main() -> None:
                 span=args.span)
         return
     tag = args.device_tag or jax.devices()[0].platform
-    device = jax.devices()[0].device_kind
     out = Path(args.out) if args.out else RESULTS / f"{args.task}_study_{tag}.json"
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    doc: dict = {"benchmark": f"{args.task}_study", "device": device, "date": datetime.date.today().isoformat(),
-                 "settings": vars(args), "K": {}}
+    out.parent.mkdir(parents=True, exist_ok=True)
+    doc: dict = {**header(f"{args.task}_study"), "settings": vars(args), "K": {}}
 
     def flush() -> None:
         tmp = out.with_suffix(".json.tmp")
@@ -103,21 +104,31 @@ def main() -> None:
         k_values = [int(k) for k in args.K_values.split(",")]
     except ValueError:
         ap.error(f"--K-values {args.K_values!r} is invalid; allowed: comma-separated integers such as 1,27")
-    configs = {K: _config(ap, dict(
-        task=args.task, K=K, width=args.width, seed=args.seed, num_seeds=args.seeds, env_steps=args.env_steps,
-        eval_every=args.eval_every, eval_episodes=args.eval_episodes, num_worlds=args.num_worlds,
-        image_size=args.image_size, updates_per_iter=args.updates_per_iter, batch_size=args.batch_size,
-        compute_dtype=args.compute_dtype, conv_trunk=args.conv_trunk, graph_mode=args.graph_mode,
-        optimizer_layout=args.optimizer_layout, actor_embedding=args.actor_embedding,
-        target_batching=args.target_batching,
-        run_dir=f"{args.runs_dir}/{args.task}_K{K}",
-        checkpoint_every=10**9,
-    )) for K in k_values}  # all validated before the first K trains
+    configs = {K: _config(ap, {
+        "env.task": args.task, "symmetry.K": K, "symmetry.width": args.width, "run.seed": args.seed,
+        "run.num_seeds": args.seeds, "run.env_steps": args.env_steps, "run.eval_every": args.eval_every,
+        "run.eval_episodes": args.eval_episodes, "run.num_worlds": args.num_worlds,
+        "env.image_size": args.image_size, "run.updates_per_iter": args.updates_per_iter,
+        "run.batch_size": args.batch_size, "agent.network.compute_dtype": args.compute_dtype,
+        **({"agent.network.conv_trunk": args.conv_trunk} if args.conv_trunk else {}),
+        "run.run_dir": f"{args.runs_dir}/{args.task}_K{K}", "run.checkpoint_every": 10**9,
+    }) for K in k_values}  # all validated before the first K trains
     for K, cfg in configs.items():
-        summary = loop.run(cfg, progress=False, log=lambda m, K=K: print(f"[K={K}] {m}", flush=True))
-        ev = _eval_curves(Path(cfg.run_dir))
+        rows: list[dict] = []
+        logger = logs.RunLogger(cfg.run.run_dir, cfg.run.env_steps, progress=False, tensorboard=False,
+                                log=lambda m, K=K: print(f"[K={K}] {m}", flush=True))
+
+        def progress(p: logs.Progress, logger: logs.RunLogger = logger, rows: list[dict] = rows) -> None:
+            logger(p)
+            rows.extend(p.rows)
+
+        try:
+            summary = runner.run(cfg, progress_fn=progress)
+        finally:
+            logger.close()
+        ev = _curves(rows)
         curves[K] = ev
-        doc["K"][str(K)] = {"config": dataclasses.asdict(cfg), **_k_entry(ev, args, args.env_steps),
+        doc["K"][str(K)] = {"config": cfg.to_dict(), **_k_entry(ev, args, args.env_steps),
                             "total_wall_s": summary["wall_s"], "startup_s": summary.get("startup")}
         flush()
     _finish(doc, curves, args, out, flush)
@@ -158,8 +169,8 @@ def from_metrics(pairs: list[str], args: argparse.Namespace, out: Path) -> None:
     """Study JSON from runs' metrics.jsonl files (K=path each), e.g. runs cut by a time limit. The nAUC
     span is --env-steps, which must not exceed the last evaluation every seed of every K reached."""
     args.title_note = f"{args.device_name or ''}, runs cut by a time limit; shown to {args.env_steps} env steps"
-    doc: dict = {"benchmark": f"{args.task}_study", "device": args.device_name,
-                 "date": datetime.date.today().isoformat(), "settings": vars(args), "K": {},
+    doc: dict = {"benchmark": f"{args.task}_study", "command": " ".join(["python", *sys.argv]),
+                 "device": args.device_name, "date": utc_date(), "settings": vars(args), "K": {},
                  "source": "metrics.jsonl of runs cut before their budget"}
     curves: dict[int, dict] = {}
     for pair in pairs:
@@ -183,8 +194,10 @@ def _finish(doc: dict, curves: dict, args: argparse.Namespace, out: Path, flush)
         hi = ks[-1]
         base = doc["K"]["1"]["nauc_mean"]
         doc[f"nauc_ratio_K{hi}_over_K1"] = doc["K"][hi]["nauc_mean"] / base if base > 0 else None
+    png = out.with_name(out.stem + "_curves.png")
+    doc["figures"] = [png.name]
     flush()
-    _plot(curves, args, out.with_name(out.stem + "_curves.png"))
+    _plot(curves, args, png)
     print(json.dumps({k: v for k, v in doc.items() if k != "K"}, indent=1))
     for K, d in doc["K"].items():
         print(K, json.dumps([{k: v for k, v in s.items() if k != "curve"} for s in d["seeds"]]),
@@ -216,8 +229,10 @@ def combine(paths: list[str], out: Path, span: float | None = None) -> None:
                 ev.setdefault(int(K), {})[s["seed"]] = c
                 devices[int(K), s["seed"]] = d.get("device")
     names = sorted({d.get("device") for d in docs})
-    doc = {**docs[0], "K": {}, "device": names[0] if len(names) == 1 else " + ".join(map(str, names)),
+    doc = {**docs[0], "command": " ".join(["python", *sys.argv]), "K": {},
+           "device": names[0] if len(names) == 1 else " + ".join(map(str, names)),
            "date": max(d["date"] for d in docs), "combined_from": [Path(p).name for p in paths]}
+    doc.pop("git_commit", None)  # the merged runs' commits stay in their own files
     args = argparse.Namespace(**doc["settings"])
     args.seeds = max(len(v) for v in ev.values())
     args.title_note = f"merged runs, nAUC over [0, {span:g}]"

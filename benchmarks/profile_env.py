@@ -5,19 +5,13 @@ Parts, each its own jitted program over the same N worlds (median of `--calls` t
                  every call
   step loop      the jitted, donating `BatchedEnv.step` on its own output, as training and env_throughput
                  run it: each call's buffers are new (Warp's default graph mode replays a captured CUDA
-                 graph only for buffer addresses it has seen, see `EnvConfig.graph_mode`)
+                 graph only for buffer addresses it has seen)
   no reset       vmapped `Env.step` + render: the full step less the every-world reset computation
   reset only     vmapped `Env.reset` (IK + two forwards + observation), what `step_or_reset` adds
-  physics        vmapped `Env._physics_step` (substeps with the controller), no observation
-  mjx.step only  the same number of bare `mjx.step` calls, no controller
+  physics        vmapped `Env.physics_step` (substeps with the controller), no observation
+  mjx.step only  the same number of bare `mjx.step` calls, no controller (the same-run baseline for
+                 `physics`: what the controller and the env's step add)
   render only    `Env.render_batch` (refit + render + unpack)
-Baseline in the same run: `physics` and `full step` again with `sensors_every_substep=True` (sensors
-on every substep, the pre-2026-12-14 behaviour), for the same-run ratio of that change.
-`--baseline-controller` adds the same two parts with `controller_solve="lapack"` (the controller's
-earlier `@`/`jnp.linalg.solve` formulation: cuBLAS getrf/trsm and small dots on every substep), for
-the same-run ratio of the fused controller (`speedup_controller`). `--unrolled` adds the same two
-parts with `unroll_substeps=True`. `--graph-modes M,...` adds `physics`, `full step` and `step loop` for
-each `EnvConfig.graph_mode` M (`speedup_graph_mode_<M>` against the default's rows).
 Then `--trace-calls` full steps under `jax.profiler.trace`; device events grouped by name (GPU kernels
 on a GPU: Warp's kernels and XLA's fusions), as in profile_update.py.
 
@@ -47,7 +41,6 @@ from mujoco import mjx  # noqa: E402
 from profile_update import summarise_trace  # noqa: E402
 
 from symmgrid_mjx.envs import BatchedEnv, EnvConfig, make_env  # noqa: E402
-from symmgrid_mjx.envs.base import check_graph_mode  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
 
@@ -69,10 +62,10 @@ def _time(fn: Callable[[], Any], calls: int) -> tuple[float, float, float | None
     return first, 1e3 * statistics.median(times), None if captures is None else (captures - captures0) / calls
 
 
-def profile_parts(nworld: int, res: int, calls: int, parts: tuple[str, ...],
-                  **env_kw: Any) -> tuple[dict[str, dict[str, float]], tuple]:
-    """Timings of `parts` for an env with `env_kw`, and (the jitted full step, its args) for tracing."""
-    cfg = EnvConfig(task="peg_insert", image_size=res, **env_kw)
+def profile_parts(nworld: int, res: int, calls: int,
+                  parts: tuple[str, ...]) -> tuple[dict[str, dict[str, float]], tuple]:
+    """Timings of `parts`, and (the jitted full step, its args) for tracing."""
+    cfg = EnvConfig(task="peg_insert", image_size=res)
     env = make_env(cfg, num_worlds=nworld)
     be = BatchedEnv(env)
     key = jax.random.PRNGKey(0)
@@ -88,10 +81,10 @@ def profile_parts(nworld: int, res: int, calls: int, parts: tuple[str, ...],
 
     jitted = {
         "full step": (jax.jit(be.step_worlds), (s0, act, keys)),
-        "no reset": (jax.jit(lambda s, a: be._with_images(jax.vmap(env.step)(
-            s.replace(obs={"state": s.obs["state"]}), a))), (s0, act)),
+        "no reset": (jax.jit(lambda s, a: env.render_batch(jax.vmap(env.step)(
+            s.replace(obs={"state": s.obs["state"]}), a).pipeline_state)), (s0, act)),
         "reset only": (jax.jit(jax.vmap(env.reset)), (keys,)),
-        "physics": (jax.jit(jax.vmap(env._physics_step)), (d0, s0.info, act)),
+        "physics": (jax.jit(jax.vmap(env.physics_step)), (d0, s0.info, act)),
         "mjx.step only": (jax.jit(jax.vmap(bare)), (d0,)),
         "render only": (jax.jit(lambda d: env.render_batch(d)[1]), (d0,)),
     }
@@ -124,21 +117,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--calls", type=int, default=10, help="timed calls per part (median)")
     ap.add_argument("--trace-calls", type=int, default=3, help="full steps traced (0: no trace)")
     ap.add_argument("--top", type=int, default=40)
-    ap.add_argument("--no-baseline", action="store_true", help="skip the sensors_every_substep=True rows")
-    ap.add_argument("--baseline-controller", action="store_true",
-                    help="also time controller_solve='lapack', the earlier controller (physics, full step)")
-    ap.add_argument("--unrolled", action="store_true", help="also time unroll_substeps=True (physics, full step)")
-    ap.add_argument("--graph-modes", default="", help="also time these EnvConfig.graph_mode values, e.g. "
-                    "warp_staged,jax (physics, full step, step loop)")
     ap.add_argument("--device-tag", default=None)
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
-    graph_modes = [g for g in a.graph_modes.split(",") if g]
-    for g in graph_modes:
-        try:
-            check_graph_mode(g)
-        except ValueError as e:
-            ap.error(f"--graph-modes: {e}")
     if a.worlds < 1 or a.res < 8 or a.calls < 1 or a.trace_calls < 0:
         ap.error(f"--worlds {a.worlds} / --res {a.res} / --calls {a.calls} / --trace-calls {a.trace_calls}: "
                  "allowed: worlds >= 1, res >= 8, calls >= 1, trace-calls >= 0")
@@ -146,30 +127,14 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(a.out) if a.out else RESULTS / f"profile_env_{tag}.json"
     payload: dict[str, Any] = {**header("profile_env"), "nworld": a.worlds, "resolution": a.res,
                                "cameras": 2, "calls": a.calls}
-    print(f"default (sensors on the last substep only), {a.worlds} worlds, 2 x {a.res}^2:", flush=True)
+    print(f"{a.worlds} worlds, 2 x {a.res}^2:", flush=True)
     parts, (full_step, full_args) = profile_parts(
         a.worlds, a.res, a.calls, ("full step", "step loop", "no reset", "reset only", "physics", "mjx.step only",
                                        "render only"))
     payload["parts"] = parts
     atomic_write_json(out, payload)
-    # (JSON key, env setting, speed-up key, True where the setting is the old behaviour the default replaces)
-    others = []
-    if not a.no_baseline:
-        others.append(("baseline_sensors_every_substep", {"sensors_every_substep": True},
-                       "speedup_sensors_last_substep", True))
-    if a.baseline_controller:
-        others.append(("baseline_controller_lapack", {"controller_solve": "lapack"}, "speedup_controller", True))
-    if a.unrolled:
-        others.append(("variant_unroll_substeps", {"unroll_substeps": True}, "speedup_unroll_substeps", False))
-    for g in graph_modes:
-        others.append((f"variant_graph_mode_{g}", {"graph_mode": g}, f"speedup_graph_mode_{g}", False))
-    for key, env_kw, speedup_key, is_baseline in others:
-        print(f"{key.split('_', 1)[0]} ({env_kw}), same run:", flush=True)
-        other, _ = profile_parts(a.worlds, a.res, a.calls, ("physics", "full step", "step loop"), **env_kw)
-        payload[key] = other
-        payload[speedup_key] = {k: (other[k]["ms"] / parts[k]["ms"]) if is_baseline else
-                                (parts[k]["ms"] / other[k]["ms"]) for k in other}
-        atomic_write_json(out, payload)
+    parts["physics"]["ratio_vs_mjx_step_only"] = parts["physics"]["ms"] / parts["mjx.step only"]["ms"]
+    atomic_write_json(out, payload)
     if a.trace_calls:
         f, args = full_step, full_args
         jax.block_until_ready(f(*args))

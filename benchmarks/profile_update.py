@@ -1,7 +1,7 @@
 """Where the time of one RLPD update goes: a jax.profiler trace of scanned update calls, summarised.
 
-Traces `--calls` jitted calls of `update` (U critic + U/ratio actor updates under lax.scan) with the
-perfetto trace enabled, then reads the trace's JSON (trace.json.gz) and groups the device events (GPU
+Traces `--calls` jitted calls of `update` (U critic + U/ratio actor updates; lax.scan, straight-line on
+XLA:CPU) with the perfetto trace enabled, then reads the trace's JSON (trace.json.gz) and groups the device events (GPU
 kernels on GPU; XLA ops on CPU) by name. Writes benchmarks/results/profile_update_<tag>.json with the
 wall time per critic update, the summed event time per update, and the top events with their share.
 Needs only jax, flax, optax and numpy.
@@ -31,7 +31,7 @@ import jax  # noqa: E402
 from _common import atomic_write_json, device_name  # noqa: E402
 from learner_throughput import device_tag, make_agent, parse_overrides, random_batches  # noqa: E402
 
-from symmgrid_mjx.agents import update  # noqa: E402
+from symmgrid_mjx.agents import rlpd, update  # noqa: E402
 
 
 def summarise_trace(trace_file: str, top: int) -> dict[str, Any]:
@@ -67,12 +67,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--calls", type=int, default=5)
     p.add_argument("--top", type=int, default=40)
     p.add_argument("--seeds", type=int, default=1, help="vmap the update over this many agents (as training does)")
-    p.add_argument("--agent", default="", help="extra AgentConfig fields, e.g. 'conv_features=16,16,16,16'")
+    p.add_argument("--agent", default="",
+                   help="config overrides, e.g. 'network.conv_trunk=patch4;critic_actor_ratio=4' (NetworkConfig "
+                        "fields with or without 'network.'; the default ratio is --utd)")
     p.add_argument("--device-tag", default=None)
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
     tag = a.device_tag or device_tag()
-    agent = make_agent(a.res, a.dtype, a.utd, **parse_overrides(a.agent))
+    try:
+        overrides = parse_overrides(a.agent)
+    except ValueError as e:
+        p.error(str(e))
+    agent = make_agent(a.res, a.dtype, a.utd, overrides)
     batches = random_batches(a.utd, a.batch, a.res)
     step = jax.jit(update, donate_argnums=0)
     if a.seeds > 1:  # independent agents and data per seed, one vmapped program (the training loop's layout)
@@ -105,8 +111,8 @@ def main(argv: list[str] | None = None) -> int:
         "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"), "jax": jax.__version__,
         "command": " ".join(["profile_update.py"] + (argv if argv is not None else sys.argv[1:])),
         "res": a.res, "dtype": a.dtype, "batch": a.batch, "utd": a.utd, "calls": a.calls, "seeds": a.seeds,
-        "agent_overrides": a.agent, "conv_lowering": agent.config.conv_lowering,
-        "camera_batching": agent.config.camera_batching,
+        "agent_overrides": a.agent, "agent_config": agent.config.to_dict(),
+        "update_loop": "unroll" if rlpd.cpu_unrolls(agent.config) else "scan",
         "untraced_ms_per_critic_update": 1e3 * untraced / n_upd,
         "untraced_critic_updates_per_s": n_upd / untraced,
         "processes": summary,

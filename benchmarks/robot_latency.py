@@ -1,7 +1,7 @@
 """Loopback round trip of the robot adapter: `/getstate` + `/pose` + one 128x128 `/getimage` (PNG)
 through `FrankaClient` against a fake-robot server process, vs the 100 ms control period.
 
-Starts `python -m symmgrid_mjx.hardware.fake_robot --port 0` itself (killed at the end), sends the
+Starts `python -m symmgrid_mjx.fake_robot --port 0` itself (stopped at the end), sends the
 measured pose back as the command (the arm holds), and reports p50/p95/p99/max per route and for the
 sum. Writes benchmarks/results/robot_latency_<device>.json atomically.
   python benchmarks/robot_latency.py --iters 300 [--device cpu]
@@ -14,8 +14,6 @@ import datetime
 import json
 import os
 import platform
-import re
-import subprocess
 import sys
 import tempfile
 import time
@@ -23,26 +21,14 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from symmgrid_mjx.hardware.client import FrankaClient  # noqa: E402
+try:
+    from symmgrid_mjx.fake_robot import FakeRobotProcess
+except ModuleNotFoundError:  # run from a checkout without installing the package
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from symmgrid_mjx.fake_robot import FakeRobotProcess
+from symmgrid_mjx.hardware.client import FrankaClient
 
 PERIOD_MS = 100.0
-
-
-def start_server(timeout: float = 120.0) -> tuple[subprocess.Popen, str]:
-    env = dict(os.environ, JAX_PLATFORMS="cpu")
-    proc = subprocess.Popen([sys.executable, "-m", "symmgrid_mjx.hardware.fake_robot", "--port", "0"],
-                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=env)
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        line = proc.stdout.readline()
-        if m := re.search(r"ready on (http://\S+)", line):
-            return proc, m.group(1)
-        if not line and proc.poll() is not None:
-            break
-    proc.kill()
-    raise RuntimeError("fake robot did not start")
 
 
 def stats(ms: np.ndarray) -> dict[str, float]:
@@ -58,9 +44,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--device", default="cpu", help="tag of the result file (robot_latency_<device>.json)")
     ap.add_argument("--out-dir", default=str(Path(__file__).resolve().parent / "results"))
     args = ap.parse_args(argv)
-    proc, url = start_server()
+    server = FakeRobotProcess()  # JAX on the CPU; its stderr is dropped at the end
     try:
-        client = FrankaClient(url, timeout=2.0)
+        client = FrankaClient(server.url, timeout=2.0)
         times: dict[str, list[float]] = {"getstate": [], "pose": [], "getimage": [], "total": []}
         for i in range(args.warmup + args.iters):
             t0 = time.perf_counter()
@@ -78,11 +64,7 @@ def main(argv: list[str] | None = None) -> int:
             time.sleep(max(0.0, 0.02 - (time.perf_counter() - t0)))  # ~50 Hz: leave the sim its CPU
         status = client.status()
     finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        server.stop()
     rows = [{"op": k, "n": len(v), **stats(np.asarray(v))} for k, v in times.items()]
     result = {
         "device": args.device,

@@ -1,6 +1,6 @@
 """Where a training call's wall-clock goes, for 1 seed and for S vmapped seeds, in the same run.
 
-For each seed count, builds the real `training.loop.Trainer` (the jitted, donated call the CLI runs)
+For each seed count, builds the real `training.programs.Trainer` (the jitted, donated call the CLI runs)
 and times, per call of `iters_per_call` iterations:
 - `train`: the full call (act, env step + render, insert, U updates per iteration per seed);
 - `collect`: the same call without updates (act at random, env step + render, insert);
@@ -11,7 +11,7 @@ and times, per call of `iters_per_call` iterations:
 training, to set against `updates_ms` and against one seed. Compile times are reported apart.
 
   python benchmarks/train_breakdown.py --seeds 1,3 --num-worlds 32 --image-size 64 --device-tag h200
-Writes benchmarks/results/train_breakdown_<tag>.json (atomically, after each seed count).
+Writes benchmarks/results/train_breakdown_<tag>.json (atomically, after each seed count); nothing else.
 """
 
 from __future__ import annotations
@@ -31,9 +31,10 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from _common import atomic_write_json, header  # noqa: E402
 
+from symmgrid_mjx.agents import rlpd  # noqa: E402
 from symmgrid_mjx.agents.networks import COMPUTE_DTYPES  # noqa: E402
-from symmgrid_mjx.training import loop  # noqa: E402
-from symmgrid_mjx.training.config import CONV_LOWERINGS, auto_conv_lowering, resolve_profile  # noqa: E402
+from symmgrid_mjx.training import programs  # noqa: E402
+from symmgrid_mjx.training.config import resolve_profile  # noqa: E402
 
 
 def _timed(fn: Any, calls: int) -> tuple[float, list[float]]:
@@ -49,7 +50,7 @@ def _timed(fn: Any, calls: int) -> tuple[float, list[float]]:
     return first, times
 
 
-def _fake_episode(setup: loop.Setup, steps: int = 100) -> dict[str, Any]:
+def _fake_episode(setup: programs.Setup, steps: int = 100) -> dict[str, Any]:
     """A demo-format episode of random values (only the timing matters here)."""
     rng = np.random.default_rng(0)
     spec = setup.demo_spec
@@ -62,12 +63,13 @@ def _fake_episode(setup: loop.Setup, steps: int = 100) -> dict[str, Any]:
 
 
 def bench(overrides: dict[str, Any], seeds: int, calls: int) -> dict[str, Any]:
-    cfg = resolve_profile({**overrides, "num_seeds": seeds, "learning_starts": 0}, jax.default_backend())
+    cfg = resolve_profile({**overrides, "run.num_seeds": seeds, "run.learning_starts": 0}, jax.default_backend())
+    run = cfg.run
     t0 = time.perf_counter()
-    trainer = loop.Trainer(loop.make_setup(cfg))
+    trainer = programs.Trainer(programs.make_setup(cfg))
     setup = trainer.setup
     ts = trainer.initial_state()
-    demo = trainer.insert_demos(loop._seed_slice(ts.demo, 0), [_fake_episode(setup)] * 4)  # content is moot
+    demo = trainer.insert_demos(jax.tree.map(lambda x: x[0], ts.demo), [_fake_episode(setup)] * 4)  # content is moot
     box = {"ts": ts.replace(demo=jax.tree.map(lambda x: jnp.broadcast_to(x, (seeds,) + x.shape), demo))}
     jax.block_until_ready(box["ts"])
     build_s = time.perf_counter() - t0
@@ -80,15 +82,15 @@ def bench(overrides: dict[str, Any], seeds: int, calls: int) -> dict[str, Any]:
         box["ts"], info = trainer.train(box["ts"])
         return info
 
-    collect_first, collect_t = _timed(collect, max(calls, -(-cfg.batch_size // (cfg.num_worlds * cfg.iters_per_call))))
+    collect_first, collect_t = _timed(collect, max(calls, -(-run.batch_size // (run.num_worlds * run.iters_per_call))))
     train_first, train_t = _timed(train, calls)
 
-    def updates_only(ts: loop.TrainState, key: jax.Array):
+    def updates_only(ts: programs.TrainState, key: jax.Array):
         def body(agent, k):
-            agent, info = loop.seed_updates(setup, agent, ts.online, ts.demo, jax.random.split(k, seeds))
+            agent, info = programs.seed_updates(setup, agent, ts.online, ts.demo, jax.random.split(k, seeds))
             return agent, info["critic_loss"]
-        n = cfg.iters_per_call
-        return loop.scan_iters(body, ts.agent, jax.random.split(key, n), n, setup.agent_cfg)
+        n = run.iters_per_call
+        return rlpd.scan_loop(body, ts.agent, jax.random.split(key, n), n, setup.agent_cfg)
 
     upd = jax.jit(updates_only)
     keys = iter(jax.random.split(jax.random.PRNGKey(1), calls + 1))
@@ -96,17 +98,17 @@ def bench(overrides: dict[str, Any], seeds: int, calls: int) -> dict[str, Any]:
     ekeys = jax.random.split(jax.random.PRNGKey(2), seeds)
     eval_first, eval_t = _timed(lambda: trainer.evaluate(box["ts"].agent, ekeys), max(1, calls // 2))
     med = statistics.median
-    n_upd = seeds * cfg.updates_per_iter * cfg.iters_per_call
+    n_upd = seeds * run.updates_per_iter * run.iters_per_call
     train_ms, collect_ms, upd_ms = 1e3 * med(train_t), 1e3 * med(collect_t), 1e3 * med(upd_t)
     return {
-        "seeds": seeds, "num_worlds": cfg.num_worlds, "image_size": cfg.image_size, "batch_size": cfg.batch_size,
-        "updates_per_iter": cfg.updates_per_iter, "iters_per_call": cfg.iters_per_call, "K": cfg.K,
-        "conv_lowering": cfg.conv_lowering, "compute_dtype": cfg.compute_dtype, "impl": cfg.impl,
-        "online_capacity": cfg.online_capacity,
+        "seeds": seeds, "num_worlds": run.num_worlds, "image_size": cfg.env.image_size, "batch_size": run.batch_size,
+        "updates_per_iter": run.updates_per_iter, "iters_per_call": run.iters_per_call, "K": cfg.symmetry.K,
+        "conv_trunk": cfg.agent.network.conv_trunk, "compute_dtype": cfg.agent.network.compute_dtype,
+        "impl": cfg.env.impl, "online_capacity": run.online_capacity,
         "build_s": build_s, "collect_first_s": collect_first, "train_first_s": train_first,
         "updates_first_s": upd_first, "eval_first_s": eval_first,
         "train_ms": train_ms, "collect_ms": collect_ms, "updates_ms": upd_ms, "eval_ms": 1e3 * med(eval_t),
-        "env_steps_per_call": cfg.num_worlds * cfg.iters_per_call,
+        "env_steps_per_call": run.num_worlds * run.iters_per_call,
         "per_seed_update_ms": (train_ms - collect_ms) / n_upd,
         "per_seed_update_ms_updates_only": upd_ms / n_upd,
         "critic_updates_per_s_all_seeds": n_upd / (train_ms / 1e3),
@@ -124,8 +126,6 @@ def main() -> None:
     ap.add_argument("--batch-size", type=int, default=None)
     ap.add_argument("--online-capacity", type=int, default=None)
     ap.add_argument("--K", type=int, default=1)
-    ap.add_argument("--conv-lowering", default=None, choices=("auto", *CONV_LOWERINGS),
-                    help="default auto: the lowering auto picks for the largest seed count, for every row")
     ap.add_argument("--compute-dtype", default=None, choices=COMPUTE_DTYPES)
     ap.add_argument("--impl", default=None, choices=("warp", "c"), help="the envs' physics (default: the profile's)")
     ap.add_argument("--calls", type=int, default=5, help="timed calls of each kind")
@@ -138,11 +138,11 @@ def main() -> None:
         ap.error(f"--seeds {args.seeds!r} is invalid; allowed: comma-separated positive integers")
     if any(s < 1 for s in seed_counts):
         ap.error(f"--seeds {args.seeds!r} is invalid; allowed: comma-separated positive integers")
-    names = ("num_worlds", "image_size", "updates_per_iter", "iters_per_call", "batch_size", "online_capacity",
-             "K", "conv_lowering", "compute_dtype", "impl")
-    overrides = {n: getattr(args, n) for n in names if getattr(args, n) is not None}
-    if overrides.get("conv_lowering", "auto") == "auto":  # one lowering for every seed count: same program
-        overrides["conv_lowering"] = auto_conv_lowering(max(seed_counts))
+    paths = {"num_worlds": "run.num_worlds", "image_size": "env.image_size", "updates_per_iter": "run.updates_per_iter",
+             "iters_per_call": "run.iters_per_call", "batch_size": "run.batch_size",
+             "online_capacity": "run.online_capacity", "K": "symmetry.K",
+             "compute_dtype": "agent.network.compute_dtype", "impl": "env.impl"}
+    overrides = {path: getattr(args, n) for n, path in paths.items() if getattr(args, n) is not None}
     tag = args.device_tag or jax.devices()[0].platform
     out = Path(args.out) if args.out else ROOT / "benchmarks" / "results" / f"train_breakdown_{tag}.json"
     rows: list[dict[str, Any]] = []

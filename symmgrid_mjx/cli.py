@@ -96,7 +96,7 @@ def cmd_demos(args: argparse.Namespace) -> None:
 DEFAULT_COMPILE_CACHE = "~/.cache/symmgrid_mjx/jax"
 
 
-def _drop_orphan_cache_entries(path: str) -> list[str]:
+def drop_orphan_cache_entries(path: str) -> list[str]:
     """Delete cache entries that lack their `-atime` file (a process killed between the two writes);
     with one present, JAX's size-capped cache fails every later write with a FileNotFoundError warning."""
     dropped = []
@@ -110,7 +110,7 @@ def _drop_orphan_cache_entries(path: str) -> list[str]:
     return dropped
 
 
-def _compile_cache(choice: str | None) -> str | None:
+def compile_cache(choice: str | None) -> str | None:
     """Turn on JAX's persistent compilation cache; returns the folder used (None: off).
 
     Default ("auto"): on CPU only, where it was measured (a repeated small `train` run: first evaluation
@@ -127,7 +127,7 @@ def _compile_cache(choice: str | None) -> str | None:
         choice = DEFAULT_COMPILE_CACHE
     path = os.path.expanduser(choice)
     os.makedirs(path, exist_ok=True)
-    _drop_orphan_cache_entries(path)
+    drop_orphan_cache_entries(path)
     jax.config.update("jax_compilation_cache_dir", path)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
     try:
@@ -139,14 +139,64 @@ def _compile_cache(choice: str | None) -> str | None:
     return path
 
 
+RESUMABLE = ("run.env_steps", "run.eval_every", "run.eval_episodes", "run.checkpoint_every")
+
+
+def _fresh_dir(base: str) -> str:
+    """`base` if it does not exist yet, else the first free `base_2`, `base_3`, ..."""
+    name, i = base, 1
+    while Path(name).exists():
+        i += 1
+        name = f"{base}_{i}"
+    return name
+
+
+def train_config(args: argparse.Namespace, platform: str):
+    """The resolved TrainConfig of a `train` command line: a resumed run's saved config (only its schedule may
+    change), or defaults <- the device profile <- the flags given."""
+    from symmgrid_mjx.training import config as tc
+
+    over = tc.overrides_from_args(args)
+    if args.resume:
+        bad = [p for p in over if p not in RESUMABLE]
+        if bad:
+            allowed = ", ".join(tc.flag_of(p) for p in RESUMABLE)
+            raise CliError(f"{tc.flag_of(bad[0])} is invalid with --resume (a resumed run keeps its config); "
+                           f"allowed: {allowed}")
+        return tc.load_run_config(args.resume).with_overrides({**over, "run.run_dir": str(args.resume)})
+    cfg = tc.resolve_profile(over, "gpu" if platform == "gpu" else "cpu")
+    if not cfg.run.run_dir:  # default name; a second run gets _2, _3, ... instead of mixing with the first
+        s = cfg.symmetry
+        cfg = cfg.with_overrides({"run.run_dir": _fresh_dir(f"runs/{cfg.task}_K{s.K}_W{s.width:g}_s{cfg.run.seed}")})
+    return cfg
+
+
 def cmd_train(args: argparse.Namespace) -> None:
-    from symmgrid_mjx.training import loop
+    import json
+
+    import jax
+
+    from symmgrid_mjx.training import logs, runner
 
     _quiet_warp()
-    cache = _compile_cache(getattr(args, "compile_cache", None))
+    platform = jax.default_backend()
+    cfg = train_config(args, platform)
+    cache = compile_cache(args.compile_cache)
     if cache:
         print(f"compilation cache: {cache} (--compile-cache off to disable)", flush=True)
-    loop.main(args)
+    r, e = cfg.run, cfg.env
+    if not args.resume:
+        physics = "MuJoCo C" if e.impl == "c" else "MJX-Warp"
+        print(f"profile: {r.profile} (backend {platform}): {r.num_worlds} worlds ({physics}), {e.image_size}^2 "
+              f"images, batch {r.batch_size}, {r.updates_per_iter} critic updates per step of all worlds, "
+              f"{r.env_steps} env steps, eval {r.eval_episodes} episodes every {r.eval_every}; run dir {r.run_dir}",
+              flush=True)
+    logger = logs.RunLogger(r.run_dir, r.env_steps, e.camera_names)
+    try:
+        summary = runner.run(cfg, resume=bool(args.resume), progress_fn=logger)
+    finally:
+        logger.close()
+    print(json.dumps({k: v for k, v in summary.items() if k != "trace_counts"}), flush=True)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -181,12 +231,10 @@ def build_parser() -> argparse.ArgumentParser:
     d.set_defaults(fn=cmd_demos)
 
     t = sub.add_parser("train", help="train RLPD (+SymmGrid) from pixels in the batched sim")
-    try:
-        from symmgrid_mjx.training.config import add_train_args
-    except ImportError:  # the training loop is not built yet
-        add_train_args = None
-    if add_train_args is not None:
-        add_train_args(t)
+    from symmgrid_mjx.training.config import add_config_args
+
+    add_config_args(t)
+    t.add_argument("--resume", default=None, metavar="RUN_DIR", help="continue a run from its last checkpoint")
     t.add_argument("--compile-cache", default="auto", metavar="DIR|auto|off",
                    help=f"JAX persistent compilation cache (auto: {DEFAULT_COMPILE_CACHE} on CPU, off on GPU)")
     t.set_defaults(fn=cmd_train)
@@ -202,7 +250,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] in ("fake-robot", "deploy"):
         if argv[0] == "fake-robot":
-            from symmgrid_mjx.hardware.fake_robot import main_fake_robot as hw_main
+            from symmgrid_mjx.fake_robot import main as hw_main
         else:
             from symmgrid_mjx.hardware.deploy import main_deploy as hw_main
         return int(hw_main(argv[1:]) or 0)

@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from symmgrid_mjx.agents import networks as nets
-from symmgrid_mjx.training import checkpoint as ckpt
+from symmgrid_mjx import checkpoint as ckpt
 
 SPEC_FORMAT = 1
 

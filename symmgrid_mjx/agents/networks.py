@@ -30,32 +30,39 @@ from flax import serialization, struct
 Params = Any  # a nested dict of arrays
 
 ENCODERS = ("conv", "resnet10")
-CAMERA_BATCHING = ("stacked", "per_camera")
-CONV_LOWERINGS = ("pad_stem", "s2d_stem", "stem_patches", "patches", "xla")
+CONV_LOWERINGS = ("xla", "patches")
 COMPUTE_DTYPES = ("float32", "bfloat16")
-# Named variants of the compact conv trunk: NetworkConfig / AgentConfig field overrides ("default": none).
-# "patch4": a 4x4/4 patchify stem, then 3x3 convs with strides 2, 2, 1: the default's final map size (8x8
-# at 128^2) from a stem output a quarter the size.
-CONV_TRUNKS: dict[str, dict[str, tuple[int, ...]]] = {
-    "default": {},
-    "patch4": {"conv_kernel_sizes": (4, 3, 3, 3), "conv_strides": (4, 2, 2, 1)},
+# Named compact conv trunks: (kernel sizes, strides) per layer; a 1-tuple applies to every layer.
+# "patch4": a 4x4/4 patchify stem, then 3x3 convs with strides 2, 2, 1: the default's final map size (8x8 at
+# 128^2) from a stem output a quarter the size.
+CONV_TRUNKS: dict[str, tuple[tuple[int, ...], tuple[int, ...]]] = {
+    "default": ((3,), (2,)),
+    "patch4": ((4, 3, 3, 3), (4, 2, 2, 1)),
 }
 _IMAGENET_MEAN = (0.485, 0.456, 0.406)
 _IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
+def _check(ok: bool, name: str, value: Any, allowed: str) -> None:
+    if not ok:
+        raise ValueError(f"{name}={value!r} is invalid; allowed: {allowed}")
+
+
+def _pos_ints(v: tuple[int, ...]) -> bool:
+    return len(v) >= 1 and all(isinstance(x, int) and x >= 1 for x in v)
+
+
 @dataclasses.dataclass(frozen=True)
 class NetworkConfig:
-    """Static description of the policy/critic networks (hashable; a jit static argument)."""
+    """Static description of the policy/critic networks (frozen, validated, hashable: a jit static argument).
+
+    `image_keys` and `action_dim` come from the task (the trainer fills them)."""
 
     image_keys: tuple[str, ...] = ("wrist_1", "wrist_2")
     action_dim: int = 6
     encoder: str = "conv"  # "conv" (compact, trained from scratch) | "resnet10"
+    conv_trunk: str = "default"  # a name in CONV_TRUNKS: the compact trunk's kernel sizes and strides
     conv_features: tuple[int, ...] = (32, 32, 32, 32)
-    conv_strides: tuple[int, ...] = (2, 2, 2, 2)
-    # Square kernel size per conv layer: one value for every layer, or one per layer. E.g. a patchify stem,
-    # (4, 3, 3, 3) with strides (4, 2, 2, 1): the same 8x8 map at 128^2 from a quarter of the stem's pixels.
-    conv_kernel_sizes: tuple[int, ...] = (3,)
     resnet_width: int = 64
     freeze_trunk: bool = False  # stop gradients below the spatial embeddings (SERL freezes its ResNet)
     num_spatial_blocks: int = 8
@@ -66,38 +73,59 @@ class NetworkConfig:
     std_min: float = 1e-5
     std_max: float = 5.0
     compute_dtype: str = "float32"  # convs and matmuls; params and LayerNorms stay fp32
-    # "stacked": cameras of one shape run as one vmapped (grouped) conv stack; "per_camera": one module
-    # call per camera. Same params and same function; only the XLA program differs.
-    camera_batching: str = "per_camera"
-    # How convs become XLA ops; the function and params are the same either way. "xla": lax.conv for
-    # every layer. "stem_patches": the first (3-channel) layer as patch extraction + one matmul (on an
-    # H200, cuDNN ran that layer with generic non-tensor-core kernels plus layout transposes: ~1/3 of an
-    # update, benchmarks/profile_update.py). "patches": every conv of the compact trunk that way; vmapped
-    # over seeds it becomes batched GEMMs instead of grouped convs (faster for seeds trained together, on
-    # an H100 and on CPU; slower for one agent on an H100). "s2d_stem": the first layer as space-to-depth
-    # (2x2 pixel blocks -> 12 channels) + a stride-1 2x2 lax.conv whose kernel is built from the same 3x3
-    # param (S2DConv): a 12-channel cuDNN conv instead of a 3-channel one; other layers stay nn.Conv. A stem
-    # whose stride is not 2 stays nn.Conv; odd H/W are handled exactly (S2DConv pads one row/col of zeros).
-    # "pad_stem": the first layer's input channels (3) zero-padded to 8, with the kernel zero-padded to
-    # match (PadConv): cuDNN gets a tensor-core shape instead of its generic 3-channel kernel (on an H200
-    # that kernel plus its layout transposes were ~1/3 of a bf16 update); XLA pads only when that grows the
-    # tensor by < 35%, so it does not do this itself.
-    # The ResNet-10 variant lowers only its 7x7 stem: PatchConv under "stem_patches"/"patches", S2DConv
-    # (a 4x4 block kernel) under "s2d_stem", PadConv under "pad_stem".
-    # TrainConfig's "auto" picks per run (training/config.py: auto_conv_lowering).
+    # Set by the trainer from how many seeds share a device; not a user option (same function, same params).
+    # "xla": lax.conv. "patches": the compact trunk's convs (the ResNet's 7x7 stem) as patch extraction + one
+    # matmul (PatchConv), which vmapped over seeds becomes batched GEMMs instead of grouped convs.
     conv_lowering: str = "xla"
+
+    def __post_init__(self) -> None:
+        for name in ("image_keys", "conv_features", "hidden_dims"):
+            object.__setattr__(self, name, tuple(getattr(self, name)))
+
+        def check(name: str, ok: bool, allowed: str) -> None:
+            _check(ok, name, getattr(self, name), allowed)
+
+        check("image_keys", all(isinstance(k, str) and k and k != "state" for k in self.image_keys),
+              "non-empty camera names other than 'state'")
+        check("action_dim", isinstance(self.action_dim, int) and self.action_dim >= 1, "int >= 1")
+        check("use_proprio", self.use_proprio or len(self.image_keys) > 0, "True when there are no image_keys")
+        check("encoder", self.encoder in ENCODERS, ", ".join(ENCODERS))
+        check("conv_trunk", self.conv_trunk in CONV_TRUNKS, ", ".join(CONV_TRUNKS))
+        check("conv_features", _pos_ints(self.conv_features), "one or more ints >= 1")
+        n = {len(v) for v in CONV_TRUNKS[self.conv_trunk]} - {1}
+        check("conv_features", not n or len(self.conv_features) in n,
+              f"{next(iter(n), 1)} layers for conv_trunk={self.conv_trunk!r}")
+        check("resnet_width", isinstance(self.resnet_width, int) and self.resnet_width >= 4
+              and self.resnet_width % 4 == 0, "multiple of 4 (GroupNorm with 4 groups)")
+        for name in ("num_spatial_blocks", "bottleneck_dim", "proprio_latent_dim"):
+            check(name, isinstance(getattr(self, name), int) and getattr(self, name) >= 1, "int >= 1")
+        check("hidden_dims", _pos_ints(self.hidden_dims), "one or more ints >= 1")
+        check("std_min", 0 < self.std_min < self.std_max, "0 < std_min < std_max")
+        check("compute_dtype", self.compute_dtype in COMPUTE_DTYPES, ", ".join(COMPUTE_DTYPES))
+        check("conv_lowering", self.conv_lowering in CONV_LOWERINGS, ", ".join(CONV_LOWERINGS))
 
     @property
     def dtype(self) -> jnp.dtype:
         return jnp.bfloat16 if self.compute_dtype == "bfloat16" else jnp.float32
 
+    @property
+    def conv_layers(self) -> tuple[tuple[int, int, int], ...]:
+        """(features, kernel size, stride) of every layer of the compact trunk."""
+        n = len(self.conv_features)
+        kernels, strides = (v * n if len(v) == 1 else v for v in CONV_TRUNKS[self.conv_trunk])
+        return tuple(zip(self.conv_features, kernels, strides, strict=True))
+
     def to_dict(self) -> dict[str, Any]:
+        """JSON-ready: tuples as lists."""
         return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> NetworkConfig:
-        names = {f.name for f in dataclasses.fields(cls)}
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items() if k in names})
+        """Inverse of `to_dict`; unknown keys are refused."""
+        names = [f.name for f in dataclasses.fields(cls)]
+        unknown = sorted(set(d) - set(names))
+        _check(not unknown, "NetworkConfig keys", unknown, ", ".join(names))
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
 
 
 # ----------------------------------------------------------------------------------------------
@@ -169,120 +197,24 @@ class PatchConv(nn.Module):
         return y
 
 
-class S2DConv(nn.Module):
-    """A stride-2 nn.Conv (same param names, shapes and init) lowered as space-to-depth + a stride-1 conv.
-
-    Output pixel i of a k-tap stride-2 conv reads padded input rows 2i .. 2i+k-1, i.e. 2x2 blocks
-    i .. i+b-1 with b = ceil(k/2) (for odd k only the first row of the last block). So the input becomes
-    (B, H/2, W/2, 4*Cin) blocks, channels in (row, col, channel) order, and one lax.conv with a
-    (b, b, 4*Cin, Cout) kernel and stride 1 computes the same output. That kernel is built here from
-    the (k, k, Cin, Cout) param `kernel`: zero-filled to (2b, 2b), taps split into (block, offset). The
-    zero padding goes to the conv in whole blocks; only a leftover odd row/col (odd pad_lo, odd H + pad)
-    is padded onto the input. For a 3x3 SAME stem on an even image that is no input pad at all and a
-    2x2 conv with padding ((0, 1), (0, 1)): a 12-channel cuDNN conv instead of a 3-channel one.
-    """
-
-    features: int
-    kernel_size: tuple[int, int]
-    strides: tuple[int, int] = (2, 2)
-    padding: Any = "SAME"  # "SAME" | "VALID" | ((lo, hi), (lo, hi))
-    use_bias: bool = True
-    dtype: Any = jnp.float32
-
-    @nn.compact
-    def __call__(self, x: jax.Array) -> jax.Array:
-        if tuple(self.strides) != (2, 2):
-            raise ValueError(f"S2DConv needs strides (2, 2), got {self.strides}")
-        kh, kw = self.kernel_size
-        _, h, w, cin = x.shape
-        kernel = self.param("kernel", nn.initializers.lecun_normal(), (kh, kw, cin, self.features))
-        if self.padding == "SAME":
-            pads = (_same_pads(h, kh, 2), _same_pads(w, kw, 2))
-        elif self.padding == "VALID":
-            pads = ((0, 0), (0, 0))
-        else:
-            pads = tuple(tuple(p) for p in self.padding)
-        in_pad, conv_pad, blocks = [], [], []
-        for size, k, (lo, hi) in zip((h, w), (kh, kw), pads, strict=True):
-            out, b = (size + lo + hi - k) // 2 + 1, -(-k // 2)
-            extra = 2 * (out + b - 1) - size - lo  # rows after the input that the last output's blocks span
-            in_pad.append((lo % 2, extra % 2 if extra >= 0 else extra, 0))  # negative: crop unread rows
-            conv_pad.append((lo // 2, max(extra, 0) // 2))
-            blocks.append(b)
-        (bh, bw), dt = blocks, self.dtype
-        x = jax.lax.pad(x.astype(dt), jnp.zeros((), dt), ((0, 0, 0), *in_pad, (0, 0, 0)))
-        n, h2, w2, _ = x.shape
-        x = x.reshape(n, h2 // 2, 2, w2 // 2, 2, cin).transpose(0, 1, 3, 2, 4, 5).reshape(n, h2 // 2, w2 // 2, 4 * cin)
-        k2 = jnp.pad(kernel.astype(dt), ((0, 2 * bh - kh), (0, 2 * bw - kw), (0, 0), (0, 0)))
-        k2 = k2.reshape(bh, 2, bw, 2, cin, self.features).transpose(0, 2, 1, 3, 4, 5)
-        k2 = k2.reshape(bh, bw, 4 * cin, self.features)
-        y = jax.lax.conv_general_dilated(x, k2, (1, 1), conv_pad, dimension_numbers=("NHWC", "HWIO", "NHWC"))
-        if self.use_bias:
-            y = y + self.param("bias", nn.initializers.zeros_init(), (self.features,)).astype(dt)
-        return y
-
-
-class PadConv(nn.Module):
-    """nn.Conv (same param names, shapes and init) with the input channels zero-padded to a multiple of
-    `multiple`, and the kernel's input axis zero-padded to match: the padded taps multiply zeros, so the
-    function is the same; only the conv's shape changes (a tensor-core shape for cuDNN)."""
-
-    features: int
-    kernel_size: tuple[int, int]
-    strides: tuple[int, int] = (1, 1)
-    padding: Any = "SAME"  # "SAME" | "VALID" | ((lo, hi), (lo, hi))
-    use_bias: bool = True
-    dtype: Any = jnp.float32
-    multiple: int = 8
-
-    @nn.compact
-    def __call__(self, x: jax.Array) -> jax.Array:
-        cin = x.shape[-1]
-        kernel = self.param("kernel", nn.initializers.lecun_normal(), (*self.kernel_size, cin, self.features))
-        extra = -cin % self.multiple
-        x = jnp.pad(x.astype(self.dtype), ((0, 0), (0, 0), (0, 0), (0, extra)))
-        k = jnp.pad(kernel.astype(self.dtype), ((0, 0), (0, 0), (0, extra), (0, 0)))
-        pad = self.padding if isinstance(self.padding, str) else tuple(tuple(p) for p in self.padding)
-        y = jax.lax.conv_general_dilated(x, k, tuple(self.strides), pad,
-                                         dimension_numbers=("NHWC", "HWIO", "NHWC"))
-        if self.use_bias:
-            y = y + self.param("bias", nn.initializers.zeros_init(), (self.features,)).astype(self.dtype)
-        return y
-
-
-# The first layer's module under each `conv_lowering` (the compact trunk and the ResNet stem alike); the
-# compact trunk's other layers are "patches" under "patches" and "xla" otherwise.
-_STEM_LOWERING = {"patches": "patches", "stem_patches": "patches", "s2d_stem": "s2d", "pad_stem": "pad"}
-
-
-def _conv(lowering: str, features: int, kernel_size: tuple[int, int], strides: tuple[int, int],
+def _conv(patches: bool, features: int, kernel_size: tuple[int, int], strides: tuple[int, int],
           **kw: Any) -> nn.Module:
-    """One conv layer's module: "patches" -> PatchConv, "s2d" -> S2DConv if the stride is 2 (else
-    nn.Conv), "pad" -> PadConv, anything else -> nn.Conv. All have the same params and compute the same
-    function."""
-    if lowering == "s2d" and tuple(strides) == (2, 2):
-        return S2DConv(features, kernel_size, strides, **kw)
-    if lowering == "pad":
-        return PadConv(features, kernel_size, strides, **kw)
-    return (PatchConv if lowering == "patches" else nn.Conv)(features, kernel_size, strides, **kw)
+    """One conv layer: PatchConv if `patches`, else nn.Conv (same params, same function)."""
+    return (PatchConv if patches else nn.Conv)(features, kernel_size, strides, **kw)
 
 
 class ConvTrunk(nn.Module):
-    """Compact from-scratch encoder: convs (3x3, stride 2 by default) with ReLU."""
+    """Compact from-scratch encoder: convs with ReLU; `layers` = (features, kernel size, stride) each."""
 
-    features: tuple[int, ...]
-    strides: tuple[int, ...]
+    layers: tuple[tuple[int, int, int], ...]
     dtype: Any = jnp.float32
     lowering: str = "xla"
-    kernel_sizes: tuple[int, ...] = (3,)  # one for every layer, or one per layer
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        ks = self.kernel_sizes * len(self.features) if len(self.kernel_sizes) == 1 else self.kernel_sizes
-        for i, (f, s, k) in enumerate(zip(self.features, self.strides, ks, strict=True)):
-            low = _STEM_LOWERING.get(self.lowering, "xla") if i == 0 else (
-                "patches" if self.lowering == "patches" else "xla")
-            x = _conv(low, f, (k, k), (s, s), padding="SAME", dtype=self.dtype, name=f"conv{i}")(x)
+        for i, (f, k, s) in enumerate(self.layers):
+            x = _conv(self.lowering == "patches", f, (k, k), (s, s), padding="SAME", dtype=self.dtype,
+                      name=f"conv{i}")(x)
             x = nn.relu(x)
         return x
 
@@ -315,9 +247,8 @@ class ResNet10Trunk(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         x = (x - jnp.asarray(_IMAGENET_MEAN, x.dtype)) / jnp.asarray(_IMAGENET_STD, x.dtype)
-        low = _STEM_LOWERING.get(self.lowering, "xla")  # only the 7x7 stem is lowered
-        x = _conv(low, self.width, (7, 7), (2, 2), padding=((3, 3), (3, 3)), use_bias=False,
-                  dtype=self.dtype, name="conv_init")(x)
+        x = _conv(self.lowering == "patches", self.width, (7, 7), (2, 2), padding=((3, 3), (3, 3)),  # the stem only
+                  use_bias=False, dtype=self.dtype, name="conv_init")(x)
         x = nn.relu(nn.GroupNorm(num_groups=4, epsilon=1e-5, dtype=self.dtype, name="norm_init")(x))
         x = nn.max_pool(x, (3, 3), (2, 2), padding="SAME")
         for i in range(4):
@@ -335,8 +266,7 @@ class PixelEncoder(nn.Module):
         cfg, dt = self.cfg, self.cfg.dtype
         x = images.astype(dt) / jnp.asarray(255.0, dt)
         if cfg.encoder == "conv":
-            x = ConvTrunk(cfg.conv_features, cfg.conv_strides, dt, cfg.conv_lowering, cfg.conv_kernel_sizes,
-                          name="trunk")(x)
+            x = ConvTrunk(cfg.conv_layers, dt, cfg.conv_lowering, name="trunk")(x)
         else:
             x = ResNet10Trunk(cfg.resnet_width, dt, cfg.conv_lowering, name="trunk")(x)
         if cfg.freeze_trunk:
@@ -419,21 +349,7 @@ class PolicyParams(struct.PyTreeNode):
 
 def encode(cfg: NetworkConfig, encoder_params: Params, observations: Mapping[str, jax.Array]) -> jax.Array:
     """Embedding (B, D): cameras in `cfg.image_keys` order, then the proprio latent (ObservationEncoder)."""
-    keys = cfg.image_keys
-    shapes = {tuple(observations[k].shape) for k in keys}
-    if cfg.camera_batching == "per_camera" or len(keys) < 2 or len(shapes) != 1:
-        return ObservationEncoder(cfg).apply(encoder_params, observations)
-    # Same function, one program for all cameras: stack the per-camera params and images, vmap.
-    params = encoder_params["params"]
-    stacked = jax.tree.map(lambda *p: jnp.stack(p), *[params[f"image_{k}"] for k in keys])
-    images = jnp.stack([observations[k] for k in keys])
-    feats = jax.vmap(lambda p, x: PixelEncoder(cfg).apply({"params": p}, x))(stacked, images)  # (C, B, D)
-    feats = [feats[i] for i in range(len(keys))]
-    if cfg.use_proprio:  # the proprio branch alone: ObservationEncoder without cameras, same param names
-        rest = {k: v for k, v in params.items() if not k.startswith("image_")}
-        no_cams = dataclasses.replace(cfg, image_keys=())
-        feats.append(ObservationEncoder(no_cams).apply({"params": rest}, {"state": observations["state"]}))
-    return jnp.concatenate(feats, axis=-1)
+    return ObservationEncoder(cfg).apply(encoder_params, observations)
 
 
 def critic_heads(

@@ -1,20 +1,20 @@
 """RLPD as SERL configures it (DrQ encoders, 10-head critic ensemble, tanh-Gaussian actor).
 
-Owns `AgentConfig` (frozen, validated), the immutable `RLPDAgent` pytree and its pure update functions:
-  update(agent, batches)        U = n * critic_actor_ratio sub-batches on a leading axis: n rounds of
-                                (ratio critic updates under lax.scan, then one actor + temperature
-                                update on the round's last sub-batch, with the same augmentation).
-  update_critic(agent, batch)   one critic update (+ soft target update); the naive building block.
-  update_actor(agent, batch)    one actor + temperature update.
-  sample_actions(agent, obs, rng, deterministic)  delegates to `symmgrid_mjx.policy.policy_apply`.
-None of these are jitted here: the training loop jits (and donates) the step that calls them.
-`AgentConfig.update_loop` picks lax.scan or a straight-line loop for the U updates ("auto": straight
-line on XLA:CPU, where a conv weight gradient inside a while loop ran ~20x slower; scan elsewhere).
+Owns `AgentConfig` (frozen, validated; the networks' part is its `network: NetworkConfig`), the immutable
+`RLPDAgent` pytree and its pure functions:
+  init_agent(config, observations, rng)  a fresh agent (`RLPDAgent.create` is its jitted host wrapper).
+  update(agent, batches)         U = n * critic_actor_ratio sub-batches on a leading axis: n rounds of
+                                 (critic_actor_ratio critic updates, then one actor + temperature update
+                                 on the round's last sub-batch, with the same augmentation).
+  update_critic / update_actor   one critic update (+ soft target update) / one actor + temperature update.
+  critic_target, select_observations, scan_loop, cpu_unrolls.
+Only `RLPDAgent.create` jits; the training loop jits (and donates) the step that calls the rest.
 
-Design notes: the critic owns the encoder (its loss trains it); the actor sees the critic's embedding
-through stop_gradient. One encoder pass on obs is shared by all heads; next_obs is encoded once (by the
-target encoder by default, as SERL's target params include the encoder) and serves both the next-action
-sample and the target heads; only the sampled subset of target heads is evaluated.
+The critic owns the encoder (its loss trains it); the actor reads the critic's embedding under
+stop_gradient. One encoder pass on obs serves all heads; next_obs is encoded once (by the target encoder by
+default, as SERL's target params include the encoder) for both the next-action sample and the target heads,
+and only the sampled subset of target heads is evaluated. Critic and actor use Adam on one flat vector
+(optax.flatten: Adam's arithmetic in a few large kernels instead of one set per leaf).
 """
 
 from __future__ import annotations
@@ -33,36 +33,15 @@ from symmgrid_mjx.agents import networks as nets
 from symmgrid_mjx.agents.augment import augment_observations
 
 Batch = Mapping[str, Any]
-OPTIMIZER_LAYOUTS = ("tree", "flat")
-ACTOR_EMBEDDINGS = ("fresh", "reuse")
-TARGET_BATCHINGS = ("per_update", "per_call")
 Info = dict[str, jax.Array]
+NEXT_OBS_ENCODERS = ("target", "online")
 
 
 @dataclasses.dataclass(frozen=True)
 class AgentConfig:
     """Static hyperparameters (SERL's RLPD defaults). Hashable: a non-pytree field of the agent."""
 
-    action_dim: int = 6
-    image_keys: tuple[str, ...] = ("wrist_1", "wrist_2")
-    # networks
-    encoder: str = "conv"
-    conv_features: tuple[int, ...] = (32, 32, 32, 32)
-    conv_strides: tuple[int, ...] = (2, 2, 2, 2)
-    conv_kernel_sizes: tuple[int, ...] = (3,)  # see NetworkConfig
-    resnet_width: int = 64
-    freeze_trunk: bool = False
-    num_spatial_blocks: int = 8
-    bottleneck_dim: int = 256
-    use_proprio: bool = True
-    proprio_latent_dim: int = 64
-    hidden_dims: tuple[int, ...] = (256, 256)
-    std_min: float = 1e-5
-    std_max: float = 5.0
-    compute_dtype: str = "float32"
-    camera_batching: str = "per_camera"  # see NetworkConfig
-    conv_lowering: str = "xla"  # see NetworkConfig
-    # RLPD
+    network: nets.NetworkConfig = dataclasses.field(default_factory=nets.NetworkConfig)
     num_critics: int = 10
     critic_subsample_size: int = 2
     discount: float = 0.96
@@ -76,98 +55,60 @@ class AgentConfig:
     critic_actor_ratio: int = 4
     next_obs_encoder: str = "target"  # "target" (SERL) | "online" (DrQ-v2: current encoder, no grad)
     augment_pad: int = 4  # DrQ random shift; 0 disables
-    # How `update` loops over the U sub-batches: "scan" (lax.scan), "unroll" (straight-line Python loop,
-    # no while loop; longer compile) or "auto" = unroll on XLA:CPU when there are convs (image_keys),
-    # scan otherwise. On XLA:CPU a conv's weight gradient inside a while loop ran ~20x slower than outside
-    # one (jax 0.10, measured); a state-only agent has no convs, so unrolling would only cost compile time.
-    update_loop: str = "auto"
-    # "tree": Adam per parameter leaf. "flat": Adam on one concatenated vector (optax.flatten): the same
-    # arithmetic in a few large kernels instead of one set per leaf (the critic has ~40 leaves).
-    optimizer_layout: str = "tree"
-    # What the round's actor update reads: "fresh" re-encodes the observations with the critic encoder
-    # after the round's last critic update; "reuse" takes the embedding that last critic update computed
-    # (same batch, same augmentation; encoder params one step older): one encoder pass fewer per round.
-    actor_embedding: str = "fresh"
-    # When the critic targets are computed. "per_update": each critic update's own, from the target
-    # critic and actor as they are then (SERL). "per_call": all U targets of an `update` call first, in one
-    # pass over U * B next observations, from the call's initial target critic and actor: target params up
-    # to U - 1 critic updates old (tau = 0.005: an EMA over ~200 updates) and the actor up to U / ratio - 1
-    # actor updates old. An approximation, for throughput; not SERL's default.
-    target_batching: str = "per_update"
 
     def __post_init__(self) -> None:
-        for name in ("image_keys", "conv_features", "conv_strides", "conv_kernel_sizes", "hidden_dims"):
-            object.__setattr__(self, name, tuple(getattr(self, name)))
-
         def check(name: str, ok: bool, allowed: str) -> None:
             if not ok:
-                raise ValueError(f"AgentConfig.{name}={getattr(self, name)!r} invalid; allowed: {allowed}")
+                raise ValueError(f"{name}={getattr(self, name)!r} is invalid; allowed: {allowed}")
 
-        check("action_dim", isinstance(self.action_dim, int) and self.action_dim >= 1, "int >= 1")
-        check("image_keys", all(isinstance(k, str) and k and k != "state" for k in self.image_keys),
-              "non-empty camera names other than 'state'")
-        check("use_proprio", self.use_proprio or len(self.image_keys) > 0, "True when no image_keys")
-        check("encoder", self.encoder in nets.ENCODERS, " | ".join(nets.ENCODERS))
-        check("compute_dtype", self.compute_dtype in nets.COMPUTE_DTYPES, " | ".join(nets.COMPUTE_DTYPES))
-        check("conv_lowering", self.conv_lowering in nets.CONV_LOWERINGS, " | ".join(nets.CONV_LOWERINGS))
-        check("camera_batching", self.camera_batching in nets.CAMERA_BATCHING, " | ".join(nets.CAMERA_BATCHING))
-        check("conv_features", len(self.conv_features) >= 1 and all(f >= 1 for f in self.conv_features),
-              "one or more ints >= 1")
-        check("conv_strides", len(self.conv_strides) == len(self.conv_features)
-              and all(s >= 1 for s in self.conv_strides), "ints >= 1, as many as conv_features")
-        check("conv_kernel_sizes", len(self.conv_kernel_sizes) in (1, len(self.conv_features))
-              and all(isinstance(k, int) and k >= 1 for k in self.conv_kernel_sizes),
-              "ints >= 1: one for every layer, or as many as conv_features")
-        check("resnet_width", self.resnet_width >= 4 and self.resnet_width % 4 == 0,
-              "multiple of 4 (GroupNorm with 4 groups)")
-        check("num_spatial_blocks", self.num_spatial_blocks >= 1, "int >= 1")
-        check("bottleneck_dim", self.bottleneck_dim >= 1, "int >= 1")
-        check("proprio_latent_dim", self.proprio_latent_dim >= 1, "int >= 1")
-        check("hidden_dims", len(self.hidden_dims) >= 1 and all(h >= 1 for h in self.hidden_dims),
-              "one or more ints >= 1")
-        check("std_min", 0 < self.std_min < self.std_max, "0 < std_min < std_max")
+        check("network", isinstance(self.network, nets.NetworkConfig), "a NetworkConfig")
         check("num_critics", isinstance(self.num_critics, int) and self.num_critics >= 1, "int >= 1")
-        check("critic_subsample_size", 1 <= self.critic_subsample_size <= self.num_critics,
-              f"1..num_critics ({self.num_critics})")
+        check("critic_subsample_size", isinstance(self.critic_subsample_size, int)
+              and 1 <= self.critic_subsample_size <= self.num_critics, f"1..num_critics ({self.num_critics})")
         check("discount", 0.0 <= self.discount <= 1.0, "[0, 1]")
         check("tau", 0.0 < self.tau <= 1.0, "(0, 1]")
         for lr in ("actor_lr", "critic_lr", "temp_lr"):
-            check(lr, self.__dict__[lr] > 0 and math.isfinite(self.__dict__[lr]), "finite > 0")
+            check(lr, getattr(self, lr) > 0 and math.isfinite(getattr(self, lr)), "finite > 0")
         check("init_temperature", self.init_temperature > 0, "> 0")
         check("target_entropy", self.target_entropy is None or math.isfinite(self.target_entropy),
               "None or a finite float")
         check("critic_actor_ratio", isinstance(self.critic_actor_ratio, int) and self.critic_actor_ratio >= 1,
               "int >= 1")
-        check("next_obs_encoder", self.next_obs_encoder in ("target", "online"), "target | online")
+        check("next_obs_encoder", self.next_obs_encoder in NEXT_OBS_ENCODERS, ", ".join(NEXT_OBS_ENCODERS))
         check("augment_pad", isinstance(self.augment_pad, int) and self.augment_pad >= 0, "int >= 0")
-        check("update_loop", self.update_loop in ("auto", "scan", "unroll"), "auto | scan | unroll")
-        check("optimizer_layout", self.optimizer_layout in OPTIMIZER_LAYOUTS, " | ".join(OPTIMIZER_LAYOUTS))
-        check("actor_embedding", self.actor_embedding in ACTOR_EMBEDDINGS, " | ".join(ACTOR_EMBEDDINGS))
-        check("target_batching", self.target_batching in TARGET_BATCHINGS, " | ".join(TARGET_BATCHINGS))
 
     @property
     def target_entropy_value(self) -> float:
-        return -self.action_dim / 2 if self.target_entropy is None else float(self.target_entropy)
-
-    @property
-    def network(self) -> nets.NetworkConfig:
-        names = {f.name for f in dataclasses.fields(nets.NetworkConfig)}
-        return nets.NetworkConfig(**{k: v for k, v in dataclasses.asdict(self).items() if k in names})
+        return -self.network.action_dim / 2 if self.target_entropy is None else float(self.target_entropy)
 
     def to_dict(self) -> dict[str, Any]:
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+        """JSON-ready: `network` as a nested dict, tuples as lists."""
+        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        return {**d, "network": self.network.to_dict()}
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> AgentConfig:
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
+        """Inverse of `to_dict`; unknown keys are refused."""
+        names = [f.name for f in dataclasses.fields(cls)]
+        unknown = sorted(set(d) - set(names))
         if unknown:
-            raise ValueError(f"unknown AgentConfig fields {unknown}")
-        return cls(**dict(d))
+            raise ValueError(f"AgentConfig keys={unknown!r} is invalid; allowed: {', '.join(names)}")
+        d = dict(d)
+        if "network" in d:
+            d["network"] = nets.NetworkConfig.from_dict(d["network"])
+        return cls(**d)
 
 
-def _adam(lr: float, layout: str = "tree") -> optax.GradientTransformation:
-    return optax.flatten(optax.adam(lr)) if layout == "flat" else optax.adam(lr)
+def _critic_opt(config: AgentConfig) -> optax.GradientTransformation:
+    return optax.flatten(optax.adam(config.critic_lr))
+
+
+def _actor_opt(config: AgentConfig) -> optax.GradientTransformation:
+    return optax.flatten(optax.adam(config.actor_lr))
+
+
+def _temp_opt(config: AgentConfig) -> optax.GradientTransformation:
+    return optax.adam(config.temp_lr)
 
 
 def _inv_softplus(x: float) -> float:
@@ -194,14 +135,10 @@ class RLPDAgent(struct.PyTreeNode):
     def create(
         cls, config: AgentConfig, observations: Mapping[str, Any], rng: jax.Array | int = 0
     ) -> RLPDAgent:
-        """Initialise from an example observation batch (leading batch axis; extra keys ignored)."""
+        """`init_agent` under jit (one compile instead of many eager ops); `rng` may be an int seed."""
         if isinstance(rng, int):
             rng = jax.random.PRNGKey(rng)
-        obs = _select_obs(observations, config)
-        for k in config.image_keys:
-            if obs[k].ndim != 4:
-                raise ValueError(f"observation {k!r} must be (B, H, W, C); got shape {tuple(obs[k].shape)}")
-        return _create_jit(config, obs, rng)
+        return _init_agent_jit(config, select_observations(observations, config), rng)
 
     @property
     def temperature(self) -> jax.Array:
@@ -214,7 +151,23 @@ class RLPDAgent(struct.PyTreeNode):
 # ----------------------------------------------------------------------------------------------
 
 
-def _create(config: AgentConfig, obs: dict[str, jax.Array], rng: jax.Array) -> RLPDAgent:
+def select_observations(observations: Mapping[str, Any], config: AgentConfig) -> dict[str, jax.Array]:
+    """The entries the networks read (the cameras, then "state" if use_proprio); other keys are dropped."""
+    net = config.network
+    keys = list(net.image_keys) + (["state"] if net.use_proprio else [])
+    missing = [k for k in keys if k not in observations]
+    if missing:
+        raise ValueError(f"observations lack keys {missing}; have {sorted(observations)}")
+    return {k: jnp.asarray(observations[k]) for k in keys}
+
+
+def init_agent(config: AgentConfig, observations: Mapping[str, Any], rng: jax.Array) -> RLPDAgent:
+    """A fresh agent from an example observation batch (leading batch axis; extra keys ignored). Pure and
+    jittable (config static); vmap it over keys for several seeds."""
+    obs = select_observations(observations, config)
+    for k in config.network.image_keys:
+        if obs[k].ndim != 4:
+            raise ValueError(f"observation {k!r} must be (B, H, W, C); got shape {tuple(obs[k].shape)}")
     rng, k_init = jax.random.split(rng)
     p = nets.init_params(config.network, k_init, obs, config.num_critics)
     critic = {"encoder": p["encoder"], "heads": p["heads"]}
@@ -224,9 +177,9 @@ def _create(config: AgentConfig, obs: dict[str, jax.Array], rng: jax.Array) -> R
         target_critic=jax.tree.map(jnp.copy, critic),
         actor=p["actor"],
         temp=temp,
-        critic_opt=_adam(config.critic_lr, config.optimizer_layout).init(critic),
-        actor_opt=_adam(config.actor_lr, config.optimizer_layout).init(p["actor"]),
-        temp_opt=_adam(config.temp_lr).init(temp),
+        critic_opt=_critic_opt(config).init(critic),
+        actor_opt=_actor_opt(config).init(p["actor"]),
+        temp_opt=_temp_opt(config).init(temp),
         rng=rng,
         step=jnp.zeros((), jnp.int32),
         actor_step=jnp.zeros((), jnp.int32),
@@ -234,15 +187,7 @@ def _create(config: AgentConfig, obs: dict[str, jax.Array], rng: jax.Array) -> R
     )
 
 
-_create_jit = jax.jit(_create, static_argnums=0)  # one compile instead of many eager ops
-
-
-def _select_obs(observations: Mapping[str, Any], config: AgentConfig) -> dict[str, jax.Array]:
-    keys = list(config.image_keys) + (["state"] if config.use_proprio else [])
-    missing = [k for k in keys if k not in observations]
-    if missing:
-        raise ValueError(f"observations lack keys {missing}; have {sorted(observations)}")
-    return {k: jnp.asarray(observations[k]) for k in keys}
+_init_agent_jit = jax.jit(init_agent, static_argnums=0)
 
 
 def _aug_keys(key: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
@@ -252,9 +197,10 @@ def _aug_keys(key: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array, jax.Arra
 
 
 def _augment(obs: Mapping[str, jax.Array], key: jax.Array, config: AgentConfig) -> dict[str, jax.Array]:
-    if config.augment_pad == 0 or not config.image_keys:
+    keys = config.network.image_keys
+    if config.augment_pad == 0 or not keys:
         return dict(obs)
-    return augment_observations(obs, key, config.image_keys, config.augment_pad)
+    return augment_observations(obs, key, keys, config.augment_pad)
 
 
 def critic_target(
@@ -276,60 +222,38 @@ def critic_target(
     return jax.lax.stop_gradient(target), {"target_q": target.mean(), "next_q_subset": idx}
 
 
-def _critic_step(
-    agent: RLPDAgent, batch: Batch, key: jax.Array, target: jax.Array | None = None
-) -> tuple[RLPDAgent, Info]:
-    agent, info, _ = _critic_step_emb(agent, batch, key, target)
-    return agent, info
-
-
-def _batch_target(agent: RLPDAgent, batch: Batch, key: jax.Array) -> tuple[jax.Array, Info]:
-    """The critic target of one sub-batch under the critic-update key `key` (its next_obs augmentation,
-    next-action sample and head subset)."""
-    cfg = agent.config
-    _, k_next, k_act, k_sub = _aug_keys(key)
-    next_obs = _augment(_select_obs(batch["next_observations"], cfg), k_next, cfg)
+def _critic_step(agent: RLPDAgent, batch: Batch, key: jax.Array) -> tuple[RLPDAgent, Info]:
+    """One critic update toward its own target; `key` gives the obs and next_obs augmentations, the
+    next-action sample and the target-head subset."""
+    cfg, net = agent.config, agent.config.network
+    k_obs, k_next, k_act, k_sub = _aug_keys(key)
+    obs = _augment(select_observations(batch["observations"], cfg), k_obs, cfg)
+    next_obs = _augment(select_observations(batch["next_observations"], cfg), k_next, cfg)
+    actions = jnp.asarray(batch["actions"], jnp.float32)
     rewards = jnp.asarray(batch["rewards"], jnp.float32)
     masks = jnp.asarray(batch["masks"], jnp.float32)
-    return critic_target(agent, next_obs, rewards, masks, k_act, k_sub)
+    target, tinfo = critic_target(agent, next_obs, rewards, masks, k_act, k_sub)
 
-
-def _critic_step_emb(
-    agent: RLPDAgent, batch: Batch, key: jax.Array, target: jax.Array | None = None
-) -> tuple[RLPDAgent, Info, jax.Array]:
-    """One critic update (toward `target` if given, else its own); also returns the (pre-update, no-grad)
-    embedding of the augmented obs."""
-    cfg, net = agent.config, agent.config.network
-    obs = _augment(_select_obs(batch["observations"], cfg), _aug_keys(key)[0], cfg)
-    actions = jnp.asarray(batch["actions"], jnp.float32)
-    if target is None:
-        target, tinfo = _batch_target(agent, batch, key)
-    else:
-        tinfo = {"target_q": target.mean()}
-
-    def loss_fn(critic: nets.Params) -> tuple[jax.Array, tuple[jax.Array, jax.Array]]:
+    def loss_fn(critic: nets.Params) -> tuple[jax.Array, jax.Array]:
         emb = nets.encode(net, critic["encoder"], obs)  # one pass shared by all heads
         qs = nets.critic_heads(net, critic["heads"], emb, actions)  # (E, B)
-        return jnp.mean((qs - target[None]) ** 2), (qs, emb)
+        return jnp.mean((qs - target[None]) ** 2), qs
 
-    (loss, (qs, emb)), grads = jax.value_and_grad(loss_fn, has_aux=True)(agent.critic)
-    updates, opt = _adam(cfg.critic_lr, cfg.optimizer_layout).update(grads, agent.critic_opt, agent.critic)
+    (loss, qs), grads = jax.value_and_grad(loss_fn, has_aux=True)(agent.critic)
+    updates, opt = _critic_opt(cfg).update(grads, agent.critic_opt, agent.critic)
     critic = optax.apply_updates(agent.critic, updates)
     target_critic = optax.incremental_update(critic, agent.target_critic, cfg.tau)
     info = {"critic_loss": loss, "q": qs.mean(), "target_q": tinfo["target_q"],
             "critic_grad_norm": optax.tree.norm(grads)}
     agent = agent.replace(critic=critic, target_critic=target_critic, critic_opt=opt, step=agent.step + 1)
-    return agent, info, jax.lax.stop_gradient(emb)
+    return agent, info
 
 
-def _actor_step(
-    agent: RLPDAgent, batch: Batch, key_obs: jax.Array, key_act: jax.Array, emb: jax.Array | None = None
-) -> tuple[RLPDAgent, Info]:
-    """Actor + temperature update; `emb` (given) replaces the encoder pass over the batch's obs."""
+def _actor_step(agent: RLPDAgent, batch: Batch, key_obs: jax.Array, key_act: jax.Array) -> tuple[RLPDAgent, Info]:
+    """Actor + temperature update on the batch's obs, augmented with `key_obs`, encoded by the critic."""
     cfg, net = agent.config, agent.config.network
-    if emb is None:
-        obs = _augment(_select_obs(batch["observations"], cfg), key_obs, cfg)
-        emb = jax.lax.stop_gradient(nets.encode(net, agent.critic["encoder"], obs))  # actor: no encoder grad
+    obs = _augment(select_observations(batch["observations"], cfg), key_obs, cfg)
+    emb = jax.lax.stop_gradient(nets.encode(net, agent.critic["encoder"], obs))  # actor: no encoder grad
     temperature = agent.temperature
 
     def actor_loss(actor: nets.Params) -> tuple[jax.Array, jax.Array]:
@@ -339,14 +263,14 @@ def _actor_step(
         return jnp.mean(temperature * logp - q), logp
 
     (a_loss, logp), a_grads = jax.value_and_grad(actor_loss, has_aux=True)(agent.actor)
-    a_updates, a_opt = _adam(cfg.actor_lr, cfg.optimizer_layout).update(a_grads, agent.actor_opt, agent.actor)
+    a_updates, a_opt = _actor_opt(cfg).update(a_grads, agent.actor_opt, agent.actor)
     entropy = -jax.lax.stop_gradient(logp).mean()
 
     def temp_loss(raw: jax.Array) -> jax.Array:  # SERL's GEQ Lagrange multiplier on the entropy
         return jax.nn.softplus(raw) * (entropy - cfg.target_entropy_value)
 
     t_loss, t_grad = jax.value_and_grad(temp_loss)(agent.temp)
-    t_updates, t_opt = _adam(cfg.temp_lr).update(t_grad, agent.temp_opt, agent.temp)
+    t_updates, t_opt = _temp_opt(cfg).update(t_grad, agent.temp_opt, agent.temp)
     agent = agent.replace(
         actor=optax.apply_updates(agent.actor, a_updates), actor_opt=a_opt,
         temp=optax.apply_updates(agent.temp, t_updates), temp_opt=t_opt, actor_step=agent.actor_step + 1,
@@ -374,9 +298,9 @@ def _strip(batch: Batch) -> dict[str, Any]:
 
 
 def update(agent: RLPDAgent, batches: Batch) -> tuple[RLPDAgent, Info]:
-    """U = n * critic_actor_ratio critic updates (lax.scan) and n actor + temperature updates.
+    """U = n * critic_actor_ratio critic updates and n actor + temperature updates.
 
-    Each round of `critic_actor_ratio` sub-batches: critic updates on every sub-batch, then the actor and
+    Each round of `critic_actor_ratio` sub-batches: a critic update on every sub-batch, then the actor and
     temperature on the round's last sub-batch with the same obs augmentation the critic saw. Returns the
     new agent and info (critic metrics averaged over all U updates, actor metrics over the n rounds).
     """
@@ -389,66 +313,37 @@ def update(agent: RLPDAgent, batches: Batch) -> tuple[RLPDAgent, Info]:
     n = u // ratio
     rng, key = jax.random.split(agent.rng)
     keys = jax.random.split(key, (n, ratio + 1))  # ratio critic keys + one actor-sample key per round
-    agent = agent.replace(rng=rng)
-    targets = None
-    if cfg.target_batching == "per_call":  # every sub-batch's target from the initial agent, one pass
-        flat_keys = keys[:, :ratio].reshape((u,) + keys.shape[2:])
-        targets = jax.vmap(lambda b, k: _batch_target(agent, b, k)[0])(batches, flat_keys)  # (U, B)
-        targets = targets.reshape((n, ratio) + targets.shape[1:])
     rounds = jax.tree.map(lambda x: jnp.reshape(x, (n, ratio) + x.shape[1:]), batches)
 
-    unroll = cfg.update_loop == "unroll" or (cfg.update_loop == "auto" and cpu_unrolls(cfg))
+    def critic_body(a: RLPDAgent, x: tuple[Batch, jax.Array]) -> tuple[RLPDAgent, Info]:
+        return _critic_step(a, *x)
 
-    def loop(body: Callable[[Any, Any], tuple[Any, Any]], carry: Any, xs: Any, n_: int) -> tuple[Any, Any]:
-        """lax.scan, or its straight-line twin."""
-        if not unroll:
-            return jax.lax.scan(body, carry, xs)
-        outs = []
-        for i in range(n_):
-            carry, out = body(carry, jax.tree.map(lambda v, i=i: v[i], xs))
-            outs.append(out)
-        return carry, jax.tree.map(lambda *v: jnp.stack(v), *outs)
-
-    def critic_body(a: RLPDAgent, x: tuple[Batch, jax.Array, jax.Array | None]) -> tuple[RLPDAgent, Info]:
-        return _critic_step(a, x[0], x[1], x[2])
-
-    reuse = cfg.actor_embedding == "reuse"
-
-    def round_body(a: RLPDAgent, x: tuple[Batch, jax.Array, Any]) -> tuple[RLPDAgent, tuple[Info, Info]]:
-        rb, rk, rt = x
+    def round_body(a: RLPDAgent, x: tuple[Batch, jax.Array]) -> tuple[RLPDAgent, tuple[Info, Info]]:
+        rb, rk = x
+        a, c_info = scan_loop(critic_body, a, (rb, rk[:ratio]), ratio, cfg)
         last = jax.tree.map(lambda v: v[-1], rb)
-        last_t = None if rt is None else rt[-1]
-        if not reuse:
-            a, c_info = loop(critic_body, a, (rb, rk[:ratio], rt), ratio)
-            a, a_info = _actor_step(a, last, _aug_keys(rk[ratio - 1])[0], rk[ratio])
-            return a, (c_info, a_info)
-        # the first ratio - 1 critic updates, then the last one, which also hands the actor its embedding
-        c_first = None
-        if ratio > 1:
-            first = jax.tree.map(lambda v: v[:ratio - 1], (rb, rt))
-            a, c_first = loop(critic_body, a, (first[0], rk[:ratio - 1], first[1]), ratio - 1)
-        a, c_last, emb = _critic_step_emb(a, last, rk[ratio - 1], last_t)
-        c_info = jax.tree.map(lambda v: v[None], c_last)
-        if c_first is not None:
-            c_info = jax.tree.map(lambda f, v: jnp.concatenate([f, v]), c_first, c_info)
-        a, a_info = _actor_step(a, last, _aug_keys(rk[ratio - 1])[0], rk[ratio], emb=emb)
+        a, a_info = _actor_step(a, last, _aug_keys(rk[ratio - 1])[0], rk[ratio])
         return a, (c_info, a_info)
 
-    agent, (c_info, a_info) = loop(round_body, agent, (rounds, keys, targets), n)
+    agent, (c_info, a_info) = scan_loop(round_body, agent.replace(rng=rng), (rounds, keys), n, cfg)
     info = {k: jnp.mean(v) for k, v in {**c_info, **a_info}.items()}
     return agent, info
 
 
 def cpu_unrolls(config: AgentConfig) -> bool:
-    """Whether "auto" loops are written out straight-line: on XLA:CPU, for an agent with convs (image keys)."""
-    return bool(config.image_keys) and jax.default_backend() == "cpu"
+    """Whether `scan_loop` writes its loop out straight-line: on XLA:CPU for an agent with convs (image
+    keys), where a conv weight gradient inside a while loop runs ~20x slower than outside one."""
+    return bool(config.network.image_keys) and jax.default_backend() == "cpu"
 
 
-def sample_actions(
-    agent: RLPDAgent, observations: Mapping[str, Any], rng: jax.Array | None = None,
-    deterministic: bool = False,
-) -> jax.Array:
-    """Actions for batched (or single) observations: the same function evaluation and deploy use."""
-    from symmgrid_mjx.policy import policy_apply  # policy.py imports this module; avoid the cycle
-
-    return policy_apply(agent, observations, rng=rng, deterministic=deterministic)
+def scan_loop(body: Callable[[Any, Any], tuple[Any, Any]], carry: Any, xs: Any, length: int,
+              config: AgentConfig) -> tuple[Any, Any]:
+    """`lax.scan(body, carry, xs, length=length)`, or, where `cpu_unrolls(config)`, the same loop as
+    straight-line code (a Python loop, not `unroll=`: JAX keeps a one-trip while loop for length 1)."""
+    if not cpu_unrolls(config):
+        return jax.lax.scan(body, carry, xs, length=length)
+    outs = []
+    for i in range(length):
+        carry, out = body(carry, None if xs is None else jax.tree.map(lambda v, i=i: v[i], xs))
+        outs.append(out)
+    return carry, jax.tree.map(lambda *v: jnp.stack(v), *outs)

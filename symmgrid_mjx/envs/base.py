@@ -1,26 +1,29 @@
 """The FR3 env: brax-style pure single-world `reset`/`step`, and `BatchedEnv` for N worlds.
 
-Owns: `EnvConfig` (frozen, validated), the shared arm/controller/camera/gripper machinery every task
-uses, and the observation exactly as SERL's policy sees it (`state` (19,) + uint8 images). A task
-(`envs/tasks/`) adds its scene, reward, privileged info and object resets.
+Owns `EnvConfig` (frozen, validated), `Task` (the hooks a task in `envs/tasks/` overrides: scene,
+reward, privileged info, object resets), the shared arm/controller/gripper machinery, and the
+observation exactly as SERL's policy sees it (`state` (19,) + uint8 images).
 
-Pure and jittable: `Env.reset`, `Env.step` (single world, physics through `mjx.step`, or MuJoCo C via a
-host callback for `impl="c"`, `state` obs);
-`Env.render_batch` renders every world's cameras in one `mjx.render` call (the render context is
-built for exactly `num_worlds` worlds; shading terms that cannot change a pixel of the scene are
-compiled out, see `render_features`; geoms no camera ray can reach leave the BVH while a per-world
-guard proves it, see `envs/culling.py` and `EnvConfig.cull_hidden_geoms`). `BatchedEnv.reset` and
-`BatchedEnv.step` are jitted: vmapped physics, then the batched render, in one XLA program. Model ids
-are cached as NumPy in the constructor. brax's own wrappers work on `Env` (state observations); pixels
-come via `BatchedEnv`.
+Pure and jittable: `Env.reset`, `Env.step` (one world; physics through `mjx.step`, or MuJoCo C via a
+host callback for `impl="c"`; `state` obs), and `Env.render_batch`, every world's cameras in one
+`mjx.render` call (`envs/render.py`). `BatchedEnv.reset`/`BatchedEnv.step` are jitted: vmapped
+physics, then the batched render, in one XLA program. brax's wrappers and trainers work on `Env`
+(state observations, `obs["state"]`); `Env.step` keeps every `info`/`metrics` entry a wrapper adds and
+leaves brax's `info["steps"]` to brax (its own count is `info["step_count"]`); a state at time 0 starts
+the controller afresh, so brax's auto-reset, which restores only `pipeline_state` and `obs`, is exact.
+Pixels come via `BatchedEnv`.
 
 Auto-reset is delayed by one step: the step that ends an episode returns its true final observation;
 the next `BatchedEnv.step` resets that world instead of stepping it (one render per step, never
 two) and marks the transition it returns with `info["reset_step"] = 1`; learners must skip those.
+
+Importing this module registers `wait_for_device_work` with `atexit`, so a script that ends (normally
+or by an exception) while a dispatched step is still running waits for it instead of hanging.
 """
 
 from __future__ import annotations
 
+import atexit
 import copy
 import dataclasses
 from typing import Any
@@ -33,40 +36,39 @@ from brax.envs.base import Env as BraxEnv
 from brax.envs.base import State
 from mujoco import mjx
 
-from symmgrid_mjx.envs import assets, culling, host_physics
+from symmgrid_mjx.envs import assets, host_physics, render, wrench
 from symmgrid_mjx.robot import controller as ctl
 from symmgrid_mjx.robot import fr3, serl
 
 IMPLS = ("warp", "jax", "c")
-GRAPH_MODES = ("auto", "warp", "warp_staged", "warp_staged_ex", "jax", "none")
-CUDA_GRAPH_MODES = ("warp", "warp_staged", "warp_staged_ex")  # Warp captures a CUDA graph: GPU only
-# Info entries carried from step to step; the others are recomputed by `_observe`.
-_PHYSICS_INFO = ("reset_pose", "controller", "steps", "gripper_cmd", "reset_step", "truncation")
+CAMERAS = ("wrist_1", "wrist_2", "front")
 CONTROLLERS = {"compliance": ctl.COMPLIANCE, "precision": ctl.PRECISION, "default": ctl.ImpedanceParams()}
 
 
-def check_graph_mode(mode: str, on_this_host: bool = True, sharded: bool = False) -> None:
-    """One-line ValueError unless `mode` is a graph mode (with `on_this_host`, usable here; with `sharded`,
-    usable with the env sharded over several GPUs)."""
-    if mode not in GRAPH_MODES:
-        raise ValueError(f"graph_mode={mode!r} is invalid; allowed: {', '.join(GRAPH_MODES)}")
-    if sharded and mode == "warp_staged":
-        raise ValueError("graph_mode='warp_staged' fails when sharded over GPUs (google-deepmind/mujoco#3191); "
-                         "allowed with num_devices > 1: auto, warp, warp_staged_ex, jax, none")
-    if on_this_host and mode in CUDA_GRAPH_MODES and jax.default_backend() != "gpu":
-        raise ValueError(f"graph_mode={mode!r} needs a CUDA device (JAX's backend here is "
-                         f"{jax.default_backend()!r}); allowed here: auto, jax, none")
+def wait_for_device_work() -> None:
+    """Block until every live JAX array is computed (errors ignored).
+
+    Registered with `atexit` when `symmgrid_mjx.envs` is imported. Python runs atexit hooks in reverse
+    order of registration, so this runs before JAX's own `clean_up` (registered when jax is imported),
+    which destroys the CPU client and joins its worker threads: one still waiting on a dispatched
+    MJX-Warp step would otherwise never finish, and the process would not exit.
+    """
+    try:
+        from jax._src import xla_bridge
+
+        if not xla_bridge.backends_are_initialized():  # nothing ran: do not start a backend at exit
+            return
+        arrays = jax.live_arrays()
+    except Exception:  # noqa: BLE001 - never turn an exit into a failure
+        return
+    for a in arrays:
+        try:
+            a.block_until_ready()
+        except Exception:  # noqa: BLE001 - deleted or failed arrays: nothing to wait for
+            pass
 
 
-def _graph_mode_kw(config: EnvConfig) -> dict[str, Any]:
-    """`mjx.put_model`'s graph_mode for `config.graph_mode` ({} = MJX's default; Warp models only: "warp",
-    and "c", whose Warp model renders)."""
-    if config.impl == "jax" or config.graph_mode == "auto":
-        return {}
-    check_graph_mode(config.graph_mode)
-    import warp as wp
-
-    return {"graph_mode": getattr(wp.JaxCallableGraphMode, config.graph_mode.upper())}
+atexit.register(wait_for_device_work)
 
 
 def _mute_solver_limit_prints(mx: Any) -> Any:
@@ -77,60 +79,8 @@ def _mute_solver_limit_prints(mx: Any) -> Any:
     return mx.replace(opt=mx.opt.replace(_impl=opt.replace(warn_overflow=int(opt.warn_overflow) & ~mask)))
 
 
-RENDER_GEOM_GROUPS = (0, 1, 2)  # the geom groups the cameras render (MuJoCo's visible default)
-CULLED_GROUP = 5  # culled geoms move here in the culled render context's model copy
-CAMERA_CLEARANCE_M = 0.01  # backface culling is compiled out only if every camera is this far outside every geom
-
-
-def camera_clearance(m: mujoco.MjModel, d: mujoco.MjData) -> float:
-    """Smallest signed distance (m) from any camera to any geom surface at `d`'s pose (negative: inside).
-
-    Exact for planes (height above), spheres, capsules, cylinders and boxes; -inf if the model has a geom
-    of another type (mesh, ellipsoid, ...), so callers stay conservative.
-    """
-    best = np.inf
-    for c in range(m.ncam):
-        for g in range(m.ngeom):
-            p = d.geom_xmat[g].reshape(3, 3).T @ (d.cam_xpos[c] - d.geom_xpos[g])
-            t, sz = int(m.geom_type[g]), m.geom_size[g]
-            if t == mujoco.mjtGeom.mjGEOM_PLANE:
-                dist = p[2]
-            elif t == mujoco.mjtGeom.mjGEOM_SPHERE:
-                dist = np.linalg.norm(p) - sz[0]
-            elif t == mujoco.mjtGeom.mjGEOM_CAPSULE:
-                dist = np.linalg.norm([p[0], p[1], max(abs(p[2]) - sz[1], 0.0)]) - sz[0]
-            elif t == mujoco.mjtGeom.mjGEOM_CYLINDER:
-                r, z = np.hypot(p[0], p[1]) - sz[0], abs(p[2]) - sz[1]
-                dist = np.hypot(max(r, 0.0), max(z, 0.0)) + min(max(r, z), 0.0)
-            elif t == mujoco.mjtGeom.mjGEOM_BOX:
-                q = np.abs(p) - sz
-                dist = np.linalg.norm(np.maximum(q, 0.0)) + min(q.max(), 0.0)
-            else:
-                return -np.inf
-            best = min(best, float(dist))
-    return best
-
-
-def render_features(m: mujoco.MjModel, d: mujoco.MjData | None = None) -> dict[str, bool]:
-    """The switches of Warp's render kernel that can change a pixel of `m`.
-
-    Each is a compile-time switch of the megakernel; one that cannot change a pixel here is compiled
-    out, so the images are bit-identical and the kernel is cheaper: textures (none), emission (no
-    emissive material), specular (all lights' and the headlight's zero), per-light ambient (all zero),
-    and backface culling, which drops hits of rays that start inside a geom. Rays start only at cameras
-    (no shadows), so culling is compiled out where every camera is at least `CAMERA_CLEARANCE_M` outside
-    every geom at pose `d` (the env passes its reset pose). A camera could only enter a geom there by
-    penetrating it with its own body; without `d`, culling stays on.
-    """
-    hl = m.vis.headlight
-    specular = bool(np.any(m.light_specular > 0)) or bool(hl.active and np.any(np.asarray(hl.specular) > 0))
-    return {
-        "use_textures": m.ntex > 0,
-        "enable_emission": bool(m.nmat and np.any(m.mat_emission > 0)),
-        "enable_specular": specular,
-        "enable_per_light_ambient": bool(np.any(m.light_ambient > 0)),
-        "enable_backface_culling": d is None or camera_clearance(m, d) < CAMERA_CLEARANCE_M,
-    }
+def _invalid(name: str, value: Any, allowed: str) -> ValueError:
+    return ValueError(f"{name}={value!r} is invalid; allowed: {allowed}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -142,7 +92,7 @@ class EnvConfig:
     cameras: tuple[str, ...] | None = None
     # Physics: "warp" (MJX-Warp, the default; GPU or CPU), "jax" (MJX-JAX, state only), or "c" (MuJoCo C on
     # the host through one callback per substep, `envs/host_physics.py`; cameras still render with
-    # Warp). "c" is for CPU hosts, where MJX-Warp pays ~50 ms of kernel launches per substep.
+    # Warp). "c" is for CPU hosts, where MJX-Warp pays Python kernel launches on every substep.
     impl: str = "warp"
     physics_dt: float = 0.005
     substeps: int = 20
@@ -155,61 +105,36 @@ class EnvConfig:
     # At thousands of worlds that floods the log, so those two prints are off unless this is True.
     # Buffer overflows (contacts, constraints) always print.
     warn_solver_limits: bool = False
-    # Compile out the render kernel's shading terms that cannot change a pixel (`render_features`):
-    # bit-identical images, cheaper kernel. False keeps every term (the benchmarks' baseline).
-    prune_render: bool = True
-    # Drop from the render's BVH the geoms on the cameras' own kinematic chain (the FR3's links, for the
-    # wrist cameras) that no camera ray can reach (`envs/culling.py`). Every render re-proves it per
-    # world; a step where it fails in any world renders with every geom. Bit-identical images either way.
-    # False renders every geom always (the benchmarks' baseline).
-    cull_hidden_geoms: bool = True
-    # Sensors (the flange force/torque) feed nothing back into the dynamics and the observation reads
-    # them after the last substep only, so by default the other substeps run a copy of the model with
-    # sensors disabled (no rne_postconstraint there): the same trajectory and observation. True computes
-    # them on every substep (the benchmarks' baseline).
-    sensors_every_substep: bool = False
-    # Unroll the substep loop in the XLA program (no while loop: no per-iteration predicate read-back,
-    # controller fusions across substeps; a longer compile). Same trajectory.
-    unroll_substeps: bool = False
-    # The controller's small linear algebra on every substep: "unrolled" (elementwise ops XLA fuses, no
-    # cuBLAS/LAPACK solve; `envs/controller.py`) or "lapack" (the earlier `@` and `jnp.linalg.solve`
-    # formulation, the benchmarks' same-run baseline). The same torques to float32 rounding.
-    controller_solve: str = "unrolled"
-    # How Warp's kernels inside the jitted step are launched on a GPU (`warp.JaxCallableGraphMode`; no
-    # effect on CPU): "auto" is MJX's choice ("warp" on a GPU): Warp captures a CUDA graph per call site
-    # and replays it only while JAX passes the same buffer addresses, so a loop whose state buffers move
-    # (donated, evolving) may recapture. "warp_staged"/"warp_staged_ex" capture against fixed staging
-    # buffers and copy in and out; "jax" launches into JAX's stream (XLA may capture it); "none" launches
-    # each kernel from the host. The same results either way; only launch cost differs. (Upstream:
-    # NVIDIA/warp#1039; "warp_staged" fails when sharded over GPUs, google-deepmind/mujoco#3191.)
-    graph_mode: str = "auto"
 
     def __post_init__(self) -> None:
         serl.get_task_params(self.task)  # unknown task: one-line error naming the allowed ones
         if not isinstance(self.image_size, int) or not 8 <= self.image_size <= 1024:
-            raise ValueError(f"image_size={self.image_size!r} is invalid; allowed: an integer in [8, 1024]")
+            raise _invalid("image_size", self.image_size, "an integer in [8, 1024]")
         if self.impl not in IMPLS:
-            raise ValueError(f"impl={self.impl!r} is invalid; allowed: {', '.join(IMPLS)}")
+            raise _invalid("impl", self.impl, ", ".join(IMPLS))
         if not (isinstance(self.physics_dt, float) and 0.0 < self.physics_dt <= 0.02):
-            raise ValueError(f"physics_dt={self.physics_dt!r} is invalid; allowed: a float in (0, 0.02] s")
+            raise _invalid("physics_dt", self.physics_dt, "a float in (0, 0.02] s")
         if not isinstance(self.substeps, int) or self.substeps < 1:
-            raise ValueError(f"substeps={self.substeps!r} is invalid; allowed: a positive integer")
+            raise _invalid("substeps", self.substeps, "a positive integer")
         if abs(self.physics_dt * self.substeps - 1.0 / serl.CONTROL_HZ) > 1e-9:
             raise ValueError(
                 f"physics_dt * substeps = {self.physics_dt * self.substeps:g} s; allowed: exactly the "
                 f"{1 / serl.CONTROL_HZ:g} s policy period (10 Hz)"
             )
         if self.controller not in CONTROLLERS:
-            raise ValueError(f"controller={self.controller!r} is invalid; allowed: {', '.join(CONTROLLERS)}")
-        if self.controller_solve not in ctl.SOLVES:
-            raise ValueError(
-                f"controller_solve={self.controller_solve!r} is invalid; allowed: {', '.join(ctl.SOLVES)}"
-            )
-        check_graph_mode(self.graph_mode, on_this_host=False)  # the host is checked when an Env is built
-        allowed = ("wrist_1", "wrist_2", "front")
+            raise _invalid("controller", self.controller, ", ".join(CONTROLLERS))
+        for name in ("max_contacts_per_world", "max_constraints_per_world"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise _invalid(name, v, "a positive integer")
+        for name in ("randomize_reset", "warn_solver_limits"):
+            if not isinstance(getattr(self, name), bool):
+                raise _invalid(name, getattr(self, name), "True, False")
+        if self.cameras is not None and not isinstance(self.cameras, tuple):
+            raise _invalid("cameras", self.cameras, f"None or a tuple of {', '.join(CAMERAS)}")
         for c in self.cameras or ():
-            if c not in allowed:
-                raise ValueError(f"camera {c!r} is invalid; allowed: {', '.join(allowed)}")
+            if c not in CAMERAS:
+                raise ValueError(f"camera {c!r} is invalid; allowed: {', '.join(CAMERAS)}")
         if self.impl == "jax" and self.cameras != ():
             raise ValueError("impl='jax' cannot render cameras (mjx.render is Warp only); allowed: cameras=()")
 
@@ -270,7 +195,7 @@ class Env(BraxEnv):
         """`num_worlds` worlds (per device); `render_devices` (Warp names, e.g. ["cuda:0", "cuda:1"]) makes
         one render context per device for a world batch sharded over devices."""
         if not isinstance(num_worlds, int) or num_worlds < 1:
-            raise ValueError(f"num_worlds={num_worlds!r} is invalid; allowed: a positive integer")
+            raise _invalid("num_worlds", num_worlds, "a positive integer")
         self.config = config
         self.params = config.params
         self.num_worlds = num_worlds
@@ -283,16 +208,15 @@ class Env(BraxEnv):
         mjx_impl = "warp" if config.impl == "c" else config.impl  # "c": Warp's Data layout and renderer
 
         def put(mm: mujoco.MjModel) -> Any:
-            mx = mjx.put_model(mm, impl=mjx_impl, **_graph_mode_kw(config))
+            mx = mjx.put_model(mm, impl=mjx_impl)
             return _mute_solver_limit_prints(mx) if mjx_impl == "warp" and not config.warn_solver_limits else mx
 
         self.mx = put(m)
-        self.mx_substep = self.mx  # the model of every substep but the last (see sensors_every_substep)
-        m_substep = m
-        if not config.sensors_every_substep and m.nsensor:
-            m_substep = copy.deepcopy(m)
-            m_substep.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
-            self.mx_substep = put(m_substep)
+        # Sensors (the flange F/T) feed nothing back into the dynamics and the observation reads them after
+        # the last substep only, so every other substep runs this copy with sensors disabled.
+        m_substep = copy.deepcopy(m)
+        m_substep.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
+        self.mx_substep = put(m_substep)
         # The physics of every substep but the last, and of the last: MJX's, or MuJoCo C's for "c".
         self._physics_substep = host_physics.physics_fns(config.impl, self.mx_substep, m_substep)
         self._physics_last = host_physics.physics_fns(config.impl, self.mx, m)
@@ -304,47 +228,14 @@ class Env(BraxEnv):
             )
         self._data0 = mjx.make_data(m, impl=mjx_impl, **kw)
         self.cameras = config.camera_names
-        self._cam_ids = [m.camera(c).id for c in self.cameras]
-        self._rc = self._rc_culled = None
-        self.culled_geoms = np.zeros(0, np.int32)
         # Nominal reset joint configuration (host, once): IK seed and nullspace target.
         p = self.params
         self._reset_pose7 = np.asarray(serl.pose6_to_pose7(jnp.asarray(p.reset_pose, jnp.float32)))
         self.q_reset = fr3.ik_pose7(self._reset_pose7)
-        self.render_features = render_features(m, self._reset_data()) if config.prune_render else {}
+        self.renderer: render.Cameras | None = None  # None: state only
         if self.cameras:
-            res = config.image_size
-            def context(mm: mujoco.MjModel) -> Any:
-                return mjx.create_render_context(
-                    mm,
-                    nworld=num_worlds,
-                    cam_res=(res, res),
-                    render_rgb=True,
-                    render_depth=False,
-                    cam_active=list(self.cameras),
-                    use_shadows=False,  # an unseen geom casts no shadow: culling relies on this
-                    enabled_geom_groups=list(RENDER_GEOM_GROUPS),
-                    devices=render_devices,
-                    **self.render_features,
-                )
-
-            from mujoco.mjx.warp import render_context as _wrc
-
-            def rgb_adr(rc: Any) -> list[int]:
-                # The context packs the active cameras in `cam_active` order (checked against mujoco.Renderer).
-                return [int(a) for a in _wrc.get(rc.pytree()).rgb_adr.numpy()[: len(self.cameras)]]
-
-            self._rc = context(m)
-            self._rgb_adr = rgb_adr(self._rc)
-            if config.cull_hidden_geoms:
-                self.culled_geoms = culling.cull_candidates(m, self._reset_data(), self._cam_ids)
-            if self.culled_geoms.size:
-                m_culled = copy.deepcopy(m)
-                m_culled.geom_group[self.culled_geoms] = CULLED_GROUP
-                self._rc_culled = context(m_culled)
-                assert rgb_adr(self._rc_culled) == self._rgb_adr
-                self._cull_normals = jnp.asarray(culling.camera_normals(m, self._cam_ids), jnp.float32)
-        self._g = float(np.linalg.norm(m.opt.gravity))
+            self.renderer = render.Cameras(m, self.mx, self.cameras, config.image_size, num_worlds,
+                                           self.nominal_reset_data(), render_devices)
 
     # ---------------------------------------------------------------- brax Env properties
     @property
@@ -365,6 +256,16 @@ class Env(BraxEnv):
     @property
     def dt(self) -> float:
         return self.config.physics_dt * self.config.substeps
+
+    @property
+    def culled_geoms(self) -> np.ndarray:
+        """Geom ids the cameras' culled render context leaves out (`envs/render.py`); empty without cameras."""
+        return np.zeros(0, np.int32) if self.renderer is None else self.renderer.culled_geoms
+
+    @property
+    def render_features(self) -> dict[str, bool]:
+        """The render kernel's compile-time switches (`render.render_features`); {} without cameras."""
+        return {} if self.renderer is None else self.renderer.features
 
     # ---------------------------------------------------------------- physics pieces
     def _arm(self, d: mjx.Data) -> tuple[jnp.ndarray, jnp.ndarray]:
@@ -389,7 +290,7 @@ class Env(BraxEnv):
             dxy = dxy.at[1].add(dy)
         return pose.at[:2].add(dxy).at[5].add(drz)
 
-    def _reset_data(self) -> mujoco.MjData:
+    def nominal_reset_data(self) -> mujoco.MjData:
         """Host MjData at the nominal reset: the arm at `q_reset`, fingers and objects as a reset sets them."""
         d = mujoco.MjData(self.mj_model)
         d.qpos[:] = np.asarray(self._reset_qpos(jnp.asarray(self.q_reset), jax.random.PRNGKey(0)))
@@ -402,7 +303,9 @@ class Env(BraxEnv):
         qpos = qpos.at[self.ids.finger_qpos].set(self.task.finger_opening())
         return self.task.reset_objects(rng, qpos)
 
-    def _physics_reset(self, rng: jax.Array) -> tuple[mjx.Data, dict[str, Any]]:
+    def physics_reset(self, rng: jax.Array) -> tuple[mjx.Data, dict[str, Any]]:
+        """Pure, one world: the reset physics state and the info entries the physics carries (no
+        observation): a TCP pose drawn by `rng`, reached by IK, held still under bias compensation."""
         k_pose, k_obj = jax.random.split(rng)
         pose6 = self._sample_reset_pose6(k_pose)
         pose7 = serl.pose6_to_pose7(pose6)
@@ -419,20 +322,27 @@ class Env(BraxEnv):
         info = {
             "reset_pose": tcp,  # RelativeFrame origin: the pose measured at reset
             "controller": ctl.init_state(tcp[:3], tcp[3:]),
-            "steps": jnp.zeros((), jnp.int32),
+            "step_count": jnp.zeros((), jnp.int32),  # policy steps since the reset ("steps" is brax's)
             "gripper_cmd": jnp.ones((), jnp.float32) * self.task.finger_opening(),
             "reset_step": jnp.ones((), jnp.float32),
             "truncation": jnp.zeros((), jnp.float32),
         }
         return d, info
 
-    def _physics_step(self, d: mjx.Data, info: dict[str, Any], action: jnp.ndarray):
+    def physics_step(self, d: mjx.Data, info: dict[str, Any], action: jnp.ndarray) -> tuple[mjx.Data, dict]:
+        """Pure, one world: one policy step's substeps (the controller on each), no observation. Returns
+        the new state and `info` with the physics' entries updated and every other entry kept."""
         p = self.params
         action = jnp.clip(jnp.nan_to_num(action), -1.0, 1.0)
         tcp = self.tcp_pose7(d)
+        # A state at time 0 comes straight from a reset: start the controller, gripper and step count as a
+        # reset does, also where a wrapper restored the reset state but not the info (brax's AutoResetWrapper).
+        fresh = d.time == 0
+        cs0 = jax.tree.map(lambda a, b: jnp.where(fresh, a, b), ctl.init_state(tcp[:3], tcp[3:]), info["controller"])
+        grip0 = jnp.where(fresh, jnp.asarray(self.task.finger_opening(), jnp.float32), info["gripper_cmd"])
         target = serl.commanded_pose(action, tcp, p)
         grip = serl.gripper_command(action, p)
-        opening = jnp.where(grip < 0, 0.0, jnp.where(grip > 0, fr3.FINGER_MAX, info["gripper_cmd"]))
+        opening = jnp.where(grip < 0, 0.0, jnp.where(grip > 0, fr3.FINGER_MAX, grip0))
         q_ns = jnp.asarray(self.q_reset)
         dt = self.config.physics_dt
         gi = self.ids.gripper_actuator
@@ -441,35 +351,31 @@ class Env(BraxEnv):
             d, cs = carry
             q, dq = self._arm(d)
             tau, cs = ctl.control(
-                self.impedance, cs, target[:3], target[3:], q, dq, d.qfrc_bias[self.ids.arm_dof], dt, q_ns,
-                solve=self.config.controller_solve,
+                self.impedance, cs, target[:3], target[3:], q, dq, d.qfrc_bias[self.ids.arm_dof], dt, q_ns
             )
             ctrl = d.ctrl.at[:7].set(tau).at[gi].set(opening)
             return step(d.replace(ctrl=ctrl)), cs
 
-        carry = (d, info["controller"])
+        carry = (d, cs0)
         if self.config.substeps > 1:
             carry, _ = jax.lax.scan(
                 lambda c, _: (substep(self._physics_substep.step, c), None), carry, None,
-                length=self.config.substeps - 1, unroll=self.config.unroll_substeps,
+                length=self.config.substeps - 1,
             )
         d, cs = substep(self._physics_last.step, carry)  # the last substep computes the sensors the observation reads
-        info = {k: info[k] for k in _PHYSICS_INFO}
-        info.update(controller=cs, gripper_cmd=opening, steps=info["steps"] + 1)
+        count = jnp.where(fresh, 0, info["step_count"]) + 1
+        info = dict(info, controller=cs, gripper_cmd=opening, step_count=count)
         info["reset_step"] = jnp.zeros((), jnp.float32)
         return d, info
 
     def _wrench(self, d: mjx.Data) -> tuple[jnp.ndarray, jnp.ndarray]:
-        """External wrench on the hand in the base frame (gravity of the hand subtree removed)."""
+        """External wrench on the hand in the base frame (`wrench.external_wrench`)."""
         i = self.ids
-        rot = d.site_xmat[i.flange_site].reshape(3, 3)
-        f_s = d.sensordata[i.force_adr : i.force_adr + 3]
-        t_s = d.sensordata[i.torque_adr : i.torque_adr + 3]
-        mg = jnp.array([0.0, 0.0, -i.hand_subtree_mass * self._g])
-        com = rot @ jnp.asarray(i.hand_subtree_com_local, jnp.float32)
-        force = -(rot @ f_s) - mg
-        torque = -(rot @ t_s) - jnp.cross(com, mg)
-        return force, torque
+        return wrench.external_wrench(
+            d.sensordata[i.force_adr : i.force_adr + 3], d.sensordata[i.torque_adr : i.torque_adr + 3],
+            d.site_xmat[i.flange_site].reshape(3, 3), i.hand_subtree_mass, i.hand_subtree_com_local,
+            self.mj_model.opt.gravity,
+        )
 
     def _tcp_vel(self, d: mjx.Data) -> jnp.ndarray:
         q, dq = self._arm(d)
@@ -481,46 +387,14 @@ class Env(BraxEnv):
         `d` carries a leading world axis of exactly `num_worlds` (the render context's size; call it
         outside any further vmap: batch more worlds instead).
         """
-        d, images, _ = self._render(d)
+        d, images, _ = self.render_batch_culled(d)
         return d, images
 
-    def _render(self, d: mjx.Data) -> tuple[mjx.Data, dict[str, jnp.ndarray], jnp.ndarray]:
-        """`render_batch`, plus () bool: whether the culled BVH drew it."""
-        if not self.cameras:
+    def render_batch_culled(self, d: mjx.Data) -> tuple[mjx.Data, dict[str, jnp.ndarray], jnp.ndarray]:
+        """`render_batch`, plus () bool: whether the culled BVH drew it (`render.Cameras.render`)."""
+        if self.renderer is None:
             return d, {}, jnp.zeros((), bool)
-
-        def draw(rc: Any, d: mjx.Data) -> tuple[jnp.ndarray, mjx.Data]:
-            d = mjx.refit_bvh(self.mx, d, rc.pytree())
-            rgb, _, d = mjx.render(self.mx, d, rc.pytree())
-            return rgb, d
-
-        if self._rc_culled is None:
-            culled = jnp.zeros((), bool)
-            rgb, d = draw(self._rc, d)
-        else:
-            culled = self.culling_holds(d)
-            rgb, d = jax.lax.cond(culled, lambda d: draw(self._rc_culled, d), lambda d: draw(self._rc, d), d)
-        res = self.config.image_size
-        images = {}
-        for name, adr in zip(self.cameras, self._rgb_adr, strict=True):
-            packed = jax.lax.dynamic_slice_in_dim(rgb, adr, res * res, axis=rgb.ndim - 1)
-            chans = [(packed >> s) & 0xFF for s in (16, 8, 0)]  # packed ABGR -> R, G, B
-            images[name] = jnp.stack(chans, -1).astype(jnp.uint8).reshape(rgb.shape[:-1] + (res, res, 3))
-        return d, images, culled
-
-    def culling_holds(self, d: mjx.Data) -> jnp.ndarray:
-        """() bool: every culled geom is out of every camera's reach in every world of `d` (leading world
-        axis), so the culled render is exact. True when nothing is culled."""
-        if not self.culled_geoms.size:
-            return jnp.ones((), bool)
-        g, c = self.culled_geoms, np.asarray(self._cam_ids)
-        m = self.mj_model
-        per_world = jax.vmap(
-            lambda gp, gm, cp, cm: culling.hidden(
-                m.geom_type[g], jnp.asarray(m.geom_size[g]), self._cull_normals, gp, gm, cp, cm
-            )
-        )(d.geom_xpos[:, g], d.geom_xmat[:, g], d.cam_xpos[:, c], d.cam_xmat[:, c])
-        return jnp.all(per_world)
+        return self.renderer.render(d)
 
     def _observe(self, d: mjx.Data, info: dict[str, Any]) -> tuple[mjx.Data, dict, jnp.ndarray, jnp.ndarray, dict]:
         p = self.params
@@ -533,7 +407,7 @@ class Env(BraxEnv):
         success = terms["success"]
         reward = sum(terms.values())
         fresh = info["reset_step"] > 0
-        truncated = (info["steps"] >= p.max_episode_steps) & (success < 1)
+        truncated = (info["step_count"] >= p.max_episode_steps) & (success < 1)
         done = jnp.where(fresh, 0.0, jnp.maximum(success, truncated.astype(jnp.float32)))
         reward = jnp.where(fresh, 0.0, reward)
         info = dict(info, truncation=jnp.where(fresh, 0.0, truncated.astype(jnp.float32)))
@@ -544,32 +418,35 @@ class Env(BraxEnv):
                    "goal_angle": self.task.goal_angle(d, tcp, info).astype(jnp.float32)}
         return d, obs, reward, done, dict(info, metrics=metrics)
 
-    def _state(self, d: mjx.Data, info: dict[str, Any]) -> State:
+    def _state(self, d: mjx.Data, info: dict[str, Any], metrics: dict[str, Any] | None = None) -> State:
+        """The observed State; `metrics` entries this env does not compute (a wrapper's) are kept."""
         d, obs, reward, done, info = self._observe(d, info)
-        metrics = info.pop("metrics")
+        metrics = {**(metrics or {}), **info.pop("metrics")}
         return State(pipeline_state=d, obs=obs, reward=reward, done=done, metrics=metrics, info=info)
 
     # ---------------------------------------------------------------- brax Env API
     # Robot math runs at full float32: GPUs would otherwise take TF32 for f32 matmuls (mm-level FK error).
     def reset(self, rng: jax.Array) -> State:
         with jax.default_matmul_precision("float32"):
-            d, info = self._physics_reset(rng)
+            d, info = self.physics_reset(rng)
             return self._state(d, info)
 
     def step(self, state: State, action: jax.Array) -> State:
+        """One policy step; `state.info`/`state.metrics` entries a wrapper added pass through unchanged."""
         with jax.default_matmul_precision("float32"):
-            d, info = self._physics_step(state.pipeline_state, state.info, action)
-            return self._state(d, info)
+            d, info = self.physics_step(state.pipeline_state, state.info, action)
+            return self._state(d, info, state.metrics)
 
     def step_or_reset(self, state: State, action: jax.Array, rng: jax.Array) -> State:
         """Steps the world, or resets it if its previous step ended an episode (one render)."""
         with jax.default_matmul_precision("float32"):
-            d1, i1 = self._physics_step(state.pipeline_state, state.info, action)
-            d0, i0 = self._physics_reset(rng)
+            d1, i1 = self.physics_step(state.pipeline_state, state.info, action)
+            d0, i0 = self.physics_reset(rng)
             redo = state.done > 0
             d = d1.where(redo, d0)  # mjx's merge: contact buffers are shared across worlds under Warp
-            info = jax.tree.map(lambda a, b: jnp.where(redo, a, b), i0, i1)
-            return self._state(d, info)
+            info = dict(i1)
+            info.update(jax.tree.map(lambda a, b: jnp.where(redo, a, b), i0, {k: i1[k] for k in i0}))
+            return self._state(d, info, state.metrics)
 
 
 class BatchedEnv:
@@ -583,7 +460,7 @@ class BatchedEnv:
         self.step = jax.jit(self._step, donate_argnums=(0,))
 
     def _with_images(self, state: State) -> State:
-        d, images, culled = self.env._render(state.pipeline_state)
+        d, images, culled = self.env.render_batch_culled(state.pipeline_state)
         metrics = {**state.metrics, "render_culled": jnp.broadcast_to(culled.astype(jnp.float32), state.reward.shape)}
         return state.replace(pipeline_state=d, obs={**state.obs, **images}, metrics=metrics)
 
@@ -603,4 +480,3 @@ class BatchedEnv:
     def _step(self, state: State, action: jax.Array, rng: jax.Array) -> State:
         self.trace_count += 1  # Python side effect: runs once per trace, so tests can count them
         return self.step_worlds(state, action, jax.random.split(rng, self.num_worlds))
-

@@ -6,9 +6,9 @@ and vmappable (`vmap_method="broadcast_all"`: a vmapped call hands the callback 
 The env's controller, reward and observation stay in JAX, and cameras still render with `mjx.render`
 (Warp), so only the substep itself leaves XLA.
 
-Why: on a CPU, MJX-Warp runs MJWarp's Python step on every call (about 50-65 ms of kernel launches per
-substep at any world count, see benchmarks/RESULTS.md), while MuJoCo C steps this scene in tens of
-microseconds a world. On a GPU every call would copy the state to the host and back: use "warp" there.
+Why: on a CPU, MJX-Warp launches MJWarp's kernels from Python on every call, a fixed cost per substep
+at any world count, while MuJoCo C steps this scene in microseconds a world. On a GPU every call would
+copy the state to the host and back: use "warp" there.
 
 What a call carries: the integration state (`STATE_FIELDS`, float64 in C, float32 in `mjx.Data`, so it
 is rounded to float32 between substeps) in, and that state plus the derived fields the env, its

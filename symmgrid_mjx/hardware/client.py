@@ -1,10 +1,12 @@
-"""HTTP client for SERL's franka_server protocol (spec/SERL_INTERFACE.md §1), stdlib only.
+"""HTTP client for SERL's franka_server protocol (spec/SERL_INTERFACE.md §1): the stdlib and NumPy only.
 
 Owns: `FrankaClient` (one method per route the env needs, plus our fake server's `/getimage` and
 `/status`), `RobotState` (a validated `/getstate` reading), `RobotError` (one line naming the route and
-the cause), and the mapping between SERL's `/update_param` names and `controller.ImpedanceParams`
-(shared with the fake server). Reads are retried a bounded number of times with exponential backoff;
-commands (`/pose`, gripper, resets, parameters) are never retried, and nothing non-finite is ever sent.
+the cause), and the mapping between SERL's `/update_param` names and `robot.controller.ImpedanceParams`
+(shared with the fake server; it works on the dataclass's fields, so this module imports no JAX).
+Blocking calls in the caller's thread. Reads are retried a bounded number of times with exponential
+backoff; commands (`/pose`, gripper, resets, parameters) are never retried, and nothing non-finite is
+ever sent.
 """
 
 from __future__ import annotations
@@ -16,11 +18,12 @@ import math
 import time
 import urllib.parse
 from collections.abc import Mapping
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from symmgrid_mjx.robot import controller as ctl
+if TYPE_CHECKING:  # annotations only: robot.controller imports JAX
+    from symmgrid_mjx.robot import controller as ctl
 
 TOKEN_HEADER = "X-Symmgrid-Token"
 READ_ROUTES = frozenset({
@@ -30,6 +33,31 @@ READ_ROUTES = frozenset({
 STATE_SHAPES: Mapping[str, tuple[int, ...]] = {
     "pose": (7,), "vel": (6,), "force": (3,), "torque": (3,), "q": (7,), "dq": (7,), "jacobian": (6, 7),
 }
+
+
+URL_FORM = "http://HOST:PORT/ or https://HOST:PORT/ (PORT 1..65535, default 80/443; optional /PREFIX/)"
+
+
+def parse_robot_url(url: str) -> tuple[str, str, int, str]:
+    """(scheme, host, port, path prefix ending in "/") of a robot server URL; ValueError naming the fault
+    (a short phrase; see `URL_FORM` for what is allowed)."""
+    if not isinstance(url, str) or not url or not url.isprintable() or any(c.isspace() for c in url):
+        raise ValueError("empty, or has spaces or control characters")
+    parts = urllib.parse.urlsplit(url)
+    if parts.scheme not in ("http", "https"):
+        raise ValueError(f"scheme {parts.scheme!r}" if parts.scheme else "no http:// or https:// scheme")
+    if not parts.hostname:
+        raise ValueError("no host")
+    try:
+        port = parts.port
+    except ValueError:  # not a number, or outside 0..65535
+        port = -1
+    if port is not None and not 1 <= port <= 65535:
+        raise ValueError(f"port {parts.netloc.rpartition(':')[2]!r}")
+    if parts.query or parts.fragment or parts.username is not None:
+        raise ValueError("has a query, fragment or user name")
+    default = 443 if parts.scheme == "https" else 80
+    return parts.scheme, parts.hostname, port or default, parts.path.rstrip("/") + "/"
 
 
 class RobotError(RuntimeError):
@@ -125,22 +153,28 @@ def impedance_to_serl(p: ctl.ImpedanceParams) -> dict[str, float]:
     return out
 
 
-def impedance_from_serl(update: Mapping[str, Any], base: ctl.ImpedanceParams) -> ctl.ImpedanceParams:
-    """`base` with the SERL parameters in `update` applied (a partial update, as dynamic_reconfigure
-    does). ValueError (one line) on an unknown name or a value that is not a finite number in
-    [0, PARAM_LIMIT]."""
+def check_serl_params(update: Mapping[str, Any]) -> None:
+    """ValueError (one line) on an unknown SERL parameter name or a value that is not a finite number
+    in [0, PARAM_LIMIT]."""
     names = set(serl_param_names())
-    fields: dict[str, Any] = {}
-    clips = {f: list(getattr(base, f)) for f in ("translational_clip", "translational_clip_neg",
-                                                 "rotational_clip", "rotational_clip_neg")}
     for raw, v in update.items():
-        key = _ALIASES.get(raw, raw)
-        if key not in names:
+        if _ALIASES.get(raw, raw) not in names:
             raise ValueError(f"unknown parameter {raw!r}")
         if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
             raise ValueError(f"parameter {raw!r} must be a finite number")
         if not 0.0 <= v <= PARAM_LIMIT:
             raise ValueError(f"parameter {raw!r}={v} out of range [0, {PARAM_LIMIT:g}]")
+
+
+def impedance_from_serl(update: Mapping[str, Any], base: ctl.ImpedanceParams) -> ctl.ImpedanceParams:
+    """`base` with the SERL parameters in `update` applied (a partial update, as dynamic_reconfigure
+    does). ValueError as `check_serl_params`."""
+    check_serl_params(update)
+    fields: dict[str, Any] = {}
+    clips = {f: list(getattr(base, f)) for f in ("translational_clip", "translational_clip_neg",
+                                                 "rotational_clip", "rotational_clip_neg")}
+    for raw, v in update.items():
+        key = _ALIASES.get(raw, raw)
         if key in _SCALARS:
             fields[_SCALARS[key]] = float(v)
         else:
@@ -170,25 +204,21 @@ class FrankaClient:
         backoff: float = 0.05,
         slow_timeout: float = 35.0,
     ) -> None:
-        parts = urllib.parse.urlsplit(url)
-        if parts.scheme != "http" or not parts.hostname:
-            raise ValueError(f"robot URL {url!r} is invalid; allowed: http://HOST[:PORT][/PREFIX/]")
+        try:
+            self.scheme, self.host, self.port, self.prefix = parse_robot_url(url)
+        except ValueError as e:
+            raise ValueError(f"robot URL {url!r} is invalid ({e}); allowed: {URL_FORM}") from None
         if timeout <= 0 or slow_timeout <= 0 or retries < 0 or backoff < 0:
             raise ValueError("timeout/slow_timeout must be > 0, retries and backoff >= 0")
         self.url = url if url.endswith("/") else url + "/"
-        self.host = parts.hostname
-        try:
-            self.port = parts.port or 80
-        except ValueError:
-            raise ValueError(f"robot URL {url!r} has an invalid port") from None
-        self.prefix = parts.path.rstrip("/") + "/"
         self.token = token
         self.timeout, self.retries, self.backoff, self.slow_timeout = timeout, retries, backoff, slow_timeout
         self.requests_sent = 0
 
     # ------------------------------------------------------------------ transport
     def _once(self, route: str, body: bytes | None, timeout: float) -> tuple[int, str, bytes]:
-        conn = http.client.HTTPConnection(self.host, self.port, timeout=timeout)
+        conn_cls = http.client.HTTPSConnection if self.scheme == "https" else http.client.HTTPConnection
+        conn = conn_cls(self.host, self.port, timeout=timeout)
         headers = {"Content-Type": "application/json", "Connection": "close"}
         if self.token is not None:
             headers[TOKEN_HEADER] = self.token
@@ -322,10 +352,10 @@ class FrankaClient:
 
     def update_param(self, params: Mapping[str, float] | ctl.ImpedanceParams) -> str:
         """Set controller parameters (SERL names, or an ImpedanceParams converted to all of them)."""
-        if isinstance(params, ctl.ImpedanceParams):
+        if not isinstance(params, Mapping):
             params = impedance_to_serl(params)
         try:
-            impedance_from_serl(params, ctl.ImpedanceParams())  # same validation as the server
+            check_serl_params(params)  # the server's validation
         except ValueError as e:
             raise RobotError(self.url, "update_param", f"refusing to send: {e}") from None
         return self._command("update_param", dict(params), timeout=max(self.timeout, 10.0))

@@ -5,10 +5,12 @@ whose observation/action spec differs from the robot env's (exit 2, one line), r
 episodes, and record each (observations, actions, rewards, success) as it goes: one `.npz` per episode
 written atomically next to a JSONL index that is flushed and fsynced per episode. Ctrl-C (SIGINT) stops
 safely: the current step finishes, the measured pose is commanded (the arm holds) and the gripper is
-not touched; a second Ctrl-C aborts at once (after the same hold attempt). Exit codes: 0 done,
-1 robot/policy fault (safe hold attempted), 2 bad arguments or checkpoint, 130 interrupted.
+not touched; a second Ctrl-C aborts at once (after the same hold attempt). Everything runs in the
+main thread; the policy is jitted (and compiled before the first episode). Arguments, the robot URL
+included, are checked before anything heavy loads. Exit codes: 0 done, 1 robot/policy fault (safe hold
+attempted), 2 bad arguments or checkpoint, 130 interrupted.
 
-    python -m symmgrid_mjx.hardware.deploy --checkpoint RUN_DIR --robot URL --episodes N
+    python -m symmgrid_mjx deploy --checkpoint RUN_DIR --robot URL --episodes N
         [--out FILE.jsonl] [--token T] [--max-steps K] [--task NAME] [--camera-ids wrist_1=0,wrist_2=2]
 """
 
@@ -26,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from symmgrid_mjx.fileio import atomic_write_npz
+from symmgrid_mjx.hardware.client import URL_FORM, parse_robot_url
 from symmgrid_mjx.robot import serl
 
 
@@ -43,10 +46,6 @@ def _parse_camera_ids(text: str) -> dict[str, int | str]:
             raise ValueError(f"--camera-ids item {item!r}; expected NAME=DEVICE")
         out[name.strip()] = int(dev) if dev.strip().isdigit() else dev.strip()
     return out
-
-
-def _atomic_write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    atomic_write_npz(path, arrays)
 
 
 class EpisodeRecorder:
@@ -88,7 +87,7 @@ class EpisodeRecorder:
         arrays["overrun"] = np.asarray([i["overrun"] for i in self.step_info], bool)
         if "reset_pose" in self.reset_info:
             arrays["reset_pose"] = np.asarray(self.reset_info["reset_pose"], np.float64)
-        _atomic_write_npz(self.out.parent / name, arrays)
+        atomic_write_npz(self.out.parent / name, arrays)
         steps_s = arrays["step_s"]
         rec = {
             "episode": self.count, "file": name, "steps": t, "return": float(np.sum(arrays["rewards"])),
@@ -117,6 +116,14 @@ def _default_out(checkpoint: Path) -> Path:
 
 
 def main_deploy(argv: list[str] | None = None) -> int:
+    """Run `deploy`; returns the exit code (see the module doc)."""
+    try:
+        return _main_deploy(argv)
+    except SystemExit as e:  # --help (0) or a bad argument (2, one line already printed)
+        return e.code if isinstance(e.code, int) else 1
+
+
+def _main_deploy(argv: list[str] | None) -> int:
     ap = _ArgParser(prog="deploy", description="Run a trained policy on an FR3 robot server at 10 Hz.")
     ap.add_argument("--checkpoint", required=True, help="run dir (latest checkpoint) or a ckpt_* dir")
     ap.add_argument("--robot", required=True, help="robot server URL, e.g. http://127.0.0.1:5000/")
@@ -131,6 +138,10 @@ def main_deploy(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0, help="reset randomisation seed")
     ap.add_argument("--no-randomize-reset", action="store_true")
     args = ap.parse_args(argv)
+    try:
+        parse_robot_url(args.robot)
+    except ValueError as e:
+        ap.error(f"--robot {args.robot!r} is invalid ({e}); allowed: {URL_FORM}")
     if args.episodes < 1:
         ap.error(f"--episodes {args.episodes} invalid; allowed: >= 1")
     if args.max_steps is not None and args.max_steps < 1:
@@ -144,7 +155,7 @@ def main_deploy(argv: list[str] | None = None) -> int:
     except ValueError as e:
         ap.error(str(e))
 
-    # Heavy imports after argument checks (JAX, the policy's networks).
+    # Heavy imports after argument checks (the policy's networks, checkpoint I/O).
     from symmgrid_mjx.hardware.client import FrankaClient, RobotError
     from symmgrid_mjx.hardware.real_env import NonFiniteActionError, RealFrankaEnv, env_spec_dict
     from symmgrid_mjx.policy import check_spec_compatible, load_policy

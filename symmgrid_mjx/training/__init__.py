@@ -1,1 +1,1 @@
-"""Training: the jitted loop, checkpoints and metrics."""
+"""Training: the nested run config, the jitted programs, the host runner, and what a run writes (logs)."""

@@ -1,10 +1,15 @@
-"""Training configuration: one frozen, validated `TrainConfig`, its CLI flags and device profiles.
+"""The run's configuration: one nested, frozen `TrainConfig(env, agent, symmetry, run)`, device profiles as
+overrides, its JSON form, and the `train`/`study` flags generated from the dataclass fields.
 
-`profile="auto"` picks the settings for the device it runs on and says so in the run's log:
-on a GPU SERL's (128^2 images, batch 256, 200k online buffer), on a CPU a small profile that shows
-a first evaluation within minutes on 2 cores (fewer worlds, 32^2 images, batch 64, 8 eval episodes,
-MuJoCo C physics: `EnvConfig.impl="c"`).
-Flags given explicitly always win over the profile.
+The sub-configs are the libraries' own (`envs.EnvConfig`, `agents.AgentConfig` with its
+`NetworkConfig`, `symmetry.SymmetryConfig`) plus `RunConfig` (seeds, sizes, schedule). A knob is one field
+in one of them: its flag (`--batch-size`, `--K`, `--conv-trunk`) is derived from the field name, its
+check is the dataclass's own, and `config.json` stores it. Fields the task determines (action dimension,
+camera keys, the safety box the symmetry clips to) are filled in by `TrainConfig` and have no flag.
+
+`profile="auto"` picks the settings for the device it runs on and says so in the run's log: on a GPU
+SERL's (128^2 images, batch 256, 200k online buffer), on a CPU a small profile that learns the task within
+minutes on 2 cores (MuJoCo C physics, 32^2 images). Flags given explicitly always win over the profile.
 """
 
 from __future__ import annotations
@@ -12,194 +17,289 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import types
+import typing
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from symmgrid_mjx.robot import serl
+from symmgrid_mjx.agents import AgentConfig
+from symmgrid_mjx.envs import EnvConfig
+from symmgrid_mjx.symmetry import SymmetryConfig
 
-PROFILES: dict[str, dict[str, Any]] = {
-    "gpu": dict(num_worlds=64, image_size=128, batch_size=256, updates_per_iter=16, online_capacity=200_000,
-                eval_episodes=50, eval_every=4096, env_steps=60_000, iters_per_call=8, checkpoint_every=16384,
-                conv_trunk="patch4"),  # 1.7-2.1x the default trunk's updates/s on an H100, learns as fast
-    "cpu": dict(num_worlds=8, image_size=32, batch_size=64, updates_per_iter=4, online_capacity=20_000,
-                eval_episodes=8, eval_every=800, env_steps=8_000, iters_per_call=1, checkpoint_every=1600,
-                impl="c"),  # 8,000 steps: 9.5 min on 2 cores, eval success 0 -> 0.38 (4,000 stopped at 0)
-}
-FRAMES = ("relative", "base")
-OUT_OF_BOX = ("keep", "resample")  # the buffer's "mask" needs masked losses, which RLPD lacks
 CAPACITY_UNITS = ("real", "virtual")
-CONV_LOWERINGS = (  # = agents.networks.CONV_LOWERINGS (not imported: no jax here)
-    "patches", "stem_patches", "s2d_stem", "pad_stem", "xla")
-CONV_TRUNKS = ("default", "patch4")  # = the names of agents.networks.CONV_TRUNKS
-GRAPH_MODES = ("auto", "warp", "warp_staged", "warp_staged_ex", "jax", "none")  # = envs.base.GRAPH_MODES
-OPTIMIZER_LAYOUTS = ("tree", "flat")  # = AgentConfig.optimizer_layout's values
-ACTOR_EMBEDDINGS = ("fresh", "reuse")  # = AgentConfig.actor_embedding's values
-TARGET_BATCHINGS = ("per_update", "per_call")  # = AgentConfig.target_batching's values
-IMPLS = ("warp", "c")  # the envs' physics (EnvConfig.impl; "jax" cannot render)
-
-
-def auto_conv_lowering(num_seeds: int) -> str:
-    """`conv_lowering="auto"`: `lax.conv` for one agent, patch matmuls for seeds vmapped together.
-
-    Measured (benchmarks/RESULTS.md): one agent on an H100, xla 200 vs patches 183 critic upd/s (fp32,
-    128^2), 293 vs 189 (bf16); on 2 CPU cores about level. Seeds vmapped together turn `lax.conv` into
-    grouped convs: 3 seeds on an H100 trained 2,048 env steps in 19.8 s with patches (sharing the GPU with a
-    second study) against 27.9 s with xla alone; on CPU, patches gained 11% there, xla lost 14%."""
-    return "patches" if num_seeds > 1 else "xla"
+PROFILE_NAMES = ("auto", "gpu", "cpu", "none")
 
 
 @dataclasses.dataclass(frozen=True)
-class TrainConfig:
-    task: str = "peg_insert"
-    K: int = 27
-    width: float = 0.3
-    frame: str = "relative"
-    out_of_box: str = "keep"
+class RunConfig:
+    """Seeds, devices, world count, buffer sizes and the schedule of one run."""
+
     seed: int = 0
     num_seeds: int = 1  # seeds seed, seed+1, ... trained together (vmapped, one compile)
-    num_devices: int = 1  # local devices the seed axis is sharded over (0: all); num_seeds must divide evenly
-    profile: str = "auto"
-    num_worlds: int = 64
-    image_size: int = 128
-    batch_size: int = 256
+    devices: int = 1  # local devices the seed axis is sharded over (0: all); num_seeds must divide evenly
+    profile: str = "auto"  # which defaults filled the config: auto (by the JAX backend), gpu, cpu, none
+    num_worlds: int = 64  # simulated worlds per seed, stepped together
+    batch_size: int = 256  # per critic update, half online, half demos
     updates_per_iter: int = 16  # critic updates per env step of all worlds (a multiple of critic_actor_ratio)
-    critic_actor_ratio: int = 4
     online_capacity: int = 200_000
-    capacity_unit: str = "real"
+    capacity_unit: str = "real"  # online_capacity counts real transitions, or virtual entries (x K^2, the paper)
     demo_capacity: int = 10_000
-    num_demos: int | None = None
-    learning_starts: int = 200
-    env_steps: int = 60_000
+    num_demos: int | None = None  # None: the task's (SERL: 20)
+    learning_starts: int = 200  # online transitions before the first update (random actions until then)
+    env_steps: int = 60_000  # per seed
     eval_every: int = 4096
     eval_episodes: int = 50
-    iters_per_call: int = 8
+    iters_per_call: int = 8  # env steps of all worlds per jitted call
     checkpoint_every: int = 16384
-    encoder: str = "conv"
-    conv_trunk: str = "default"  # a named variant of the conv encoder's trunk (agents.networks.CONV_TRUNKS)
-    compute_dtype: str = "float32"
-    conv_lowering: str = "auto"  # how encoder convs are lowered (same function; see agents/networks.py)
-    optimizer_layout: str = "tree"  # AgentConfig.optimizer_layout: Adam per leaf, or on one flat vector
-    actor_embedding: str = "fresh"  # AgentConfig.actor_embedding: re-encode for the actor, or reuse
-    target_batching: str = "per_update"  # AgentConfig.target_batching: per_call is an approximation
-    state_only: bool = False
-    graph_mode: str = "auto"  # the envs' Warp launch mode on a GPU (EnvConfig.graph_mode)
-    impl: str = "warp"  # the envs' physics (EnvConfig.impl): MJX-Warp, or "c" (MuJoCo C; the CPU profile's)
-    run_dir: str = "runs/default"
-    resolved_profile: str = ""  # which profile filled the defaults (informational)
+    run_dir: str = ""  # "" -> runs/<task>_K<K>_W<width>_s<seed> (a free name)
 
     def __post_init__(self) -> None:
         def bad(name: str, allowed: str) -> ValueError:
             return ValueError(f"{name}={getattr(self, name)!r} is invalid; allowed: {allowed}")
 
-        serl.get_task_params(self.task)
-        if not isinstance(self.K, int) or self.K < 1:
-            raise bad("K", "a positive integer (K=1 is the SERL baseline)")
-        if not isinstance(self.width, int | float) or not 0 < self.width <= 1.0:
-            raise bad("width", "a width in (0, 1.0] m")
-        choices = (("frame", FRAMES), ("out_of_box", OUT_OF_BOX), ("conv_lowering", ("auto", *CONV_LOWERINGS)),
-                   ("conv_trunk", CONV_TRUNKS), ("optimizer_layout", OPTIMIZER_LAYOUTS),
-                   ("actor_embedding", ACTOR_EMBEDDINGS), ("target_batching", TARGET_BATCHINGS),
-                   ("graph_mode", GRAPH_MODES), ("impl", IMPLS), ("capacity_unit", CAPACITY_UNITS),
-                   ("profile", ("auto", "gpu", "cpu", "none")))
-        for name, allowed in choices:
-            if getattr(self, name) not in allowed:
-                raise bad(name, ", ".join(allowed))
-        for name in ("num_seeds", "num_worlds", "image_size", "batch_size", "updates_per_iter", "critic_actor_ratio",
-                     "online_capacity", "demo_capacity", "env_steps", "eval_every", "eval_episodes",
-                     "iters_per_call", "checkpoint_every"):
+        for name in ("num_seeds", "num_worlds", "batch_size", "updates_per_iter", "online_capacity",
+                     "demo_capacity", "env_steps", "eval_every", "eval_episodes", "iters_per_call",
+                     "checkpoint_every"):
             v = getattr(self, name)
-            if not isinstance(v, int) or v < 1:
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 raise bad(name, "a positive integer")
-        if self.updates_per_iter % self.critic_actor_ratio:
-            raise bad("updates_per_iter", f"a multiple of critic_actor_ratio={self.critic_actor_ratio}")
+        if not isinstance(self.seed, int) or self.seed < 0:
+            raise bad("seed", "a non-negative integer")
+        if self.capacity_unit not in CAPACITY_UNITS:
+            raise bad("capacity_unit", ", ".join(CAPACITY_UNITS))
+        if self.profile not in PROFILE_NAMES:
+            raise bad("profile", ", ".join(PROFILE_NAMES))
         if self.batch_size % 2:
             raise bad("batch_size", "an even number (half online, half demos)")
-        if not isinstance(self.num_devices, int) or self.num_devices < 0:
-            raise bad("num_devices", "0 (all local devices) or a positive integer")
-        if self.num_devices > 1 and self.num_seeds % self.num_devices:
-            raise bad("num_devices", f"a divisor of num_seeds={self.num_seeds} (each device trains whole seeds)")
+        if not isinstance(self.devices, int) or self.devices < 0:
+            raise bad("devices", "0 (all local devices) or a positive integer")
+        if self.devices > 1 and self.num_seeds % self.devices:
+            raise bad("devices", f"a divisor of num_seeds={self.num_seeds} (each device trains whole seeds)")
         if not isinstance(self.learning_starts, int) or self.learning_starts < 0:
             raise bad("learning_starts", "a non-negative integer")
         if self.num_demos is not None and (not isinstance(self.num_demos, int) or self.num_demos < 1):
             raise bad("num_demos", "a positive integer")
-        if self.conv_lowering == "auto":  # the resolved value is what config.json records
-            object.__setattr__(self, "conv_lowering", auto_conv_lowering(self.num_seeds))
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Everything a run is: the simulation, the agent, the symmetry and the run's sizes and schedule."""
+
+    env: EnvConfig = dataclasses.field(default_factory=EnvConfig)
+    agent: AgentConfig = dataclasses.field(default_factory=AgentConfig)
+    symmetry: SymmetryConfig = dataclasses.field(default_factory=SymmetryConfig)
+    run: RunConfig = dataclasses.field(default_factory=RunConfig)
+
+    def __post_init__(self) -> None:
+        """Fill in what the task determines, so every TrainConfig is consistent."""
+        params = self.env.params
+        cams = self.env.camera_names
+        if any(not c.startswith("wrist") for c in cams):
+            raise ValueError(f"task {self.env.task!r} has an exocentric camera; its homography is not wired into "
+                             "training yet; allowed: the wrist cameras")
+        net = dataclasses.replace(self.agent.network, action_dim=params.action_dim, image_keys=tuple(cams))
+        object.__setattr__(self, "agent", dataclasses.replace(self.agent, network=net))
+        object.__setattr__(self, "symmetry", dataclasses.replace(
+            self.symmetry, box_low=tuple(params.box_low[:2]), box_high=tuple(params.box_high[:2]), box_frame="base"))
+        if self.run.updates_per_iter % self.agent.critic_actor_ratio:
+            raise ValueError(f"updates_per_iter={self.run.updates_per_iter!r} is invalid; allowed: a multiple of "
+                             f"critic_actor_ratio={self.agent.critic_actor_ratio}")
 
     @property
-    def params(self) -> serl.TaskParams:
-        return serl.get_task_params(self.task)
+    def task(self) -> str:
+        return self.env.task
 
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        return to_dict(self)
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
-        names = {f.name for f in dataclasses.fields(cls)}
-        return cls(**{k: v for k, v in d.items() if k in names})
+    def from_dict(cls, d: Mapping[str, Any]) -> TrainConfig:
+        return from_dict(cls, d)
+
+    def with_overrides(self, overrides: Mapping[str, Any]) -> TrainConfig:
+        """A copy with dotted-path overrides applied, e.g. {"run.batch_size": 64, "env.image_size": 32}."""
+        d = self.to_dict()
+        for path, v in overrides.items():
+            node = d
+            *parents, leaf = path.split(".")
+            for p in parents:
+                node = node[p]
+            if leaf not in node:
+                raise ValueError(f"config field {path!r} is invalid; allowed: one of {sorted(field_paths())}")
+            node[leaf] = v
+        return from_dict(TrainConfig, d)
 
 
-def resolve_profile(overrides: dict[str, Any], platform: str) -> TrainConfig:
-    """Defaults <- profile for `platform` ('gpu'/'cpu') <- explicit overrides."""
-    profile = overrides.get("profile", "auto")
-    name = platform if profile == "auto" else profile
-    base = dict(PROFILES.get(name, {}))
-    base.update(overrides)
-    base["resolved_profile"] = name
-    return TrainConfig(**base)
+# Device profiles: dotted-path overrides of the defaults; explicit flags override these in turn.
+PROFILES: dict[str, dict[str, Any]] = {
+    "gpu": {"run.num_worlds": 64, "env.image_size": 128, "run.batch_size": 256, "run.updates_per_iter": 16,
+            "run.online_capacity": 200_000, "run.eval_episodes": 50, "run.eval_every": 4096,
+            "run.env_steps": 60_000, "run.iters_per_call": 8, "run.checkpoint_every": 16384,
+            "agent.network.conv_trunk": "patch4"},
+    "cpu": {"run.num_worlds": 8, "env.image_size": 32, "run.batch_size": 64, "run.updates_per_iter": 4,
+            "run.online_capacity": 20_000, "run.eval_episodes": 8, "run.eval_every": 800, "run.env_steps": 8_000,
+            "run.iters_per_call": 1, "run.checkpoint_every": 1600, "env.impl": "c"},
+}
 
 
-def add_train_args(p: argparse.ArgumentParser) -> None:
-    """Flags for `python -m symmgrid_mjx train`; unset flags fall back to the profile's values."""
-    f = TrainConfig
-    p.add_argument("--task", default=None, help=f"task (default {f.task})")
-    p.add_argument("--K", type=int, default=None, help="grid size per axis (1 = SERL baseline; default 27)")
-    p.add_argument("--width", type=float, default=None, help="symmetry workspace width W in m (default 0.3)")
-    p.add_argument("--frame", choices=FRAMES, default=None, help="frame the translations are applied in")
-    p.add_argument("--out-of-box", choices=OUT_OF_BOX, default=None, help="copies leaving the safety box")
-    p.add_argument("--seed", type=int, default=None)
-    p.add_argument("--devices", dest="num_devices", type=int, default=None,
-                   help="shard the seeds over this many local devices (0: all; default 1)")
-    p.add_argument("--profile", choices=("auto", "gpu", "cpu", "none"), default=None,
-                   help="defaults for this device (auto: by the JAX backend)")
-    for name in ("num_seeds", "num_worlds", "image_size", "batch_size", "updates_per_iter", "online_capacity",
-                 "demo_capacity", "num_demos", "learning_starts", "env_steps", "eval_every", "eval_episodes",
-                 "iters_per_call", "checkpoint_every"):
-        p.add_argument("--" + name.replace("_", "-"), type=int, default=None)
-    p.add_argument("--capacity-unit", choices=CAPACITY_UNITS, default=None,
-                   help="online capacity counted in real transitions or virtual entries (x K^2, as the paper)")
-    p.add_argument("--encoder", choices=("conv", "resnet10"), default=None)
-    p.add_argument("--conv-trunk", choices=CONV_TRUNKS, default=None,
-                   help="conv encoder trunk: default (3x3 convs, stride 2; the CPU profile's) or patch4 (a 4x4/4 "
-                        "patchify stem; the GPU profile's)")
-    p.add_argument("--compute-dtype", choices=("float32", "bfloat16"), default=None)
-    p.add_argument("--conv-lowering", choices=("auto", *CONV_LOWERINGS), default=None,
-                   help="how encoder convs become XLA ops (same function); auto (default): xla for one seed, "
-                        "patches for seeds vmapped together")
-    p.add_argument("--optimizer-layout", choices=OPTIMIZER_LAYOUTS, default=None,
-                   help="Adam per parameter leaf (tree) or on one concatenated vector (flat; same arithmetic)")
-    p.add_argument("--actor-embedding", choices=ACTOR_EMBEDDINGS, default=None,
-                   help="the actor update re-encodes its batch (fresh) or reuses the embedding of the round's "
-                        "last critic update (reuse: one encoder pass fewer per round)")
-    p.add_argument("--target-batching", choices=TARGET_BATCHINGS, default=None,
-                   help="critic targets per update (per_update: SERL) or all U of a training call at once from "
-                        "its initial target critic and actor (per_call: an approximation, for throughput)")
-    p.add_argument("--state-only", action="store_true", default=None, help="no cameras (smoke tests)")
-    p.add_argument("--graph-mode", choices=GRAPH_MODES, default=None,
-                   help="how the envs' Warp kernels are launched on a GPU (EnvConfig.graph_mode; auto: MJX's)")
-    p.add_argument("--impl", choices=IMPLS, default=None,
-                   help="the envs' physics: warp (MJX-Warp; the GPU profile's) or c (MuJoCo C on the host, one "
-                        "callback per substep; the CPU profile's)")
-    p.add_argument("--run-dir", default=None, help="output folder (default runs/<task>_K<K>_s<seed>)")
-    p.add_argument("--resume", default=None, metavar="RUN_DIR", help="continue a run from its last checkpoint")
-
-
-def overrides_from_args(args: argparse.Namespace) -> dict[str, Any]:
-    keys = [f.name for f in dataclasses.fields(TrainConfig)]
-    return {k: getattr(args, k) for k in keys if getattr(args, k, None) is not None}
+def resolve_profile(overrides: Mapping[str, Any], platform: str) -> TrainConfig:
+    """Defaults <- the profile for `platform` ("gpu"/"cpu", or the one `run.profile` names) <- `overrides`
+    (dotted paths). The chosen profile is recorded in `run.profile`."""
+    choice = overrides.get("run.profile", "auto")
+    name = platform if choice == "auto" else choice
+    merged = {**PROFILES.get(name, {}), **overrides, "run.profile": name}
+    return TrainConfig().with_overrides(merged)
 
 
 def load_run_config(run_dir: str | Path) -> TrainConfig:
     path = Path(run_dir) / "config.json"
     if not path.is_file():
-        raise ValueError(f"--resume {str(run_dir)!r} is not a run directory (no config.json)")
+        raise ValueError(f"--resume {str(run_dir)!r} is invalid; allowed: a run directory (one with config.json)")
     return TrainConfig.from_dict(json.loads(path.read_text()))
+
+
+# ----------------------------------------------------------------------------------------------
+# Nested dataclasses <-> plain dicts, and the flags generated from their fields.
+
+# Fields the task or the trainer fills in: no flag.
+DERIVED = frozenset({"agent.network.action_dim", "agent.network.image_keys", "agent.network.conv_lowering",
+                     "symmetry.box_low", "symmetry.box_high", "symmetry.box_frame", "symmetry.workspace_limit"})
+
+
+def to_dict(obj: Any) -> Any:
+    """A (nested) dataclass as JSON-ready dicts; tuples become lists."""
+    if dataclasses.is_dataclass(obj):
+        return {f.name: to_dict(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, tuple | list):
+        return [to_dict(v) for v in obj]
+    return obj
+
+
+def _hints(cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
+
+
+def _is_dataclass_type(t: Any) -> bool:
+    return isinstance(t, type) and dataclasses.is_dataclass(t)
+
+
+def from_dict(cls: type, d: Mapping[str, Any]) -> Any:
+    """Inverse of `to_dict`: builds nested dataclasses, lists back to tuples; unknown keys are an error."""
+    hints = _hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(d) - names)
+    if unknown:
+        raise ValueError(f"{cls.__name__} fields {unknown} are invalid; allowed: {sorted(names)}")
+    kw = {}
+    for k, v in d.items():
+        t = hints[k]
+        if _is_dataclass_type(t) and isinstance(v, Mapping):
+            v = from_dict(t, v)
+        elif isinstance(v, list):
+            v = tuple(v)
+        kw[k] = v
+    return cls(**kw)
+
+
+def field_paths(cls: type = TrainConfig, prefix: str = "") -> dict[str, Any]:
+    """{dotted path: type} of every leaf field (nested dataclasses flattened)."""
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(cls):
+        t = _hints(cls)[f.name]
+        path = prefix + f.name
+        if _is_dataclass_type(t):
+            out.update(field_paths(t, path + "."))
+        else:
+            out[path] = t
+    return out
+
+
+def _parser_for(t: Any, flag: str) -> tuple[Any, dict[str, Any]]:
+    """(argparse type, extra add_argument kwargs) for a field type."""
+    origin, args = typing.get_origin(t), typing.get_args(t)
+    if origin in (typing.Union, types.UnionType) and type(None) in args:  # X | None
+        (inner,) = [a for a in args if a is not type(None)]
+        base, extra = _parser_for(inner, flag)
+        return (lambda s: None if s.lower() == "none" else base(s)), {**extra, "metavar": "VALUE|none"}
+    if origin is typing.Literal:
+        return str, {"choices": list(args)}
+    if origin is tuple:
+        item = args[0] if args else str
+
+        def parse(s: str) -> tuple:
+            if s.lower() in ("", "none"):
+                return ()
+            try:
+                return tuple(item(x) for x in s.split(","))
+            except ValueError:
+                raise argparse.ArgumentTypeError(f"{flag}={s!r} is invalid; allowed: comma-separated "
+                                                 f"{item.__name__} values") from None
+        return parse, {"metavar": "A,B,..."}
+    if t is bool:
+        return None, {"action": argparse.BooleanOptionalAction}
+    if t in (int, float, str):
+        def typed(s: str, t: Any = t) -> Any:
+            try:
+                return t(s)
+            except ValueError:
+                raise argparse.ArgumentTypeError(f"{flag}={s!r} is invalid; allowed: a {t.__name__}") from None
+        return typed, {}
+    raise TypeError(f"config field type {t!r} has no flag parser")
+
+
+def config_flags() -> dict[str, str]:
+    """{flag: dotted path} of every user-settable field; flag names are the field names, unique."""
+    flags: dict[str, str] = {}
+    for path in field_paths():
+        if path in DERIVED:
+            continue
+        flag = "--" + path.rsplit(".", 1)[-1].replace("_", "-")
+        if flag in flags:
+            raise AssertionError(f"config fields {flags[flag]!r} and {path!r} would share the flag {flag}")
+        flags[flag] = path
+    return flags
+
+
+def add_config_args(p: argparse.ArgumentParser) -> None:
+    """One flag per user-settable config field, grouped by sub-config; an unset flag is absent from the
+    parsed namespace (so profiles fill it)."""
+    paths = field_paths()
+    defaults = {path: v for path, v in _flat_values(TrainConfig())}
+    groups: dict[str, argparse._ArgumentGroup] = {}
+    for flag, path in config_flags().items():
+        section = path.split(".")[0]
+        g = groups.setdefault(section, p.add_argument_group(f"{section} ({_SECTION_HELP[section]})"))
+        typ, extra = _parser_for(paths[path], flag)
+        kw: dict[str, Any] = {"dest": path, "default": argparse.SUPPRESS,
+                              "help": f"default {defaults[path]!r}" + (" (before the profile)" if any(
+                                  path in pr for pr in PROFILES.values()) else "")}
+        if typ is not None:
+            kw["type"] = typ
+        kw.update(extra)
+        g.add_argument(flag, **kw)
+
+
+_SECTION_HELP = {"env": "the simulation", "agent": "RLPD and its networks",
+                 "symmetry": "the SymmGrid copies", "run": "seeds, sizes and schedule"}
+
+
+def _flat_values(obj: Any, prefix: str = "") -> list[tuple[str, Any]]:
+    out = []
+    for f in dataclasses.fields(obj):
+        v = getattr(obj, f.name)
+        if dataclasses.is_dataclass(v):
+            out += _flat_values(v, prefix + f.name + ".")
+        else:
+            out.append((prefix + f.name, v))
+    return out
+
+
+def overrides_from_args(args: argparse.Namespace) -> dict[str, Any]:
+    """The dotted-path overrides the user gave on the command line."""
+    paths = set(config_flags().values())
+    return {k: v for k, v in vars(args).items() if k in paths}
+
+
+def flag_of(path: str) -> str:
+    return "--" + path.rsplit(".", 1)[-1].replace("_", "-")

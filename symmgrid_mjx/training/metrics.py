@@ -147,14 +147,19 @@ def running_mean(values: ArrayLike, window: int = 50) -> np.ndarray:
 class RunningMean:
     """Streaming mean over the last `window` values (e.g. episode successes on the host)."""
 
-    def __init__(self, window: int = 50) -> None:
+    def __init__(self, window: int = 50, values: Sequence[float] = ()) -> None:
         if window < 1:
-            raise ValueError(f"window={window} invalid; allowed: >= 1")
-        self._buf: collections.deque[float] = collections.deque(maxlen=window)
+            raise ValueError(f"window={window} is invalid; allowed: >= 1")
+        self._buf: collections.deque[float] = collections.deque((float(v) for v in values), maxlen=window)
 
     def add(self, *values: float) -> float:
         self._buf.extend(float(v) for v in values)
         return self.value
+
+    @property
+    def values(self) -> list[float]:
+        """The values in the window, oldest first (what a checkpoint stores to resume the mean)."""
+        return list(self._buf)
 
     @property
     def value(self) -> float:

@@ -2,24 +2,27 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import jax
 import numpy as np
 
-from symmgrid_mjx.agents import AgentConfig, RLPDAgent
+from symmgrid_mjx.agents import AgentConfig, NetworkConfig, RLPDAgent
 
 B, H, A = 16, 32, 6
 CAMS = ("wrist_1", "wrist_2")
-TINY = dict(
-    action_dim=A, image_keys=CAMS, conv_features=(8, 8), conv_strides=(2, 2), hidden_dims=(32, 32),
-    bottleneck_dim=16, proprio_latent_dim=8, num_critics=4, critic_subsample_size=2,
-    update_loop="scan",  # cheapest compile; the unrolled path is checked against it in test_agent_rlpd
-)
+TINY_NET = dict(action_dim=A, image_keys=CAMS, conv_features=(8, 8), hidden_dims=(32, 32), bottleneck_dim=16,
+                proprio_latent_dim=8)
+TINY = dict(num_critics=4, critic_subsample_size=2)
+NET_FIELDS = {f.name for f in dataclasses.fields(NetworkConfig)}
 
 
 def tiny_config(**overrides: object) -> AgentConfig:
-    return AgentConfig(**{**TINY, **overrides})
+    """The tiny agent's config; `overrides` may name AgentConfig or NetworkConfig fields."""
+    net = {k: v for k, v in overrides.items() if k in NET_FIELDS}
+    agent = {k: v for k, v in overrides.items() if k not in NET_FIELDS}
+    return AgentConfig(network=NetworkConfig(**{**TINY_NET, **net}), **{**TINY, **agent})
 
 
 def make_obs(rng: np.random.Generator, lead: tuple[int, ...]) -> dict[str, np.ndarray]:

@@ -1,5 +1,5 @@
-"""Encoders: ResNet-10 variant forward, stacked = per-camera encoding, patch- and space-to-depth-lowered convs =
-lax convs, weights file save/load round trip, shape-mismatch refusal."""
+"""Encoders: ResNet-10 variant forward, PatchConv = nn.Conv (alone and as the "patches" lowering of whole
+encoders), the patch4 trunk's map size, weights file save/load round trip, shape-mismatch refusal."""
 
 from __future__ import annotations
 
@@ -57,36 +57,6 @@ def test_trunk_weights_shape_mismatch_refused(tmp_path: Path) -> None:
         nets.save_params(tmp_path / "w.pkl", {})
 
 
-def test_stacked_camera_batching_is_the_same_function() -> None:
-    """One vmapped conv stack for both cameras gives the per-camera embedding and gradients."""
-    import dataclasses
-
-    per = nets.NetworkConfig(conv_features=(8, 8), conv_strides=(2, 2), bottleneck_dim=16, proprio_latent_dim=8,
-                             camera_batching="per_camera")
-    stacked = dataclasses.replace(per, camera_batching="stacked")
-    r = np.random.default_rng(0)
-    obs = {"wrist_1": r.integers(0, 256, (3, 16, 16, 3), dtype=np.uint8),
-           "wrist_2": r.integers(0, 256, (3, 16, 16, 3), dtype=np.uint8),
-           "state": r.normal(size=(3, 19)).astype(np.float32)}
-    shapes = jax.eval_shape(nets.ObservationEncoder(per).init, jax.random.PRNGKey(0), obs)
-    params = jax.tree.map(lambda s: (0.1 * r.normal(size=s.shape)).astype(s.dtype), shapes)  # no compiled init
-
-    def grads(cfg: nets.NetworkConfig):  # jitted: op by op, the conv gradients take many seconds
-        f = lambda p: jnp.sum(nets.encode(cfg, p, obs) * jnp.arange(40.0))  # noqa: E731
-        return jax.jit(lambda p: (nets.encode(cfg, p, obs), jax.grad(f)(p)))(params)
-
-    (e_per, g_per), (e_st, g_st) = grads(per), grads(stacked)
-    assert e_per.shape == (3, 16 * 2 + 8)
-    np.testing.assert_allclose(e_st, e_per, atol=1e-5)
-    # the two cameras' encoders differ, so swapping their params must change the stacked output
-    swapped = jax.tree.map(lambda x: x, params)
-    p = swapped["params"]
-    p["image_wrist_1"], p["image_wrist_2"] = p["image_wrist_2"], p["image_wrist_1"]
-    assert not np.allclose(jax.jit(lambda q: nets.encode(stacked, q, obs))(swapped), e_per, atol=1e-3)
-    for a, b in zip(jax.tree.leaves(g_per), jax.tree.leaves(g_st), strict=True):
-        np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-4 * float(np.abs(a).max()) + 1e-6)
-
-
 def _same_params_and_outputs(conv: nn.Module, other: nn.Module, x: jax.Array, atol: float):
     """`other` (a lowering of `conv`) has the same params (tree, names, shapes, init) and, with non-zero
     params, the same outputs; returns those params and conv's output."""
@@ -116,57 +86,21 @@ def test_patch_conv_equals_lax_conv(size: int, k: int, stride: int, padding: obj
     _same_params_and_outputs(conv, nets.PatchConv(5, (k, k), (stride, stride), padding=padding), x, atol=1e-5)
 
 
-@pytest.mark.parametrize("size,k,padding", [
-    (16, 3, "SAME"), (15, 3, "SAME"), (8, 2, "VALID"), (17, 7, ((3, 3), (3, 3))), (12, 7, ((3, 3), (3, 3))),
-    (9, 5, ((1, 0), (2, 1))),
-])
-def test_s2d_conv_equals_lax_conv(size: int, k: int, padding: object) -> None:
-    """S2DConv is a stride-2 nn.Conv lowered as space-to-depth + a stride-1 conv: same params, outputs and
-    kernel/bias gradients, for even and odd sizes (odd: one padded row/col) and any padding."""
-    x = jnp.asarray(np.random.default_rng(0).normal(size=(2, size, size + 1, 3)), jnp.float32)
-    conv = nn.Conv(5, (k, k), (2, 2), padding=padding)
-    s2d = nets.S2DConv(5, (k, k), (2, 2), padding=padding)
-    p, want = _same_params_and_outputs(conv, s2d, x, atol=2e-5)
-    w = jnp.cos(want)  # a fixed, non-uniform cotangent
-    g_want = jax.jit(jax.grad(lambda q: jnp.sum(conv.apply(q, x) * w)))(p)
-    g_got = jax.jit(jax.grad(lambda q: jnp.sum(s2d.apply(q, x) * w)))(p)
-    for a, b in zip(jax.tree.leaves(g_want), jax.tree.leaves(g_got), strict=True):
-        np.testing.assert_allclose(b, a, rtol=1e-5, atol=2e-5)
-
-
-@pytest.mark.parametrize("cin,k,stride,padding", [(3, 3, 2, "SAME"), (3, 7, 2, ((3, 3), (3, 3))), (5, 3, 1, "VALID"),
-                                                  (8, 3, 2, "SAME")])
-def test_pad_conv_equals_lax_conv(cin: int, k: int, stride: int, padding: object) -> None:
-    """PadConv (input channels zero-padded to a multiple of 8): same params, outputs and gradients."""
-    x = jnp.asarray(np.random.default_rng(0).normal(size=(2, 13, 12, cin)), jnp.float32)
-    conv = nn.Conv(5, (k, k), (stride, stride), padding=padding)
-    pad = nets.PadConv(5, (k, k), (stride, stride), padding=padding)
-    p, want = _same_params_and_outputs(conv, pad, x, atol=1e-5)
-    w = jnp.cos(want)
-    g_want = jax.jit(jax.grad(lambda q: jnp.sum(conv.apply(q, x) * w)))(p)
-    g_got = jax.jit(jax.grad(lambda q: jnp.sum(pad.apply(q, x) * w)))(p)
-    for a, b in zip(jax.tree.leaves(g_want), jax.tree.leaves(g_got), strict=True):
-        np.testing.assert_allclose(b, a, rtol=1e-5, atol=2e-5)
-
-
-def test_s2d_lowering_keeps_nn_conv_where_the_stride_is_not_2() -> None:
-    assert isinstance(nets._conv("s2d", 4, (3, 3), (2, 2)), nets.S2DConv)
-    assert type(nets._conv("s2d", 4, (3, 3), (1, 1))) is nn.Conv
-    assert type(nets._conv("xla", 4, (3, 3), (2, 2))) is nn.Conv
-    assert type(nets._conv("pad", 4, (3, 3), (1, 1))) is nets.PadConv
-
-
-@pytest.mark.parametrize("encoder,size,strides", [("conv", 16, (2, 1)), ("conv", 15, (2, 1)), ("conv", 16, (1, 2)),
-                                                  ("resnet10", 17, (2, 1))])
-def test_conv_lowerings_are_the_same_encoder(encoder: str, size: int, strides: tuple[int, int]) -> None:
-    """Every lowering: the same param tree, embedding and encoder gradients as lax.conv ("xla")."""
+@pytest.mark.parametrize("encoder,size,trunk,features", [
+    ("conv", 16, "default", (8, 8)), ("conv", 15, "default", (8, 8)), ("conv", 32, "patch4", (8, 8, 8, 8)),
+    ("resnet10", 17, "default", (8,)),
+], ids=["conv16", "conv15", "patch4", "resnet10"])
+def test_patches_lowering_is_the_same_encoder(encoder: str, size: int, trunk: str, features: tuple) -> None:
+    """conv_lowering="patches": the same param tree, embedding and encoder gradients as lax.conv ("xla")."""
     import dataclasses
 
     r = np.random.default_rng(1)
     obs = {"wrist_1": r.integers(0, 256, (2, size, size, 3), dtype=np.uint8), "state": r.normal(size=(2, 19))}
-    base = nets.NetworkConfig(image_keys=("wrist_1",), encoder=encoder, resnet_width=8, conv_features=(8, 8),
-                              conv_strides=strides, bottleneck_dim=16, proprio_latent_dim=8, conv_lowering="xla")
+    base = nets.NetworkConfig(image_keys=("wrist_1",), encoder=encoder, resnet_width=8, conv_trunk=trunk,
+                              conv_features=features, bottleneck_dim=16, proprio_latent_dim=8)
+    patches = dataclasses.replace(base, conv_lowering="patches")
     shapes = jax.eval_shape(lambda: nets.ObservationEncoder(base).init(jax.random.PRNGKey(0), obs))
+    assert jax.eval_shape(nets.ObservationEncoder(patches).init, jax.random.PRNGKey(0), obs) == shapes
     params = jax.tree.map(lambda s: (0.1 * r.normal(size=s.shape)).astype(s.dtype), shapes)  # no compiled init
 
     def grads(cfg: nets.NetworkConfig):  # jitted: op by op, the ResNet's gradients take seconds per lowering
@@ -177,35 +111,23 @@ def test_conv_lowerings_are_the_same_encoder(encoder: str, size: int, strides: t
         (_, emb), g = jax.jit(jax.value_and_grad(f, has_aux=True))(params)
         return emb, g
 
-    want, g_want = grads(base)
-    for low in nets.CONV_LOWERINGS:
-        cfg = dataclasses.replace(base, conv_lowering=low)
-        init = jax.eval_shape(nets.ObservationEncoder(cfg).init, jax.random.PRNGKey(0), obs)
-        assert init == shapes  # same param names, shapes and dtypes
-        got, g_got = (want, g_want) if cfg == base else grads(cfg)  # "xla" is the reference: computed above
-        np.testing.assert_allclose(got, want, atol=2e-5)
-        for a, b in zip(jax.tree.leaves(g_want), jax.tree.leaves(g_got), strict=True):
-            np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-4 * float(np.abs(a).max()) + 1e-6)
+    (want, g_want), (got, g_got) = grads(base), grads(patches)
+    np.testing.assert_allclose(got, want, atol=2e-5)
+    for a, b in zip(jax.tree.leaves(g_want), jax.tree.leaves(g_got), strict=True):
+        np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-4 * float(np.abs(a).max()) + 1e-6)
 
 
-def test_patchify_stem_keeps_the_map_size_and_its_lowerings_agree() -> None:
-    """conv_kernel_sizes (4, 3, 3, 3) with strides (4, 2, 2, 1): the default trunk's final map size from a
-    4x4/4 patch stem (checked through the spatial-embedding kernel's shape); `stem_patches` lowers that
-    stem to one matmul over 4x4 patches and gives the same embedding."""
-    import dataclasses
-
-    r = np.random.default_rng(2)
-    obs = {"wrist_1": r.integers(0, 256, (2, 32, 32, 3), dtype=np.uint8), "state": r.normal(size=(2, 19))}
+def test_patch4_trunk_keeps_the_default_map_size() -> None:
+    """conv_trunk="patch4" (kernels 4, 3, 3, 3, strides 4, 2, 2, 1): the default trunk's final map size from
+    a 4x4/4 patch stem (checked through the spatial-embedding kernel's shape)."""
+    obs = {"wrist_1": jnp.zeros((2, 32, 32, 3), jnp.uint8), "state": jnp.zeros((2, 19))}
     base = nets.NetworkConfig(image_keys=("wrist_1",), conv_features=(8, 8, 8, 8), bottleneck_dim=16,
                               proprio_latent_dim=8)
-    patch = dataclasses.replace(base, conv_kernel_sizes=(4, 3, 3, 3), conv_strides=(4, 2, 2, 1))
-    spatial = lambda cfg: jax.eval_shape(  # noqa: E731
-        nets.ObservationEncoder(cfg).init, jax.random.PRNGKey(0), obs)["params"]["image_wrist_1"]["spatial"]
-    assert spatial(patch)["kernel"].shape == spatial(base)["kernel"].shape == (2, 2, 8, 8)
-    trunk = jax.eval_shape(nets.ObservationEncoder(patch).init, jax.random.PRNGKey(0), obs)
-    assert trunk["params"]["image_wrist_1"]["trunk"]["conv0"]["kernel"].shape == (4, 4, 3, 8)
-    params = jax.jit(nets.ObservationEncoder(patch).init)(jax.random.PRNGKey(0), obs)
-    want = jax.jit(lambda p: nets.encode(patch, p, obs))(params)
-    for low in ("stem_patches", "patches"):
-        got = jax.jit(lambda p, low=low: nets.encode(dataclasses.replace(patch, conv_lowering=low), p, obs))(params)
-        np.testing.assert_allclose(got, want, atol=2e-5)
+    patch = nets.NetworkConfig(**{**base.__dict__, "conv_trunk": "patch4"})
+
+    def trunk(cfg: nets.NetworkConfig) -> dict:
+        return jax.eval_shape(nets.ObservationEncoder(cfg).init, jax.random.PRNGKey(0), obs)["params"]["image_wrist_1"]
+
+    assert trunk(patch)["spatial"]["kernel"].shape == trunk(base)["spatial"]["kernel"].shape == (2, 2, 8, 8)
+    assert trunk(patch)["trunk"]["conv0"]["kernel"].shape == (4, 4, 3, 8)
+    assert trunk(base)["trunk"]["conv0"]["kernel"].shape == (3, 3, 3, 8)

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 from agent_testutil import A, B, make_batch, tiny_agent
 
+from symmgrid_mjx import checkpoint as ckpt
 from symmgrid_mjx import policy as pol
 from symmgrid_mjx.agents import networks as nets
-from symmgrid_mjx.training import checkpoint as ckpt
 
 
 def _mean_action(agent, obs) -> np.ndarray:

@@ -1,6 +1,9 @@
-"""RLPD agent: critic learning, the subset-min target, temperature direction, gradient routing, config."""
+"""RLPD agent: critic learning, the loop rule, the subset-min target, temperature direction, gradient routing,
+init, config validation and its JSON round trip."""
 
 from __future__ import annotations
+
+import json
 
 import jax
 import jax.numpy as jnp
@@ -8,35 +11,37 @@ import numpy as np
 import pytest
 from agent_testutil import A, B, make_batch, tiny_agent, tiny_config
 
-from symmgrid_mjx.agents import AgentConfig, RLPDAgent, networks, rlpd, update, update_actor, update_critic
+from symmgrid_mjx.agents import (
+    AgentConfig,
+    NetworkConfig,
+    RLPDAgent,
+    init_agent,
+    networks,
+    rlpd,
+    select_observations,
+    update,
+    update_actor,
+    update_critic,
+)
 
 UPDATE = jax.jit(update)
 UPDATE_CRITIC = jax.jit(update_critic)
 UPDATE_ACTOR = jax.jit(update_actor)
 TARGET = jax.jit(rlpd.critic_target)
-# update()'s pieces, jitted (by-hand checks of its options; eagerly, every small op would compile alone)
-CRITIC_STEP = jax.jit(rlpd._critic_step)
-CRITIC_STEP_EMB = jax.jit(rlpd._critic_step_emb)
-ACTOR_STEP = jax.jit(rlpd._actor_step)
-BATCH_TARGET = jax.jit(rlpd._batch_target)
-AUG_OBS = jax.jit(lambda obs, key, cfg: rlpd._augment(rlpd._select_obs(obs, cfg), key, cfg), static_argnums=2)
-ENCODE = jax.jit(networks.encode, static_argnums=0)
-
-
-def _by_hand_keys(agent: RLPDAgent, u: int) -> tuple[RLPDAgent, jax.Array]:
-    """update()'s key recipe for one round of u critic updates: the agent with its new rng, and the
-    u critic keys followed by the round's actor-sample key."""
-    rng, key = jax.random.split(agent.rng)
-    return agent.replace(rng=rng), jax.random.split(key, (1, u + 1))[0]
 
 
 def _stack(batches: list[dict]) -> dict:
     return jax.tree.map(lambda *xs: np.stack(xs), *batches)
 
 
+def _two_rounds() -> dict:
+    return _stack([make_batch(s) for s in range(8)])  # U=8 -> 2 rounds of (4 critic + 1 actor)
+
+
+@pytest.mark.slow
 def test_critic_loss_falls_on_fixed_batch_and_counters_advance() -> None:
     agent = tiny_agent()
-    batches = _stack([make_batch(s) for s in range(8)])  # U=8 -> 2 rounds of (4 critic + 1 actor)
+    batches = _two_rounds()
     losses = []
     for _ in range(25):
         agent, info = UPDATE(agent, batches)
@@ -46,39 +51,40 @@ def test_critic_loss_falls_on_fixed_batch_and_counters_advance() -> None:
     assert int(agent.step) == 25 * 8 and int(agent.actor_step) == 25 * 2
 
 
-def test_unrolled_update_matches_scanned_update() -> None:
-    agent = tiny_agent()
-    batches = _stack([make_batch(s) for s in range(4)])
-    unrolled = agent.replace(config=tiny_config(update_loop="unroll"))
-    a, info_a = UPDATE(agent, batches)
-    b, info_b = UPDATE(unrolled, batches)
-    assert int(a.step) == int(b.step) == 4 and int(a.actor_step) == int(b.actor_step) == 1
-    for x, y in zip(jax.tree.leaves((a, info_a)), jax.tree.leaves((b, info_b)), strict=True):
-        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=2e-4, atol=1e-5)
-
-
-def test_auto_loops_unroll_on_cpu_only_with_convs() -> None:
-    from symmgrid_mjx.training import loop
-
+def test_loops_unroll_on_cpu_only_with_convs() -> None:
     assert jax.default_backend() == "cpu"
     pixels, state = tiny_config(), tiny_config(image_keys=())
     assert rlpd.cpu_unrolls(pixels) and not rlpd.cpu_unrolls(state)
+
     def body(c, x):
         return c * 2.0 + x, c
 
     def iters(cfg, n):
-        return lambda c: loop.scan_iters(body, c, jnp.arange(n, dtype=jnp.float32), n, cfg)
+        return lambda c: rlpd.scan_loop(body, c, jnp.arange(n, dtype=jnp.float32), n, cfg)
 
     for n in (1, 3):  # n = 1 too: lax.scan keeps a one-trip while loop there, even with unroll=True
         straight, scanned = str(jax.make_jaxpr(iters(pixels, n))(1.0)), str(jax.make_jaxpr(iters(state, n))(1.0))
         assert "scan[" not in straight and "while[" not in straight and "scan[" in scanned
         for x, y in zip(jax.tree.leaves(iters(pixels, n)(1.0)), jax.tree.leaves(iters(state, n)(1.0)), strict=True):
             np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
-    # "auto" updates: scanned for a state-only agent, straight-line with images.
+    # updates: scanned for a state-only agent, straight-line with images.
     batches = _stack([make_batch(s) for s in range(4)])
-    jaxpr = {k: str(jax.make_jaxpr(update)(tiny_agent(image_keys=keys, update_loop="auto"), batches))
+    jaxpr = {k: str(jax.make_jaxpr(update)(tiny_agent(image_keys=keys), batches))
              for k, keys in (("state", ()), ("pixels", ("wrist_1", "wrist_2")))}
     assert "scan[" in jaxpr["state"] and "scan[" not in jaxpr["pixels"]
+
+
+@pytest.mark.slow
+def test_scanned_update_matches_straight_line_update(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The update lax.scan runs elsewhere computes what the straight-line one does on XLA:CPU."""
+    agent = tiny_agent()
+    batches = _two_rounds()
+    a, info_a = UPDATE(agent, batches)  # the compile of the test above
+    monkeypatch.setattr(rlpd, "cpu_unrolls", lambda config: False)
+    b, info_b = jax.jit(lambda ag, bt: update(ag, bt))(agent, batches)  # a new function: traced afresh
+    assert int(a.step) == int(b.step) == 8 and int(a.actor_step) == int(b.actor_step) == 2
+    for x, y in zip(jax.tree.leaves((a, info_a)), jax.tree.leaves((b, info_b)), strict=True):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=2e-4, atol=1e-5)
 
 
 def test_update_rejects_u_not_multiple_of_ratio() -> None:
@@ -87,57 +93,27 @@ def test_update_rejects_u_not_multiple_of_ratio() -> None:
         update(tiny_agent(), batches)
 
 
-def test_flat_optimizer_layout_is_the_same_adam() -> None:
-    batches = _stack([make_batch(s) for s in range(4)])
-    tree, _ = UPDATE(tiny_agent(), batches)
-    flat, _ = UPDATE(tiny_agent(optimizer_layout="flat"), batches)
-    assert len(jax.tree.leaves(flat.critic_opt)) < len(jax.tree.leaves(tree.critic_opt))  # one mu, one nu
-    for x, y in zip(jax.tree.leaves((tree.critic, tree.target_critic, tree.actor, tree.temp)),
-                    jax.tree.leaves((flat.critic, flat.target_critic, flat.actor, flat.temp)), strict=True):
-        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-6)
+def test_init_agent_is_pure_and_vmaps_over_seeds() -> None:
+    """init_agent under jit(vmap) over seed keys (the training loop's layout) = RLPDAgent.create per seed."""
+    cfg = tiny_config(image_keys=())  # state-only: the pytree kinds are the same, the compile is small
+    obs = {"state": np.zeros((1, 19), np.float32), "wrist_1": np.zeros((1, 4, 4, 3), np.uint8)}  # extra key
+    keys = jax.random.split(jax.random.PRNGKey(3), 2)
+    both = jax.jit(jax.vmap(lambda k: init_agent(cfg, obs, k)))(keys)
+    for i in range(2):
+        one = RLPDAgent.create(cfg, obs, keys[i])
+        for x, y in zip(jax.tree.leaves(one), jax.tree.leaves(both), strict=True):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y)[i])
+    assert both.config == cfg and len(jax.tree.leaves(one.critic_opt)) < len(jax.tree.leaves(one.critic))  # flat
+    with pytest.raises(ValueError, match=r"must be \(B, H, W, C\)"):
+        RLPDAgent.create(tiny_config(), {**make_batch(0)["observations"], "wrist_1": np.zeros((4, 4, 3), np.uint8)})
 
 
-def test_reused_actor_embedding_is_the_last_critic_updates_own() -> None:
-    """actor_embedding="reuse": the critic updates are unchanged and the actor reads the embedding that the
-    round's last critic update computed (pre-update encoder, that update's augmentation)."""
-    fresh, reuse = tiny_agent(), tiny_agent(actor_embedding="reuse")
-    batches = _stack([make_batch(s) for s in range(4)])  # one round: 4 critic updates + 1 actor update
-    out_fresh, _ = UPDATE(fresh, batches)
-    out_reuse, info = UPDATE(reuse, batches)
-    assert int(out_reuse.step) == 4 and int(out_reuse.actor_step) == 1 and np.isfinite(float(info["actor_loss"]))
-    for x, y in zip(jax.tree.leaves(out_fresh.critic), jax.tree.leaves(out_reuse.critic), strict=True):
-        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-7)
-    # By hand, with update()'s key recipe.
-    a, keys = _by_hand_keys(reuse, 4)
-    sub = [jax.tree.map(lambda v, i=i: v[i], rlpd._strip(batches)) for i in range(4)]
-    for i in range(3):
-        a, _ = CRITIC_STEP(a, sub[i], keys[i])
-    k_obs = rlpd._aug_keys(keys[3])[0]
-    emb_pre = ENCODE(a.config.network, a.critic["encoder"], AUG_OBS(sub[3]["observations"], k_obs, a.config))
-    a, _, emb = CRITIC_STEP_EMB(a, sub[3], keys[3])
-    np.testing.assert_allclose(np.asarray(emb), np.asarray(emb_pre), rtol=1e-5, atol=1e-6)
-    a, _ = ACTOR_STEP(a, sub[3], k_obs, keys[4], emb_pre)
-    for x, y in zip(jax.tree.leaves(a.actor), jax.tree.leaves(out_reuse.actor), strict=True):
-        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-6)
-    assert any(not np.allclose(x, y, rtol=0, atol=1e-7) for x, y in
-               zip(jax.tree.leaves(out_fresh.actor), jax.tree.leaves(out_reuse.actor), strict=True))
-
-
-def test_per_call_targets_come_from_the_initial_agent() -> None:
-    """target_batching="per_call": every sub-batch's target is the one the call's initial agent gives it."""
-    agent = tiny_agent(target_batching="per_call")
-    batches = _stack([make_batch(s) for s in range(4)])  # one round: 4 critic updates + 1 actor update
-    out, _ = UPDATE(agent, batches)
-    a, keys = _by_hand_keys(agent, 4)
-    sub = [jax.tree.map(lambda v, i=i: v[i], rlpd._strip(batches)) for i in range(4)]
-    targets = [BATCH_TARGET(a, sub[i], keys[i])[0] for i in range(4)]  # all from the initial agent
-    for i in range(4):
-        a, _ = CRITIC_STEP(a, sub[i], keys[i], targets[i])
-    a, _ = ACTOR_STEP(a, sub[3], rlpd._aug_keys(keys[3])[0], keys[4])
-    for x, y in zip(jax.tree.leaves((a.critic, a.actor)), jax.tree.leaves((out.critic, out.actor)), strict=True):
-        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-6)
-    moved = BATCH_TARGET(a.replace(actor=out.actor), sub[3], keys[3])[0]  # a later agent's target differs
-    assert not np.allclose(np.asarray(moved), np.asarray(targets[3]), rtol=0, atol=1e-6)
+def test_select_observations_keeps_what_the_networks_read() -> None:
+    obs = make_batch(0)["observations"]
+    assert list(select_observations({**obs, "extra": 1}, tiny_config())) == ["wrist_1", "wrist_2", "state"]
+    assert list(select_observations(obs, tiny_config(use_proprio=False))) == ["wrist_1", "wrist_2"]
+    with pytest.raises(ValueError, match=r"lack keys \['wrist_2'\]"):
+        select_observations({k: v for k, v in obs.items() if k != "wrist_2"}, tiny_config())
 
 
 def _with_constant_target_heads(agent: RLPDAgent, values: list[float]) -> RLPDAgent:
@@ -232,34 +208,68 @@ def test_bf16_compute_keeps_fp32_params_and_close_outputs() -> None:
         ("discount", 1.5, "[0, 1]"),
         ("num_critics", 0, "int >= 1"),
         ("critic_subsample_size", 11, "1..num_critics (10)"),
-        ("encoder", "vit", "conv | resnet10"),
         ("tau", 0.0, "(0, 1]"),
         ("critic_lr", -1.0, "finite > 0"),
         ("critic_actor_ratio", 0, "int >= 1"),
-        ("compute_dtype", "float16", "float32 | bfloat16"),
-        ("update_loop", "while", "auto | scan | unroll"),
-        ("camera_batching", "fused", "stacked | per_camera"),
-        ("conv_lowering", "fft", "pad_stem | s2d_stem | stem_patches | patches | xla"),
-        ("conv_strides", (2,), "as many as conv_features"),
-        ("conv_kernel_sizes", (3, 3), "one for every layer, or as many as conv_features"),
-        ("optimizer_layout", "sharded", "tree | flat"),
-        ("actor_embedding", "stale", "fresh | reuse"),
-        ("target_batching", "late", "per_update | per_call"),
+        ("next_obs_encoder", "ema", "target, online"),
+        ("network", {"encoder": "conv"}, "a NetworkConfig"),
     ],
 )
-def test_bad_config_one_line_error(field: str, value: object, allowed: str) -> None:
+def test_bad_agent_config_one_line_error(field: str, value: object, allowed: str) -> None:
     with pytest.raises(ValueError) as e:
         AgentConfig(**{field: value})
     msg = str(e.value)
-    assert "\n" not in msg and f"{field}={value!r}" in msg and allowed in msg
+    assert "\n" not in msg and f"{field}={value!r} is invalid; allowed: {allowed}" in msg
 
 
-def test_default_config_is_serls() -> None:
+@pytest.mark.parametrize(
+    ("field", "value", "allowed"),
+    [
+        ("encoder", "vit", "conv, resnet10"),
+        ("compute_dtype", "float16", "float32, bfloat16"),
+        ("conv_trunk", "patch8", "default, patch4"),
+        ("conv_lowering", "stem_patches", "xla, patches"),
+        ("conv_features", (), "one or more ints >= 1"),
+        ("hidden_dims", (0,), "one or more ints >= 1"),
+        ("action_dim", 0, "int >= 1"),
+        ("image_keys", ("state",), "non-empty camera names other than 'state'"),
+    ],
+)
+def test_bad_network_config_one_line_error(field: str, value: object, allowed: str) -> None:
+    with pytest.raises(ValueError) as e:
+        NetworkConfig(**{field: value})
+    msg = str(e.value)
+    assert "\n" not in msg and f"{field}={value!r} is invalid; allowed: {allowed}" in msg
+
+
+def test_network_config_cross_field_checks_and_trunks() -> None:
+    want = r"^conv_features=\(8, 8\) is invalid; allowed: 4 layers for conv_trunk='patch4'$"
+    with pytest.raises(ValueError, match=want):
+        NetworkConfig(conv_trunk="patch4", conv_features=(8, 8))
+    with pytest.raises(ValueError, match="^use_proprio=False is invalid; allowed: True when there are no image_keys$"):
+        NetworkConfig(image_keys=(), use_proprio=False)
+    assert NetworkConfig(conv_features=(8, 8)).conv_layers == ((8, 3, 2), (8, 3, 2))
+    assert NetworkConfig(conv_trunk="patch4").conv_layers == ((32, 4, 4), (32, 3, 2), (32, 3, 2), (32, 3, 1))
+
+
+def test_default_config_is_serls_and_round_trips_through_json() -> None:
     c = AgentConfig()
     assert (c.num_critics, c.critic_subsample_size, c.discount, c.tau) == (10, 2, 0.96, 0.005)
     assert (c.actor_lr, c.critic_lr, c.temp_lr, c.init_temperature) == (3e-4, 3e-4, 3e-4, 1e-2)
-    assert c.hidden_dims == (256, 256) and c.critic_actor_ratio == 4 and not c.backup_entropy
-    assert c.num_spatial_blocks == 8 and c.bottleneck_dim == 256 and c.proprio_latent_dim == 64
+    n = c.network
+    assert n.hidden_dims == (256, 256) and c.critic_actor_ratio == 4 and not c.backup_entropy
+    assert n.num_spatial_blocks == 8 and n.bottleneck_dim == 256 and n.proprio_latent_dim == 64
     assert c.augment_pad == 4 and c.target_entropy_value == -3.0
-    assert AgentConfig.from_dict(c.to_dict()) == c
+    assert n.conv_trunk == "default" and n.conv_lowering == "xla" and n.conv_layers == ((32, 3, 2),) * 4
+    other = AgentConfig(network=NetworkConfig(image_keys=("front",), action_dim=7, conv_trunk="patch4",
+                                              compute_dtype="bfloat16", hidden_dims=(64,)), target_entropy=-1.0)
+    for cfg in (c, other, tiny_config()):
+        d = json.loads(json.dumps(cfg.to_dict()))
+        assert isinstance(d["network"], dict) and isinstance(d["network"]["image_keys"], list)
+        assert AgentConfig.from_dict(d) == cfg and hash(AgentConfig.from_dict(d)) == hash(cfg)
+        assert NetworkConfig.from_dict(d["network"]) == cfg.network
+    with pytest.raises(ValueError, match="update_loop"):
+        AgentConfig.from_dict({**c.to_dict(), "update_loop": "scan"})
+    with pytest.raises(ValueError, match="conv_strides"):
+        NetworkConfig.from_dict({**n.to_dict(), "conv_strides": [2, 2, 2, 2]})
     assert abs(float(tiny_agent().temperature) - 1e-2) < 1e-7

@@ -1,12 +1,11 @@
 """Hidden-geom culling: the support functions, the conservative reach test, the peg env's culled set,
 bit-exact images, and the fallback to every geom when the guard fails."""
 
-import copy
-
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
+import pytest
 from scipy.spatial.transform import Rotation as R
 
 from symmgrid_mjx.envs import culling
@@ -109,30 +108,26 @@ def test_peg_env_culls_exactly_the_arm_links(peg_env):
         mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, int(b)) in links for b in m.geom_bodyid)
 
 
-def _full(env):
-    full = copy.copy(env)
-    full._rc_culled, full.culled_geoms = None, np.zeros(0, np.int32)
-    return full
-
-
+@pytest.mark.slow
 def test_culled_render_is_bit_exact_and_falls_back_when_a_link_is_in_view(peg_env, peg_batched, peg_reset_state):
     assert np.all(np.asarray(peg_reset_state.metrics["render_culled"]) == 1.0)
-    full, forced = _full(peg_env), copy.copy(peg_env)
-    forced.culling_holds = lambda d: jnp.ones((), bool)  # the culled BVH, guard or not
-    render = {k: jax.jit(e.render_batch) for k, e in (("env", peg_env), ("full", full), ("forced", forced))}
+    cams = peg_env.renderer
+    render = {name: jax.jit(lambda d, f=f: f(d)[1]) for name, f in (
+        ("env", peg_env.render_batch), ("full", cams.render_all_geoms), ("culled", cams.render_culled))}
     s = peg_reset_state
     a = jax.random.uniform(jax.random.PRNGKey(3), (s.reward.shape[0], 6), minval=-1, maxval=1)
     s = peg_batched.step(jax.tree.map(jnp.copy, s), a, jax.random.PRNGKey(4))
     d = s.pipeline_state
-    assert bool(peg_env.culling_holds(d))
-    got, ref = render["env"](d)[1], render["full"](d)[1]
+    assert bool(cams.culling_holds(d))
+    got, ref, culled = render["env"](d), render["full"](d), render["culled"](d)
     for cam in peg_env.cameras:
         np.testing.assert_array_equal(np.asarray(got[cam]), np.asarray(ref[cam]))
+        np.testing.assert_array_equal(np.asarray(culled[cam]), np.asarray(ref[cam]))
     # Turn the cameras round to face the arm: the guard fails and the env renders every geom.
     flip = jnp.asarray(R.from_euler("x", 180, degrees=True).as_matrix(), jnp.float32)
     d_up = d.replace(cam_xmat=d.cam_xmat @ flip)
-    assert not bool(peg_env.culling_holds(d_up))
-    got, ref, culled = render["env"](d_up)[1], render["full"](d_up)[1], render["forced"](d_up)[1]
+    assert not bool(cams.culling_holds(d_up))
+    got, ref, culled = render["env"](d_up), render["full"](d_up), render["culled"](d_up)
     differs = False
     for cam in peg_env.cameras:
         np.testing.assert_array_equal(np.asarray(got[cam]), np.asarray(ref[cam]))

@@ -21,6 +21,7 @@ def collected(peg_batched, rollout):
     return eps, stats
 
 
+@pytest.mark.slow
 def test_expert_rollout_is_the_env_stepped_by_hand(peg_batched, rollout):
     """The on-device rollout records exactly what stepping the batched env with the expert gives: frame
     t + 1 is the observation after action t, from the same keys (no off-by-one in the buffers), for the

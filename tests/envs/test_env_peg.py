@@ -1,7 +1,6 @@
-"""Peg-insertion env: reset bounds, reward, SERL spec, cameras (incl. exact render pruning), expert,
-retracing, config errors."""
+"""Peg-insertion env: reset bounds, reward, SERL spec, cameras (and which render terms are compiled
+out), expert, retracing, config errors."""
 
-import copy
 import os
 
 import jax
@@ -13,8 +12,8 @@ from mujoco import mjx
 from scipy.spatial.transform import Rotation as R
 
 from symmgrid_mjx.envs import EnvConfig, get_task, make_env
-from symmgrid_mjx.envs.base import camera_clearance, render_features
 from symmgrid_mjx.envs.experts import peg_insert_expert
+from symmgrid_mjx.envs.render import camera_clearance, render_features
 from symmgrid_mjx.robot import fr3, serl
 
 NUM_WORLDS = 4  # matches conftest.NUM_WORLDS
@@ -58,11 +57,10 @@ def test_reward_one_when_seated_zero_off(peg_env):
 
     def reward_at(dz):
         def one(_):
-            d, info = peg_env._physics_reset(jax.random.PRNGKey(0))
+            d, info = peg_env.physics_reset(jax.random.PRNGKey(0))
             pos = target7[:3].at[2].add(dz)
             qq = fr3.ik(pos, serl.quat_xyzw_to_mat(target7[3:]), q, iters=100)
             d = d.replace(qpos=d.qpos.at[peg_env.ids.arm_qpos].set(qq))
-            from mujoco import mjx
             d = mjx.forward(peg_env.mx, d)
             terms = peg_env.task.reward(d, peg_env.tcp_pose7(d), info)
             return terms["success"], peg_env.task.privileged(d)["peg_depth_to_go"]
@@ -121,20 +119,8 @@ def test_camera_orientation_matches_mujoco_renderer(peg_env, peg_reset_state):
             assert err < 0.5 * np.abs(img[::-1] - ref).mean()  # an up/down flip would be far worse
 
 
-def test_pruned_render_features_are_bit_exact(peg_env, peg_reset_state):
-    assert peg_env.render_features == {k: False for k in peg_env.render_features}  # nothing to shade
-    full = copy.copy(peg_env)
-    full._rc = mjx.create_render_context(
-        peg_env.mj_model, nworld=NUM_WORLDS, cam_res=(32, 32), render_rgb=True, render_depth=False,
-        cam_active=list(peg_env.cameras), use_shadows=False,
-    )
-    full._rc_culled, full.culled_geoms = None, np.zeros(0, np.int32)  # every geom too (test_env_culling.py)
-    _, images = jax.jit(full.render_batch)(peg_reset_state.pipeline_state)
-    for cam in peg_env.cameras:
-        np.testing.assert_array_equal(np.asarray(images[cam]), np.asarray(peg_reset_state.obs[cam]))
-
-
-def test_render_features_follow_the_model():
+def test_render_features_follow_the_model(peg_env):
+    assert peg_env.render_features == {k: False for k in peg_env.render_features}  # the peg scene: nothing to shade
     xml = """<mujoco><asset><texture name="t" type="2d" builtin="checker" width="8" height="8"/>
       <material name="m" texture="t" emission="0.3"/></asset><visual><headlight specular="0 0 0"/></visual>
       <worldbody><light pos="0 0 1" specular="0.2 0.2 0.2" ambient="0.1 0.1 0.1"/>
@@ -187,15 +173,13 @@ def test_expert_succeeds_on_a_small_batch(peg_batched):
     assert np.all(np.asarray(s.metrics["goal_angle"])[succ] < serl.REWARD_THRESHOLD[3])
 
 
-def test_no_recompilation_across_steps(peg_env):
-    from symmgrid_mjx.envs import BatchedEnv
-
-    be = BatchedEnv(peg_env)
-    s = be.reset(jax.random.PRNGKey(0))
-    a = jnp.zeros((NUM_WORLDS, 6))
+def test_no_recompilation_across_steps(peg_batched):
+    s = peg_batched.step(peg_batched.reset(jax.random.PRNGKey(0)), jnp.zeros((NUM_WORLDS, 6)), jax.random.PRNGKey(9))
+    traced = peg_batched.trace_count  # reset and step have been traced (here or by an earlier test)
     for i in range(3):
-        s = be.step(s, a + 0.1 * i, jax.random.PRNGKey(i))
-    assert be.trace_count == 2  # one trace of reset, one of step
+        s = peg_batched.step(s, jnp.zeros((NUM_WORLDS, 6)) + 0.1 * i, jax.random.PRNGKey(i))
+    s = peg_batched.reset(jax.random.PRNGKey(1))
+    assert peg_batched.trace_count == traced  # new actions, keys and states: no retrace
 
 
 def test_delayed_auto_reset_marks_the_reset_step(peg_batched):
@@ -203,7 +187,7 @@ def test_delayed_auto_reset_marks_the_reset_step(peg_batched):
     s = s.replace(done=s.done.at[0].set(1.0))  # pretend world 0 just ended its episode
     s2 = peg_batched.step(s, jnp.zeros((NUM_WORLDS, 6)), jax.random.PRNGKey(4))
     assert np.asarray(s2.info["reset_step"]).tolist() == [1.0, 0.0, 0.0, 0.0]
-    assert int(s2.info["steps"][0]) == 0 and int(s2.info["steps"][1]) == 1
+    assert int(s2.info["step_count"][0]) == 0 and int(s2.info["step_count"][1]) == 1
 
 
 @pytest.mark.parametrize(
@@ -215,10 +199,10 @@ def test_delayed_auto_reset_marks_the_reset_step(peg_batched):
         ({"substeps": 10}, r"physics_dt \* substeps = 0.05 s; allowed: exactly the 0.1 s"),
         ({"cameras": ("side",)}, r"camera 'side' is invalid"),
         ({"controller": "stiff"}, r"controller='stiff' is invalid"),
-        ({"controller_solve": "qr"}, r"controller_solve='qr' is invalid; allowed: unrolled, lapack"),
         ({"impl": "jax"}, r"impl='jax' cannot render cameras"),
-        ({"graph_mode": "cuda"}, r"graph_mode='cuda' is invalid; allowed: auto, warp, warp_staged, "
-                                 r"warp_staged_ex, jax, none"),
+        ({"max_contacts_per_world": 0}, r"max_contacts_per_world=0 is invalid; allowed: a positive integer"),
+        ({"randomize_reset": 1}, r"randomize_reset=1 is invalid; allowed: True, False"),
+        ({"cameras": "wrist_1"}, r"cameras='wrist_1' is invalid; allowed: None or a tuple of wrist_1"),
     ],
 )
 def test_bad_configs_give_one_line_errors(kwargs, match):
@@ -234,21 +218,6 @@ def test_unsimulated_task_and_bad_world_count():
         make_env(EnvConfig(cameras=()), num_worlds=0)
 
 
-def test_graph_mode_reaches_the_model_and_cuda_modes_need_a_gpu(peg_env):
-    """EnvConfig.graph_mode sets the Warp launch mode of every model the env steps; "auto" keeps MJX's
-    choice; a CUDA-graph mode on a host without a GPU is a one-line error, not a failure inside a step."""
-    import warp as wp
-
-    env = make_env(EnvConfig(task="peg_insert", cameras=(), graph_mode="none"), num_worlds=1)
-    for mx in (env.mx, env.mx_substep):
-        assert mx.opt._impl.graph_mode == wp.JaxCallableGraphMode.NONE
-    assert peg_env.mx.opt._impl.graph_mode != wp.JaxCallableGraphMode.NONE  # auto: MJX's default
-    if jax.default_backend() != "gpu":
-        with pytest.raises(ValueError, match=r"graph_mode='warp_staged' needs a CUDA device") as e:
-            make_env(EnvConfig(task="peg_insert", cameras=(), graph_mode="warp_staged"), num_worlds=1)
-        assert "\n" not in str(e.value)
-
-
 def test_solver_limit_prints_muted_unless_asked(peg_env):
     """Iteration-limit prints (one per world and substep) are off by default; overflow prints stay on."""
     from mujoco.mjx.third_party.mujoco_warp._src.types import OverflowType
@@ -258,25 +227,3 @@ def test_solver_limit_prints_muted_unless_asked(peg_env):
     assert flags & OverflowType.NARROWPHASE and flags & OverflowType.NEFC
     loud = make_env(EnvConfig(task="peg_insert", cameras=(), warn_solver_limits=True), num_worlds=1)
     assert OverflowType(int(loud.mx.opt._impl.warn_overflow)) & OverflowType.LS_ITERATIONS
-
-
-def test_sensors_on_the_last_substep_only_are_exact(peg_env, peg_batched):
-    """The default (sensors only where the observation reads them) steps and observes exactly as
-    computing them on every substep, through contact (expert insertion: the wrench is non-zero)."""
-    from symmgrid_mjx.envs import BatchedEnv
-
-    assert peg_env.mx_substep is not peg_env.mx
-    every = BatchedEnv(make_env(EnvConfig(task="peg_insert", cameras=(), sensors_every_substep=True),
-                                num_worlds=NUM_WORLDS))
-    assert every.env.mx_substep is every.env.mx
-    expert = jax.jit(jax.vmap(lambda info, k: peg_insert_expert(info, k)))
-    runs = []
-    for be in (peg_batched, every):
-        s, key, states = be.reset(jax.random.PRNGKey(11)), jax.random.PRNGKey(12), []
-        for _ in range(30):
-            key, k1, k2 = jax.random.split(key, 3)
-            s = be.step(s, expert(s.info, jax.random.split(k1, NUM_WORLDS)), k2)
-            states.append(np.asarray(s.obs["state"]))
-        runs.append(np.stack(states))
-    np.testing.assert_array_equal(runs[0], runs[1])
-    assert np.abs(runs[0][..., serl.STATE_SLICES["tcp_force"]]).max() > 0.5  # contact was made

@@ -24,7 +24,7 @@ def _moving_data(env, n: int) -> tuple[mujoco.MjData, list[np.ndarray]]:
     rng = np.random.default_rng(0)
     states = []
     for _ in range(n):
-        d = env._reset_data()
+        d = env.nominal_reset_data()
         d.qvel[:7] = rng.uniform(-0.3, 0.3, 7)
         mujoco.mj_forward(m, d)
         d.ctrl[:7] = d.qfrc_bias[:7] + rng.uniform(-2, 2, 7)
@@ -64,6 +64,7 @@ def test_host_step_matches_mj_step_batched_or_not(peg_env):
     assert float(jnp.abs(batched.time - 2 * m.opt.timestep).max()) < 1e-7
 
 
+@pytest.mark.slow
 def test_c_env_matches_warp_env(peg_batched, c_batched):
     """Same keys and actions: the same observations to float32 noise, and the same images."""
     key = jax.random.PRNGKey(0)

@@ -12,17 +12,19 @@ import time
 
 import numpy as np
 import pytest
-from hw_testutil import ServerProc, free_port, save_tiny_policy
+from hw_testutil import free_port, save_tiny_policy, start_server
 
-from symmgrid_mjx.hardware.client import FrankaClient
+from symmgrid_mjx.fake_robot import FakeRobotProcess
+from symmgrid_mjx.hardware.client import URL_FORM, FrankaClient
+from symmgrid_mjx.hardware.deploy import main_deploy
 
 DEPLOY = [sys.executable, "-m", "symmgrid_mjx.hardware.deploy"]
 ENV = dict(os.environ, JAX_PLATFORMS="cpu")
 
 
 @pytest.fixture(scope="module")
-def server(tmp_path_factory):
-    srv = ServerProc(log_dir=tmp_path_factory.mktemp("srv"))
+def server():
+    srv = start_server()
     yield srv
     srv.stop()
 
@@ -39,7 +41,7 @@ def _deploy(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
     return subprocess.run([*DEPLOY, *args], capture_output=True, text=True, timeout=timeout, env=ENV)
 
 
-def test_deploy_one_short_episode_is_recorded(server: ServerProc, runs, tmp_path) -> None:
+def test_deploy_one_short_episode_is_recorded(server: FakeRobotProcess, runs, tmp_path) -> None:
     out = tmp_path / "rec" / "deploy.jsonl"
     r = _deploy("--checkpoint", str(runs["good"]), "--robot", server.url, "--episodes", "1",
                 "--max-steps", "5", "--out", str(out))
@@ -59,7 +61,7 @@ def test_deploy_one_short_episode_is_recorded(server: ServerProc, runs, tmp_path
     assert not any(p.name.startswith(".") for p in out.parent.iterdir())  # no temp files left
 
 
-def test_deploy_refuses_a_mismatched_checkpoint(server: ServerProc, runs, tmp_path) -> None:
+def test_deploy_refuses_a_mismatched_checkpoint(server: FakeRobotProcess, runs, tmp_path) -> None:
     before = FrankaClient(server.url).status()["requests"]
     r = _deploy("--checkpoint", str(runs["small"]), "--robot", server.url, "--episodes", "1",
                 "--out", str(tmp_path / "x.jsonl"))
@@ -72,6 +74,7 @@ def test_deploy_refuses_a_mismatched_checkpoint(server: ServerProc, runs, tmp_pa
     assert not (tmp_path / "x.jsonl").exists()
 
 
+@pytest.mark.slow  # three deploy processes, each loading JAX and the policy
 def test_deploy_bad_args_and_unreachable_robot(runs, tmp_path) -> None:
     r = _deploy("--checkpoint", str(runs["good"]), "--robot", "http://127.0.0.1:1/", "--episodes", "0")
     assert r.returncode == 2 and r.stderr.strip().count("\n") == 0 and "--episodes 0" in r.stderr
@@ -85,7 +88,7 @@ def test_deploy_bad_args_and_unreachable_robot(runs, tmp_path) -> None:
     assert "connection refused" in r.stderr and "Traceback" not in r.stderr
 
 
-def test_deploy_ctrl_c_holds_the_pose(server: ServerProc, runs, tmp_path) -> None:
+def test_deploy_ctrl_c_holds_the_pose(server: FakeRobotProcess, runs, tmp_path) -> None:
     client = FrankaClient(server.url)
     out = tmp_path / "sigint.jsonl"
     proc = subprocess.Popen([*DEPLOY, "--checkpoint", str(runs["good"]), "--robot", server.url,
@@ -115,3 +118,26 @@ def test_deploy_ctrl_c_holds_the_pose(server: ServerProc, runs, tmp_path) -> Non
     st = client.status()
     np.testing.assert_allclose(st["target"][:3], client.get_state().pose[:3], atol=2e-3)  # holding
     assert {k: st["requests"].get(k, 0) for k in n_grip} == n_grip  # gripper untouched
+
+
+@pytest.mark.parametrize("url", ["ftp://x", "http://127.0.0.1:99999/", "http://:5000/", "127.0.0.1:5000"])
+def test_deploy_refuses_a_bad_robot_url_in_one_line(url: str, tmp_path, capsys) -> None:
+    rc = main_deploy(["--checkpoint", str(tmp_path / "missing"), "--robot", url, "--episodes", "1"])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert err.count("\n") == 1 and err.startswith(f"deploy: error: --robot {url!r} is invalid (")
+    assert err.rstrip().endswith(f"allowed: {URL_FORM}")
+
+
+def test_deploy_checks_the_robot_url_before_loading_the_policy() -> None:
+    code = ("import sys; from symmgrid_mjx.hardware.deploy import main_deploy; "
+            "rc = main_deploy(['--checkpoint', 'x', '--robot', 'http://127.0.0.1:99999/', '--episodes', '1']); "
+            "print(rc, sorted(m for m in ('symmgrid_mjx.policy', 'symmgrid_mjx.checkpoint', 'flax', 'orbax') "
+            "if m in sys.modules))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=ENV)
+    assert r.stdout.split() == ["2", "[]"], r.stderr
+    # The user's command: one line on stderr, exit 2, no traceback.
+    r = subprocess.run([sys.executable, "-m", "symmgrid_mjx", "deploy", "--checkpoint", "x", "--robot", "ftp://x",
+                        "--episodes", "1"], capture_output=True, text=True, timeout=120, env=ENV)
+    assert r.returncode == 2 and r.stdout == ""
+    assert r.stderr.count("\n") == 1 and r.stderr.startswith("deploy: error: --robot 'ftp://x' is invalid")

@@ -3,13 +3,13 @@
 import pytest
 from train_testutil import TINY, ShardedRun, multi_seed_config
 
-from symmgrid_mjx.training import loop
+from symmgrid_mjx.training import programs
 from symmgrid_mjx.training.config import resolve_profile
 
 
 @pytest.fixture(scope="session")
 def tiny_config_dict(tmp_path_factory) -> dict:
-    return resolve_profile(dict(TINY, run_dir=str(tmp_path_factory.mktemp("unused"))), "cpu").to_dict()
+    return resolve_profile({**TINY, "run.run_dir": str(tmp_path_factory.mktemp("unused"))}, "cpu").to_dict()
 
 
 @pytest.fixture(scope="session")
@@ -23,8 +23,8 @@ def sharded_run(request, tmp_path_factory, tiny_config_dict):
 
 @pytest.fixture(scope="session")
 def multi_seed_trainer(request, tiny_config_dict):
-    """The tiny run's config with NUM_SEEDS seeds vmapped on one device, compiled once for test_loop
+    """The tiny run's config with NUM_SEEDS seeds vmapped on one device, compiled once for test_runner
     (each seed = that seed run alone) and test_sharding (the same seeds sharded over 4 devices)."""
     if any("sharded_run" in getattr(item, "fixturenames", ()) for item in request.session.items):
         request.getfixturevalue("sharded_run")  # start the sharded twin now: it compiles alongside this one
-    return loop.Trainer(loop.make_setup(multi_seed_config(tiny_config_dict)))
+    return programs.Trainer(programs.make_setup(multi_seed_config(tiny_config_dict)))

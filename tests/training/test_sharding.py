@@ -2,17 +2,19 @@
 
 XLA_FLAGS must be set before JAX starts, so the sharded run is a subprocess (`sharded_run`, started
 when the multi-seed trainer is built, so both compile at once). The one-device reference is the
-session's multi-seed trainer: the tiny config with 4 seeds vmapped, shared with test_loop."""
+session's multi-seed trainer: the tiny config with 4 seeds vmapped, shared with test_runner."""
 
 import json
 
 import numpy as np
+import pytest
 from train_testutil import NUM_SEEDS, one_train_call
 
 
+@pytest.mark.slow
 def test_seed_sharding_over_4_devices_matches_one_device(multi_seed_trainer, sharded_run):
     cfg = multi_seed_trainer.setup.cfg
-    assert cfg.num_seeds == NUM_SEEDS == 4 and cfg.num_devices == 1
+    assert cfg.run.num_seeds == NUM_SEEDS == 4 and cfg.run.devices == 1
     one_device = one_train_call(multi_seed_trainer)  # in this process, while the subprocess may still run
     returncode, stdout, stderr = sharded_run.result(timeout=600)
     line = [ln for ln in stdout.splitlines() if ln.startswith("RESULT")]
@@ -24,5 +26,3 @@ def test_seed_sharding_over_4_devices_matches_one_device(multi_seed_trainer, sha
 
     np.testing.assert_allclose(out["4"]["state"], out["1"]["state"], atol=1e-4)
     np.testing.assert_allclose(out["4"]["critic"], out["1"]["critic"], rtol=1e-3, atol=1e-3)
-    assert "graph_mode='warp_staged' fails when sharded over GPUs" in out["staged_error"]
-    assert "\n" not in out["staged_error"]

@@ -10,11 +10,12 @@ from pathlib import Path
 
 import jax.numpy as jnp
 
-TINY = dict(task="peg_reach", state_only=True, num_worlds=8, K=3, width=0.05, batch_size=64,
-            updates_per_iter=8, iters_per_call=2, learning_starts=240, eval_episodes=8, eval_every=320,
-            env_steps=640, checkpoint_every=320, online_capacity=4000, demo_capacity=500, num_demos=4,
-            seed=1)  # a seed whose untrained policy fails (seed 0's initial actions happen to pass the goal)
-NUM_SEEDS = 4  # the multi-seed trainer's (test_loop: vmapped = alone; test_sharding: 4 devices = 1 device)
+TINY = {"env.task": "peg_reach", "env.cameras": (), "run.num_worlds": 8, "symmetry.K": 3, "symmetry.width": 0.05,
+        "run.batch_size": 64, "run.updates_per_iter": 8, "run.iters_per_call": 2, "run.learning_starts": 240,
+        "run.eval_episodes": 8, "run.eval_every": 320, "run.env_steps": 640, "run.checkpoint_every": 320,
+        "run.online_capacity": 4000, "run.demo_capacity": 500, "run.num_demos": 4,
+        "run.seed": 1}  # a seed whose untrained policy fails (seed 0's initial actions happen to pass the goal)
+NUM_SEEDS = 4  # the multi-seed trainer's (test_runner: vmapped = alone; test_sharding: 4 devices = 1 device)
 
 
 def one_transition() -> dict:
@@ -25,10 +26,10 @@ def one_transition() -> dict:
 
 
 def multi_seed_config(cfg_dict: dict, **overrides):
-    """The tiny run's resolved config with NUM_SEEDS seeds (and `overrides`)."""
+    """The tiny run's resolved config with NUM_SEEDS seeds (and dotted-path `overrides`)."""
     from symmgrid_mjx.training.config import TrainConfig
 
-    return TrainConfig.from_dict({**cfg_dict, "num_seeds": NUM_SEEDS, **overrides})
+    return TrainConfig.from_dict(cfg_dict).with_overrides({"run.num_seeds": NUM_SEEDS, **overrides})
 
 
 def one_train_call(trainer) -> dict:
@@ -50,16 +51,12 @@ SCRIPT = textwrap.dedent("""
     import json, sys
     sys.path.insert(0, sys.argv[2])
     import jax
-    from symmgrid_mjx.training import loop
+    from symmgrid_mjx.training import programs
     from train_testutil import multi_seed_config, one_train_call
     base = json.loads(sys.argv[1])
     out = {"n_devices": len(jax.devices())}
-    out["4"] = one_train_call(loop.Trainer(loop.make_setup(multi_seed_config(base, num_devices=4))))
-    try:  # a graph mode that fails when sharded: refused up front, in one line
-        loop.make_setup(multi_seed_config(base, num_devices=4, graph_mode="warp_staged"))
-        out["staged_error"] = None
-    except ValueError as e:
-        out["staged_error"] = str(e)
+    cfg = multi_seed_config(base, **{"run.devices": 4})
+    out["4"] = one_train_call(programs.Trainer(programs.make_setup(cfg)))
     print("RESULT" + json.dumps(out))
 """)
 

@@ -1,0 +1,282 @@
+"""Render benchmarks/RESULTS.md from benchmarks/results/*.json (stdlib only: runs without jax).
+
+    python benchmarks/report.py [--check] [--results DIR] [--out FILE]
+
+One section per benchmark kind (the JSON's `benchmark`, else its file-name prefix), one table: a row per figure
+with its device, date (and commit), the same-run baseline and the command; a JSON's `figures` are embedded.
+--check: exit 1 if FILE differs from what would be written, or DIR holds more than 25 files."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+HERE = Path(__file__).resolve().parent
+MAX_FILES = 25
+Doc = dict[str, Any]
+Rows = list[list[Any]]
+
+
+def num(v: Any) -> str:
+    """A figure as printed: thousands separators, about 3 significant digits."""
+    if v is None:
+        return "-"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, int):
+        return f"{v:,}"
+    if not isinstance(v, float):
+        return str(v)
+    if v == 0 or not math.isfinite(v):
+        return "0" if v == 0 else str(v)
+    a = abs(v)
+    return (f"{v:,.0f}" if a >= 100 else f"{v:.1f}" if a >= 10 else f"{v:.2f}" if a >= 1 else f"{v:.3g}")
+
+
+def times(v: float | None, what: str) -> str:
+    return "-" if v is None else f"{num(float(v))}x vs {what}"
+
+
+def _speedups(r: Doc) -> str:
+    """A row's recorded ratios (`ratio_vs_x`, `speedup_vs_x`, `step_speedup_vs_x`, ...), or `baseline`."""
+    if r.get("baseline") is True or str(r.get("impl", "")).startswith("mujoco-cpu"):
+        return "baseline"
+    names = {"cpu_mujoco": "MuJoCo CPU, 1 world", "auto_python": "loop python", "unculled": "cull off"}
+    out = [times(v, (k.split("_vs_")[0].replace("speedup", "").replace("ratio", "").replace("_", " ").strip()
+                     + " " + names.get(k.split("_vs_")[1], k.split("_vs_")[1].replace("_", " "))).strip())
+           for k, v in r.items() if "_vs_" in k and isinstance(v, (int, float)) and not k.endswith("_first")]
+    return "; ".join(out) or "-"
+
+
+def env_throughput(d: Doc) -> Rows:
+    rows = []
+    for r in d.get("rows", []):
+        setting = [f"loop {r['loop']}"] if "loop" in r else []
+        setting += ["cull off"] if r.get("cull_hidden_geoms") is False else []
+        cams = f"{r.get('cameras', 0)} x {r.get('resolution')}^2" if r.get("cameras") else "0"
+        fig = num(r["env_steps_per_s"]) if "env_steps_per_s" in r else str(r.get("error", "not run"))
+        rows.append([r.get("impl"), ", ".join(setting) or "-", num(r.get("nworld")), cams, fig,
+                     num(r.get("step_ms")), num(r.get("render_ms")), num(r.get("compile_s")), _speedups(r)])
+    return rows
+
+
+def profile_env(d: Doc) -> Rows:
+    others = {k: v for k, v in d.items() if k.startswith(("baseline_", "variant_")) and isinstance(v, dict)}
+    rows = []
+    for name, p in d.get("parts", {}).items():
+        base = "; ".join(f"{k.replace('_', ' ')}: {num(v[name].get('ms'))} ms" for k, v in others.items() if name in v)
+        rows.append([name, f"{num(d.get('nworld'))} x {d.get('resolution')}^2", num(p.get("ms")),
+                     num(p.get("env_steps_per_s")), base or "-"])
+    return rows
+
+
+def physics_stability(d: Doc) -> Rows:
+    rows = []
+    for r in d.get("rows", []):
+        setting = f"{r.get('physics_dt')}x{r.get('substeps')}"
+        rms = "-" if "tcp_rms_vs_ref_mm" not in r else f"{num(r['tcp_rms_vs_ref_mm'])} / {num(r['tcp_max_vs_ref_mm'])}"
+        jitter = r.get("jitter_hold_mm_mean")
+        rows.append([f"{1e3 * r['physics_dt']:g} ms x {r.get('substeps')}", num(r.get("success_rate")),
+                     f"{num(r.get('force_insert_max_N'))} / {num(r.get('force_insert_mean_N'))}",
+                     num(None if jitter is None else 1e3 * jitter), rms, num(r.get("any_nan")),
+                     num(r.get("env_steps_per_s")),
+                     "reference" if setting == d.get("reference") else f"vs reference {d.get('reference')}"])
+    return rows
+
+
+def wrist_visibility(d: Doc) -> Rows:
+    rows = [[cam, f"{c.get('poses_with_arm')} of {d.get('poses')}", num(c.get("max_arm_pixels")),
+             ", ".join(c.get("bodies", [])) or "-", "-"] for cam, c in d.get("cameras", {}).items()]
+    c = d.get("culling")
+    if c:
+        rows.append([f"culled geoms ({', '.join(c.get('task_cameras', []))})",
+                     f"guard holds in {c.get('poses_guard_holds')} of {d.get('poses')}",
+                     num(c.get("culled_pixels_where_guard_holds")), ", ".join(c.get("culled_geoms", [])), "-"])
+    return rows
+
+
+def homography_fidelity(d: Doc) -> Rows:
+    return [[r.get("K"), num(r.get("W")), num(r.get("mae_all")), num(r.get("psnr_all")), num(r.get("mae_plane")),
+             num(r.get("psnr_plane")), num(r.get("mae_offplane")), num(r.get("border_replicate_frac")),
+             "rendered truth"] for r in d.get("rows", [])]
+
+
+def learner_throughput(d: Doc) -> Rows:
+    groups: dict[tuple, Doc] = {}
+    for r in d.get("rows", []):  # the baseline: the row marked so, else the first of its (res, dtype, batch, U)
+        g = (r.get("resolution"), r.get("dtype"), r.get("batch"), r.get("utd"))
+        if r.get("baseline") is True or g not in groups:
+            groups[g] = r
+    rows = []
+    for r in d.get("rows", []):
+        b = groups[(r.get("resolution"), r.get("dtype"), r.get("batch"), r.get("utd"))]
+        label = ", ".join(str(b[k]) for k in ("trunk", "mode", "conv_lowering") if k in b)
+        cell = ("baseline" if b is r else
+                f"{times(r['updates_per_s'] / b['updates_per_s'], label)} ({num(b['updates_per_s'])})")
+        rows.append([f"{r.get('resolution')}^2", r.get("dtype"), r.get("batch"), r.get("utd"), r.get("trunk", "-"),
+                     r.get("mode"), r.get("conv_lowering", "-"), num(r.get("updates_per_s")), cell])
+    return rows
+
+
+def profile_update(d: Doc) -> Rows:
+    gpu = next((v for k, v in d.get("processes", {}).items() if "GPU" in k), {})
+    top = []
+    for t in gpu.get("top", [])[:3]:
+        name = t["name"].removeprefix("void ").split("<")[0].split("(")[0].strip()
+        top.append(f"`{name[:40]}` {100 * t['share']:.0f}%")
+    ms = gpu.get("us_per_critic_update")
+    return [[f"{d.get('res')}^2", d.get("dtype"), d.get("batch"), d.get("utd"), d.get("agent_overrides") or "-",
+             num(d.get("untraced_critic_updates_per_s")), num(None if ms is None else ms / 1e3),
+             "; ".join(top) or "-", "none (a profile)"]]
+
+
+def robot_latency(d: Doc) -> Rows:
+    return [[r.get("op"), num(r.get("p50_ms")), num(r.get("p95_ms")), num(r.get("p99_ms")), num(r.get("max_ms")),
+             f"p99 = {num(r.get('p99_fraction_of_period'))} of the {num(d.get('period_ms'))} ms period"]
+            for r in d.get("rows", [])]
+
+
+def buffer_throughput(d: Doc) -> Rows:
+    x, setting = d.get("extras", {}), f"K {d.get('K')}, W {d.get('width')}, batch {d.get('batch')}"
+    base, rel, bas = x.get("baseline", {}), x.get("ours_relative", {}), x.get("ours_base_frame_precomputed_H", {})
+    return [["host NumPy + cv2.remap", setting, num(d.get("baseline_per_s")), num(base.get("ms_per_batch")),
+             "baseline"],
+            ["ours, frame relative", setting, num(d.get("ours_per_s")), num(rel.get("ms_per_batch")),
+             times(d.get("ratio"), "host NumPy + cv2.remap")],
+            ["ours, frame base (precomputed H)", setting, num(bas.get("per_s")), num(bas.get("ms_per_batch")),
+             times(x.get("ratio_base_frame"), "host NumPy + cv2.remap")]]
+
+
+def train_breakdown(d: Doc) -> Rows:
+    rows = d.get("rows", [])
+    return [[r.get("seeds"), f"{r.get('num_worlds')} x {r.get('image_size')}^2", num(r.get("train_ms")),
+             num(r.get("collect_ms")), num(r.get("updates_ms")), num(r.get("per_seed_update_ms")),
+             num(None if r.get("eval_ms") is None else r["eval_ms"] / 1e3),
+             "baseline" if r is rows[0] else times(r.get("per_seed_update_vs_first"), f"{rows[0].get('seeds')} seed")]
+            for r in rows]
+
+
+def peg_insert_study(d: Doc) -> Rows:
+    rows, ks = [], d.get("K", {})
+    for k in sorted(ks, key=int):
+        e = ks[k]
+        for s in e.get("seeds", []):
+            steps = s.get("steps_to_90")
+            rows.append([k, s.get("seed"), s.get("device", d.get("device")),
+                         "not reached" if steps is None else num(steps),
+                         num(s.get("wallclock_to_90_s")), num(s.get("nauc")), num(s.get("final_eval_success")), "-"])
+        b = ks.get("1")
+        base = "baseline" if k == "1" or b is None else (
+            f"K=1: {b['nauc_mean']:.3f} +- {b['nauc_sem']:.3f}; ratio {e['nauc_mean'] / b['nauc_mean']:.2f}")
+        rows.append([k, "mean +- SEM", "-", "-", "-", f"{e['nauc_mean']:.3f} +- {e['nauc_sem']:.3f}", "-", base])
+    return rows
+
+
+# kind: (title, what one row measures, columns before the baseline column, renderer)
+KINDS: dict[str, tuple[str, str, str, Callable[[Doc], Rows]]] = {
+    "env_throughput": ("Environment throughput", "One env-step = one 10 Hz policy step: 20 x 5 ms physics substeps "
+                       "with the impedance controller, the observation, the cameras rendered.",
+                       "impl;setting;worlds;cameras;env-steps/s;step ms;render ms;compile s", env_throughput),
+    "profile_env": ("Where an env step's time goes", "Each part jitted on its own, median of the timed calls.",
+                    "part;worlds x res;ms per step;env-steps/s", profile_env),
+    "physics_stability": ("Physics timestep and substeps", "Scripted expert; jitter = std of the TCP over the hold.",
+                          "dt x substeps;expert success;max / mean |F| insert N;jitter hold um;"
+                          "TCP RMS / max vs ref mm;NaN;env-steps/s", physics_stability),
+    "wrist_visibility": ("Arm pixels in each camera", "TCP at each corner of the safety box.",
+                         "camera;poses with arm pixels;max arm pixels;bodies seen", wrist_visibility),
+    "homography_fidelity": ("Homography fidelity (fixed camera)", "Warped images against renders with the camera "
+                            "moved; grey levels 0-255; table = pixels on the table plane.", "K;W m;MAE all;"
+                            "PSNR all dB;MAE table;PSNR table dB;MAE off-table;border-replicated share",
+                            homography_fidelity),
+    "buffer_throughput": ("Replay buffer sampling", "Two 128^2 cameras (wrist egocentric, front warped).",
+                          "sampler;setting;transitions/s;ms per batch", buffer_throughput),
+    "learner_throughput": ("Learner throughput", "RLPD critic updates/s, 10 critics, two cameras; U critic updates "
+                           "per jitted call.", "res;dtype;batch;U;trunk;mode;lowering;critic updates/s",
+                           learner_throughput),
+    "profile_update": ("Where an update's time goes", "A trace of scanned update calls; GPU kernel time by name.",
+                       "res;dtype;batch;U;agent overrides;critic updates/s (untraced);GPU ms per critic update;"
+                       "top GPU kernels", profile_update),
+    "train_breakdown": ("Where a training call's time goes", "The real Trainer call: whole (train), without updates "
+                        "(collect), updates alone, one eval round.", "seeds;worlds x image;train ms/call;"
+                        "collect ms/call;updates ms/call;ms per seed-update;eval round s", train_breakdown),
+    "peg_insert_study": ("Peg insertion from pixels: K = 1 against K = 27", "Eval success of 50 deterministic "
+                         "episodes; wall-clock includes compile; nAUC over the span the JSON records.",
+                         "K;seed;seed's device;env steps to 90%;wall-clock to 90% s;nAUC;final eval success",
+                         peg_insert_study),
+    "robot_latency": ("Robot adapter latency", "Loopback round trips against `fake-robot`.",
+                      "route;p50 ms;p95 ms;p99 ms;max ms", robot_latency),
+}
+
+
+def kind_of(path: Path, d: Doc) -> str:
+    return d.get("benchmark") or max((k for k in KINDS if path.name.startswith(k)), key=len, default=path.stem)
+
+
+def cell(v: Any) -> str:
+    return str(v).replace("|", "\\|").replace("\n", " ")
+
+
+def render(results: Path, out: Path) -> str:
+    files = sorted(results.glob("*.json"))
+    by_kind: dict[str, list[tuple[Path, Doc]]] = {}
+    for f in files:
+        d = json.loads(f.read_text())
+        by_kind.setdefault(kind_of(f, d), []).append((f, d))
+    rel = Path(os.path.relpath(results, out.parent)).as_posix()
+    lines = ["# Benchmark results", "",
+             f"Generated by `python benchmarks/report.py` from `{rel}/*.json`; do not edit (history lives in git).",
+             "Each row: one measured figure, its device, date (and code commit where recorded), the baseline "
+             "measured in the same run, and the command that wrote the JSON (on the first row of each file).", ""]
+    for kind in [*KINDS, *sorted(set(by_kind) - set(KINDS))]:
+        if kind not in by_kind:
+            continue
+        title, intro, cols, fn = KINDS.get(kind, (kind, "", "figures", lambda d: [[", ".join(
+            f"{k} {num(v)}" for k, v in d.items() if isinstance(v, (int, float)) and not isinstance(v, bool)), "-"]]))
+        head = ["device", "date", *cols.split(";"), "baseline (same run)", "command"]
+        lines += [f"## {title} (`{kind}`)", "", *([intro, ""] if intro else []),
+                  "| " + " | ".join(map(cell, head)) + " |", "|" + "---|" * len(head)]
+        figures = []
+        for f, d in by_kind[kind]:
+            date = str(d.get("date", "-"))[:10] + (f", {d['git_commit']}" if d.get("git_commit") else "")
+            for i, row in enumerate(fn(d)):
+                cmd = f"`{d['command']}` (`{rel}/{f.name}`)" if i == 0 and d.get("command") else (
+                    f"`{rel}/{f.name}`" if i == 0 else "same run")
+                lines.append("| " + " | ".join(cell(c) for c in [d.get("device", "-"), date, *row, cmd]) + " |")
+            figures += [(f, name) for name in d.get("figures", [])]
+        for f, name in figures:
+            if not (results / name).is_file():
+                raise SystemExit(f"{f.name} names figure {name!r}, which is not in {results}")
+            lines += ["", f"![{name}]({rel}/{name})"]
+        lines.append("")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--results", type=Path, default=HERE / "results", help="folder of the JSON files")
+    ap.add_argument("--out", type=Path, default=HERE / "RESULTS.md", help="the Markdown file")
+    ap.add_argument("--check", action="store_true", help="exit 1 if --out differs from what would be written")
+    a = ap.parse_args(argv)
+    n = sum(1 for p in a.results.iterdir() if p.is_file())
+    if n > MAX_FILES:
+        print(f"{a.results} holds {n} files; allowed: at most {MAX_FILES} (one current JSON per benchmark and device)")
+        return 1
+    text = render(a.results, a.out)
+    if a.check:
+        if not a.out.is_file() or a.out.read_text() != text:
+            print(f"{a.out} is out of date with {a.results}/*.json; run: python benchmarks/report.py")
+            return 1
+        return 0
+    a.out.write_text(text)
+    print(f"wrote {a.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,107 @@
+"""`main(argv)`: the `fake-robot` command, a simulated FR3 behind SERL's franka_server HTTP API.
+
+    python -m symmgrid_mjx fake-robot --task peg_insert [--host 127.0.0.1] [--port 5000]
+        [--token T] [--image-size 128] [--watchdog-s 0.5] [--debug]
+
+Checks the arguments first (a bad one: one line, exit 2), then picks the headless GL backend for the
+cameras (`MUJOCO_GL`: EGL on GPU hosts, else OSMesa, unless set; it must precede the first
+`import mujoco`, so the simulator is imported only after), builds the `FakeRobot` and serves it until
+SIGINT/SIGTERM (exit 0). The ready line `fake-robot ready on http://HOST:PORT/ ...` goes to stdout
+once requests are served; the HTTP server runs in the main thread.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import sys
+from typing import Any
+
+from symmgrid_mjx.hardware.client import TOKEN_HEADER
+
+
+class _ArgParser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one line, exit 2
+        print(f"{self.prog}: error: {message}", file=sys.stderr)
+        raise SystemExit(2)
+
+
+def _default_gl_backend() -> None:
+    if "mujoco" in sys.modules:  # too late to choose: the importer's setting stands
+        return
+    if "MUJOCO_GL" not in os.environ:
+        os.environ["MUJOCO_GL"] = "egl" if os.path.exists("/dev/nvidia0") else "osmesa"
+    os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the fake robot server; returns the exit code (0 after SIGINT/SIGTERM, 1 bind/start failure,
+    2 bad arguments)."""
+    try:
+        return _main(argv)
+    except SystemExit as e:  # --help (0) or a bad argument (2, one line already printed)
+        return e.code if isinstance(e.code, int) else 1
+
+
+def _main(argv: list[str] | None) -> int:
+    ap = _ArgParser(prog="fake-robot", description="Simulated FR3 behind SERL's franka_server HTTP API.")
+    ap.add_argument("--task", default="peg_insert", help="a simulated task of envs.registry")
+    ap.add_argument("--host", default="127.0.0.1", help="bind address (default loopback only)")
+    ap.add_argument("--port", type=int, default=5000, help="TCP port (0: pick a free one)")
+    ap.add_argument("--token", default=None, help=f"require this {TOKEN_HEADER} header")
+    ap.add_argument("--image-size", type=int, default=128, help="default /getimage size (square)")
+    ap.add_argument("--watchdog-s", type=float, default=0.5, help="hold the pose after this /pose gap")
+    ap.add_argument("--debug", action="store_true", help="enable /debug_fault (fault injection, tests)")
+    args = ap.parse_args(argv)
+    if not 0 <= args.port <= 65535:
+        ap.error(f"--port {args.port} invalid; allowed: 0..65535")
+    if not 8 <= args.image_size <= 480:
+        ap.error(f"--image-size {args.image_size} invalid; allowed: 8..480")
+    if not 0.05 <= args.watchdog_s <= 60:
+        ap.error(f"--watchdog-s {args.watchdog_s} invalid; allowed: 0.05..60")
+    if args.token is not None and not args.token.isprintable():
+        ap.error("--token must be printable")
+
+    _default_gl_backend()
+    from symmgrid_mjx.envs import registry
+
+    try:
+        registry.get_task(args.task)
+    except ValueError as e:
+        ap.error(f"--task: {str(e).splitlines()[0]}")
+
+    from symmgrid_mjx.fake_robot.server import serve
+    from symmgrid_mjx.fake_robot.sim import FakeRobot
+
+    try:
+        robot = FakeRobot(args.task, image_size=args.image_size, watchdog_s=args.watchdog_s)
+    except (OSError, ValueError) as e:  # e.g. a scene file missing from the assets
+        print(f"fake-robot: error: cannot build the {args.task} simulation: {str(e).splitlines()[0]}",
+              file=sys.stderr)
+        return 1
+    try:
+        server = serve(robot, args.host, args.port, args.token, args.debug)
+    except OSError as e:
+        print(f"fake-robot: error: cannot bind {args.host}:{args.port}: {e.strerror or e}", file=sys.stderr)
+        return 1
+    if args.host not in ("127.0.0.1", "localhost", "::1"):
+        print(f"fake-robot: warning: listening on {args.host}, not loopback only", file=sys.stderr)
+
+    def _term(_sig: int, _frame: Any) -> None:
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, _term)
+    robot.start()
+    robot.warm_in_background()
+    host, port = server.server_address[:2]
+    print(f"fake-robot ready on http://{host}:{port}/ task={args.task} "
+          f"token={'on' if args.token else 'off'} debug={'on' if args.debug else 'off'}", flush=True)
+    try:
+        server.serve_forever(poll_interval=0.2)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        server.server_close()
+        robot.stop()
+    return 0

@@ -1,0 +1,375 @@
+"""`FakeRobot`: a CPU MuJoCo simulation of the FR3 in a registered task's scene, as the robot server sees it.
+
+Owns the simulated arm, gripper, impedance controller, watchdog and cameras. The scene, held tool and
+reset finger opening come from the task registry (`envs.registry.get_task`), so every simulated task
+can be served. Threads: "physics" steps `mj_step` in real time at `physics_dt` (5 ms) and runs the
+jitted JAX impedance law (`robot.controller.control`, one compile per distinct `ImpedanceParams`) on
+every substep; "render" owns the `mujoco.Renderer`s (GL contexts are per thread) and serves
+`render()`; "warm" compiles the other SERL parameter sets at start. Callers (the HTTP request threads)
+use the public methods, all serialised by one `RLock`. `state()` is one jitted readout (TCP
+quaternion, Jacobian, `J dq`, and the flange wrench through `envs.wrench.external_wrench`, as the MJX
+env computes it).
+
+Watchdog: after the first `set_pose` following a reset event (`update_params`, `joint_reset`,
+`clear_error`, `set_impedance`), a gap of more than `watchdog_s` without `set_pose` sets the target to
+the measured pose (the arm holds) and counts a trip in `status()`.
+
+Cameras render with the GL backend `MUJOCO_GL` names, which must be set before `mujoco` is first
+imported (`symmgrid_mjx.fake_robot.main` does).
+"""
+
+from __future__ import annotations
+
+import math
+import queue
+import threading
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from symmgrid_mjx.envs import assets, registry, wrench
+from symmgrid_mjx.hardware.client import impedance_from_serl, impedance_to_serl
+from symmgrid_mjx.robot import controller as ctl
+from symmgrid_mjx.robot import fr3, serl
+
+WORKSPACE_LOW = (-1.0, -1.0, -0.2)  # set_pose targets outside this box (m, base frame) are refused
+WORKSPACE_HIGH = (1.0, 1.0, 1.3)
+JOINT_RESET_S = 1.0
+
+_control = jax.jit(ctl.control, static_argnums=(0, 7))  # one compile per distinct ImpedanceParams
+
+
+class BadRequest(ValueError):
+    """A refused command: one-line reason, and the HTTP status `code` the server answers with."""
+
+    def __init__(self, reason: str, code: int = 400) -> None:
+        super().__init__(reason)
+        self.code = code
+
+
+def finite_number(v: Any, what: str) -> float:
+    """`v` as a float if it is a finite JSON number (not a bool), else BadRequest naming `what`."""
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        raise BadRequest(f"{what} must be a number")
+    if not math.isfinite(v):
+        raise BadRequest(f"{what} must be finite")
+    return float(v)
+
+
+def _make_readout(ids: assets.ModelIds, gravity: np.ndarray) -> Any:
+    mass, com_local = ids.hand_subtree_mass, np.asarray(ids.hand_subtree_com_local, np.float32)
+
+    @jax.jit
+    def readout(q, dq, tcp_rot, flange_rot, f_sensor, t_sensor):
+        """As envs/base.py: tcp quat (xyzw), J, vel = J dq, and the external wrench in the base frame."""
+        jac = fr3.tcp_jacobian(q)
+        force, torque = wrench.external_wrench(f_sensor, t_sensor, flange_rot, mass, com_local, gravity)
+        return serl.mat_to_quat_xyzw(tcp_rot), jac, jac @ dq, force, torque
+
+    return readout
+
+
+class FakeRobot:
+    """The simulated arm, controller, gripper, watchdog and cameras of `task` (see the module doc).
+
+    ValueError (one line, naming the simulated tasks) for a task the registry does not simulate.
+    """
+
+    def __init__(self, task: str = "peg_insert", image_size: int = 128, watchdog_s: float = 0.5,
+                 physics_dt: float = 0.005) -> None:
+        rec = registry.get_task(task)
+        self.task = rec.params
+        m = assets.compile_scene(rec.task_cls.scene, rec.task_cls.tool)
+        self.finger_reset = float(rec.task_cls(m, rec.params).finger_opening())
+        m.opt.timestep = physics_dt
+        self.m, self.d = m, mujoco.MjData(m)
+        self.ids = assets.ModelIds.from_model(m)
+        self.dt, self.image_size, self.watchdog_s = physics_dt, image_size, watchdog_s
+        self.cameras = tuple(m.camera(i).name for i in range(m.ncam))
+        self._readout = _make_readout(self.ids, np.array(m.opt.gravity))
+
+        reset7 = np.asarray(serl.pose6_to_pose7(jnp.asarray(self.task.reset_pose, jnp.float32)))
+        self.q_reset = fr3.ik_pose7(reset7)
+
+        self.lock = threading.RLock()
+        self.params = ctl.COMPLIANCE
+        self.mode = "impedance"  # | "off" (stopimp) | "joint" (jointreset motion)
+        self.finger_target = self.finger_reset
+        self._set_joints(self.q_reset)
+        self._hold_here()
+        self._warm(self.params)  # compile the controller before the physics thread starts
+
+        # Watchdog and counters (under self.lock).
+        self.armed = False
+        self.last_pose_t = 0.0
+        self.trips = 0
+        self.tripped = False
+        self.lag_resets = 0
+        self.sim_steps = 0
+        self._joint_path: tuple[np.ndarray, np.ndarray, int, int] | None = None
+
+        self._stop = threading.Event()
+        self._render_q: queue.Queue = queue.Queue()
+        self._threads = [threading.Thread(target=self._physics_loop, name="physics", daemon=True),
+                         threading.Thread(target=self._render_loop, name="render", daemon=True)]
+        self.state()  # compile the readout before serving
+
+    # ------------------------------------------------------------------ physics (hold self.lock)
+    def _set_joints(self, q: np.ndarray) -> None:
+        i = self.ids
+        self.d.qpos[:] = self.m.qpos0
+        self.d.qpos[i.arm_qpos] = q
+        self.d.qpos[i.finger_qpos] = self.finger_target
+        self.d.qvel[:] = 0.0
+        self.d.ctrl[:] = 0.0
+        self.d.ctrl[i.gripper_actuator] = self.finger_target
+        mujoco.mj_forward(self.m, self.d)
+
+    def measured_pose(self) -> np.ndarray:
+        """TCP [xyz, xyzw] from the simulated site (NumPy; used for holds)."""
+        i = self.ids
+        wxyz = np.zeros(4)
+        mujoco.mju_mat2Quat(wxyz, self.d.site_xmat[i.tcp_site])
+        return np.concatenate([self.d.site_xpos[i.tcp_site], wxyz[1:], wxyz[:1]])
+
+    def _hold_here(self) -> None:
+        """Target = measured pose and a fresh controller state (as starting SERL's controller does)."""
+        p = self.measured_pose().astype(np.float32)
+        self.target = p
+        self.cs = ctl.init_state(p[:3], p[3:])
+
+    def _warm(self, params: ctl.ImpedanceParams) -> None:
+        z7 = np.zeros(7, np.float32)
+        t = self.target
+        tau, _ = _control(params, self.cs, t[:3], t[3:], self.q_reset, z7, z7, self.dt, self.q_reset)
+        jax.block_until_ready(tau)
+
+    def _substep(self) -> None:
+        i, d = self.ids, self.d
+        q = d.qpos[i.arm_qpos].astype(np.float32)
+        dq = d.qvel[i.arm_dof].astype(np.float32)
+        bias = d.qfrc_bias[i.arm_dof]
+        if self.mode == "joint" and self._joint_path is not None:  # kinematic joint-space move
+            q0, q1, k, n = self._joint_path
+            s = min(1.0, (k + 1) / n)
+            s = s * s * (3 - 2 * s)
+            d.qpos[i.arm_qpos] = q0 + s * (q1 - q0)
+            d.qvel[:] = 0.0
+            mujoco.mj_forward(self.m, d)
+            self._joint_path = (q0, q1, k + 1, n) if k + 1 < n else None
+            self.sim_steps += 1
+            return
+        if self.mode == "impedance":
+            t = self.target
+            tau, self.cs = _control(self.params, self.cs, t[:3], t[3:], q, dq, bias.astype(np.float32),
+                                    self.dt, self.q_reset)
+            d.ctrl[:7] = np.asarray(tau)
+        else:  # impedance stopped: gravity-compensated and lightly damped, like the robot's own mode
+            d.ctrl[:7] = bias - 2.0 * dq
+        d.ctrl[i.gripper_actuator] = self.finger_target
+        mujoco.mj_step(self.m, d)
+        self.sim_steps += 1
+
+    def _physics_loop(self) -> None:
+        next_t = time.monotonic()
+        while not self._stop.is_set():
+            now = time.monotonic()
+            if now < next_t:
+                time.sleep(min(next_t - now, 0.01))
+                continue
+            with self.lock:
+                self._substep()
+                if self.armed and now - self.last_pose_t > self.watchdog_s and self.mode == "impedance":
+                    self.target = self.measured_pose().astype(np.float32)  # hold where it is
+                    self.armed, self.tripped = False, True
+                    self.trips += 1
+            next_t += self.dt
+            if time.monotonic() - next_t > 0.1:  # fell behind (CPU contention): drop the backlog
+                next_t = time.monotonic()
+                self.lag_resets += 1
+
+    # ------------------------------------------------------------------ cameras
+    def _render_loop(self) -> None:
+        renderers: dict[tuple[int, int], mujoco.Renderer] = {}
+        snap = mujoco.MjData(self.m)
+        try:
+            while not self._stop.is_set():
+                try:
+                    job = self._render_q.get(timeout=0.1)
+                except queue.Empty:
+                    continue
+                cam, w, h, box, done = job
+                try:
+                    if (w, h) not in renderers:
+                        renderers[(w, h)] = mujoco.Renderer(self.m, h, w)
+                    with self.lock:
+                        mujoco.mj_copyData(snap, self.m, self.d)
+                    r = renderers[(w, h)]
+                    r.update_scene(snap, camera=cam)
+                    box.append(r.render().copy())
+                except Exception as e:  # noqa: BLE001 - reported to the requester as one line
+                    box.append(e)
+                done.set()
+        finally:
+            for r in renderers.values():
+                r.close()
+
+    def render(self, camera: str, width: int, height: int, timeout: float = 10.0) -> np.ndarray:
+        """(height, width, 3) uint8 RGB of `camera` now (rendered in the "render" thread)."""
+        box: list[Any] = []
+        done = threading.Event()
+        self._render_q.put((camera, width, height, box, done))
+        if not done.wait(timeout):
+            raise TimeoutError("render timed out")
+        if isinstance(box[0], Exception):
+            raise RuntimeError(f"render failed: {type(box[0]).__name__}: {box[0]}")
+        return box[0]
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self) -> None:
+        for t in self._threads:
+            t.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        for t in self._threads:  # incl. a running compile: killing it at exit aborts the process
+            if t.ident is not None:  # started
+                t.join(timeout=30.0 if t.name == "warm" else 2.0)
+
+    def warm_in_background(self) -> None:
+        """Compile the other SERL parameter sets off the request path."""
+        def work() -> None:
+            for p in (ctl.PRECISION, ctl.ImpedanceParams()):
+                if self._stop.is_set():
+                    return
+                with self.lock:
+                    cs, target = self.cs, self.target
+                z7 = np.zeros(7, np.float32)
+                _control(p, cs, target[:3], target[3:], self.q_reset, z7, z7, self.dt, self.q_reset)
+        t = threading.Thread(target=work, name="warm", daemon=True)
+        self._threads.append(t)
+        t.start()
+
+    # ------------------------------------------------------------------ state
+    def state(self) -> dict[str, Any]:
+        """SERL's `/getstate` reading (JSON-ready lists; base frame, quaternion xyzw)."""
+        i = self.ids
+        with self.lock:
+            d = self.d
+            q = d.qpos[i.arm_qpos].astype(np.float32)
+            dq = d.qvel[i.arm_dof].astype(np.float32)
+            tcp_pos = d.site_xpos[i.tcp_site].copy()
+            tcp_rot = d.site_xmat[i.tcp_site].reshape(3, 3).astype(np.float32)
+            fl_rot = d.site_xmat[i.flange_site].reshape(3, 3).astype(np.float32)
+            f_s = d.sensordata[i.force_adr : i.force_adr + 3].astype(np.float32)
+            t_s = d.sensordata[i.torque_adr : i.torque_adr + 3].astype(np.float32)
+            grip = float(d.qpos[i.finger_qpos].sum() / (2 * fr3.FINGER_MAX))
+        quat, jac, vel, force, torque = self._readout(q, dq, tcp_rot, fl_rot, f_s, t_s)
+        return {
+            "pose": [float(x) for x in tcp_pos.astype(np.float32)] + np.asarray(quat).tolist(),
+            "vel": np.asarray(vel).tolist(),
+            "force": np.asarray(force).tolist(),
+            "torque": np.asarray(torque).tolist(),
+            "q": q.tolist(),
+            "dq": dq.tolist(),
+            "jacobian": np.asarray(jac).tolist(),
+            "gripper_pos": grip,
+        }
+
+    def status(self) -> dict[str, Any]:
+        """Controller mode and parameters (SERL names), target, watchdog, simulated time, cameras."""
+        with self.lock:
+            age = time.monotonic() - self.last_pose_t if self.last_pose_t else None
+            return {
+                "task": self.task.name,
+                "mode": self.mode,
+                "params": impedance_to_serl(self.params),
+                "target": [float(x) for x in self.target],
+                "watchdog": {"armed": self.armed, "tripped": self.tripped, "trips": self.trips,
+                             "timeout_s": self.watchdog_s, "last_pose_age_s": age},
+                "sim_time_s": self.sim_steps * self.dt,
+                "lag_resets": self.lag_resets,
+                "cameras": list(self.cameras),
+            }
+
+    # ------------------------------------------------------------------ commands
+    def set_pose(self, arr: Any) -> None:
+        """New equilibrium pose [x, y, z, qx, qy, qz, qw] (a JSON list); arms the watchdog."""
+        if not isinstance(arr, list) or len(arr) != 7:
+            raise BadRequest('body must be {"arr": [x, y, z, qx, qy, qz, qw]} (7 numbers)')
+        v = np.array([finite_number(x, "arr entries") for x in arr])
+        if np.any(v[:3] < WORKSPACE_LOW) or np.any(v[:3] > WORKSPACE_HIGH):
+            raise BadRequest(f"position {np.round(v[:3], 4).tolist()} outside the workspace "
+                             f"{list(WORKSPACE_LOW)}..{list(WORKSPACE_HIGH)}", 422)
+        n = float(np.linalg.norm(v[3:]))
+        if not 0.5 < n < 2.0:
+            raise BadRequest(f"quaternion norm {n:.3g} is not ~1", 422)
+        v[3:] /= n
+        with self.lock:
+            self.target = v.astype(np.float32)
+            self.last_pose_t = time.monotonic()
+            self.armed = True
+            self.tripped = False
+
+    def reset_event(self) -> None:
+        """A reset-phase request: the watchdog waits for the next episode's first `set_pose`."""
+        with self.lock:
+            self.armed = False
+
+    def clear_error(self) -> None:
+        """SERL's `/clearerr`: a reset event that also clears the watchdog's tripped flag."""
+        with self.lock:
+            self.armed = self.tripped = False
+
+    def set_gripper(self, opening: float) -> None:
+        """Per-finger opening target (m), clipped to [0, FINGER_MAX]."""
+        with self.lock:
+            self.finger_target = float(np.clip(opening, 0.0, fr3.FINGER_MAX))
+
+    def update_params(self, body: Any) -> None:
+        """Apply SERL `/update_param` names (a partial update); compiles a new parameter set first."""
+        if not isinstance(body, dict) or not body:
+            raise BadRequest("body must be a non-empty JSON object of SERL controller parameters")
+        with self.lock:
+            base = self.params
+        try:
+            new = impedance_from_serl(body, base)
+        except ValueError as e:
+            raise BadRequest(str(e)) from None
+        self._warm(new)  # compile outside the physics lock, then switch
+        with self.lock:
+            self.params = new
+            self.armed = False
+
+    def joint_reset(self, timeout: float = 10.0) -> None:
+        """Move (kinematically, JOINT_RESET_S) to the task's reset joints; blocks until there."""
+        with self.lock:
+            q0 = self.d.qpos[self.ids.arm_qpos].copy()
+            self._joint_path = (q0, self.q_reset.astype(np.float64), 0, int(JOINT_RESET_S / self.dt))
+            self.mode, self.armed = "joint", False
+        t_end = time.monotonic() + timeout
+        while time.monotonic() < t_end:
+            with self.lock:
+                if self._joint_path is None:
+                    break
+            time.sleep(0.01)
+        with self.lock:
+            if self._joint_path is not None:  # physics fell behind: finish the move at once
+                self._joint_path = None
+                self.d.qpos[self.ids.arm_qpos] = self.q_reset
+                self.d.qvel[:] = 0.0
+                mujoco.mj_forward(self.m, self.d)
+            self._hold_here()
+            self.mode = "impedance"
+
+    def set_impedance(self, on: bool) -> None:
+        """SERL's `/startimp` (hold the measured pose) and `/stopimp` (gravity-compensated, damped)."""
+        with self.lock:
+            if on and self.mode != "impedance":
+                self._hold_here()
+            self.mode = "impedance" if on else "off"
+            self.armed = False

@@ -1,0 +1,349 @@
+"""The training run's jitted programs: pure functions of a static `Setup` and a `TrainState` pytree.
+
+- `train_iter(setup, ts, learn)`: act in N worlds per seed with `policy.policy_apply` (uniform random
+  before learning starts), step the batched env, insert the transitions (reset steps of the delayed
+  auto-reset are marked invalid), then `updates_per_iter` critic updates (+ actor updates at the
+  critic-to-actor ratio) per seed on 50/50 online/demo batches drawn with the symmetry applied
+  (`agents.rlpd.update`). Seeds are a batch axis of this one step (agents and buffers vmapped; the worlds
+  of all seeds stepped and rendered as one flat batch), each with its own RNG stream, so a seed's run does
+  not depend on the others.
+- `train_call`: `iters_per_call` iterations; this is what gets jitted and donated.
+- `eval_round`: the deterministic policy (the very `policy_apply` deploy uses), one episode per world of
+  the eval env, in a `while_loop` that stops once every world's episode has ended.
+
+`Trainer` jits these once each (plus `init` and the demo rollout), sharding the seed axis over local
+devices with `shard_map` when `run.devices` > 1, and can trace all of them up front and compile them in
+background threads (`Trainer.precompile`). The host loop that calls them is `training.runner`.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import os
+from functools import partial
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from symmgrid_mjx import policy as pol
+from symmgrid_mjx.agents import rlpd
+from symmgrid_mjx.buffer import replay
+from symmgrid_mjx.envs import BatchedEnv, make_env
+from symmgrid_mjx.envs import demos as dm
+from symmgrid_mjx.symmetry import TransitionLayout
+from symmgrid_mjx.training.config import TrainConfig
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Setup:
+    """Static pieces of a run (hashable by identity, so it can be closed over in jit)."""
+
+    cfg: TrainConfig
+    env: Any  # envs.Env over all local worlds (seeds_per_device x num_worlds)
+    batched: BatchedEnv
+    online_spec: replay.ReplaySpec
+    demo_spec: replay.ReplaySpec
+    agent_cfg: rlpd.AgentConfig
+    cameras: tuple[str, ...]
+    seeds_per_device: int
+    eval_batched: BatchedEnv  # `eval_worlds` worlds per seed (the training env itself where they agree)
+    eval_worlds: int
+
+
+class TrainState(struct.PyTreeNode):
+    """Leading axis S (seeds on this device) on every field, except `env`: its S * num_worlds worlds
+    are one flat batch, seed-major (mjx.render renders one flat world batch per device)."""
+
+    env: Any
+    agent: rlpd.RLPDAgent
+    online: replay.ReplayState
+    demo: replay.ReplayState
+    rng: jax.Array
+    env_steps: jax.Array  # transitions collected per seed
+    updates: jax.Array  # critic updates done per seed
+
+
+def local_devices(cfg: TrainConfig) -> list:
+    devs = jax.local_devices()
+    n = len(devs) if cfg.run.devices == 0 else cfg.run.devices
+    if n > len(devs):
+        raise ValueError(f"devices={cfg.run.devices} is invalid; allowed: at most {len(devs)} local devices")
+    if cfg.run.num_seeds % n:
+        raise ValueError(f"num_seeds={cfg.run.num_seeds} does not split over {n} devices; allowed: a multiple of {n}")
+    return devs[:n]
+
+
+def make_setup(cfg: TrainConfig) -> Setup:
+    """Build the envs, buffer specs and agent config of a run (compiles the MuJoCo model; no jit yet)."""
+    run, cameras = cfg.run, cfg.env.camera_names
+    devices = local_devices(cfg)
+    render_devices = None
+    if len(devices) > 1 and cameras:
+        if devices[0].platform != "gpu":
+            raise ValueError("devices > 1 with cameras needs GPUs (one render context per GPU); allowed on CPU: "
+                             "--cameras ''")
+        render_devices = [f"cuda:{d.local_hardware_id}" for d in devices]
+    per_dev = run.num_seeds // len(devices)
+    env = make_env(cfg.env, run.num_worlds * per_dev, render_devices=render_devices)
+    batched = BatchedEnv(env)
+    # Evaluation gets its own env where its episodes exceed the training worlds, so they run in one round.
+    eval_worlds = eval_world_count(cfg)
+    eval_batched = batched if eval_worlds == run.num_worlds else BatchedEnv(
+        make_env(cfg.env, eval_worlds * per_dev, render_devices=render_devices))
+    layout = TransitionLayout.create(ego_keys=tuple(cameras), exo={})
+    shapes = {c: (cfg.env.image_size, cfg.env.image_size, 3) for c in cameras}
+    action_dim = cfg.agent.network.action_dim
+    online = replay.ReplaySpec.create(layout, cfg.symmetry, run.num_worlds, run.online_capacity, shapes,
+                                      action_dim, capacity_unit=run.capacity_unit)
+    demo = replay.ReplaySpec.create(layout, cfg.symmetry, 1, run.demo_capacity, shapes, action_dim)
+    # Seeds vmapped together turn lax.conv into grouped convs; patch matmuls are faster there, lax.conv alone.
+    lowering = "patches" if per_dev > 1 else "xla"
+    agent_cfg = dataclasses.replace(cfg.agent, network=dataclasses.replace(cfg.agent.network, conv_lowering=lowering))
+    return Setup(cfg, env, batched, online, demo, agent_cfg, tuple(cameras), per_dev, eval_batched, eval_worlds)
+
+
+MAX_EVAL_WORLDS = 256  # per seed; more episodes than this run in rounds
+
+
+def eval_world_count(cfg: TrainConfig) -> int:
+    """Worlds per seed of the evaluation env: the training env's where the episodes fit in it (one round,
+    no second env), else one world per episode up to MAX_EVAL_WORLDS."""
+    run = cfg.run
+    if run.eval_episodes <= run.num_worlds or run.num_worlds >= MAX_EVAL_WORLDS:
+        return run.num_worlds
+    return min(run.eval_episodes, MAX_EVAL_WORLDS)
+
+
+def by_seed(tree: Any, s: int) -> Any:
+    """(S * N, ...) world-major leaves -> (S, N, ...)."""
+    return jax.tree.map(lambda x: x.reshape((s, -1) + x.shape[1:]), tree)
+
+
+def flat_worlds(x: jax.Array) -> jax.Array:
+    return x.reshape((-1,) + x.shape[2:])
+
+
+def world_keys(setup: Setup, keys: jax.Array, n: int | None = None) -> jax.Array:
+    """One key per seed -> n (default num_worlds) keys per seed, flattened seed-major (as a lone seed
+    would split)."""
+    return flat_worlds(jax.vmap(lambda k: jax.random.split(k, n or setup.cfg.run.num_worlds))(keys))
+
+
+def init_state(setup: Setup, seeds: jax.Array) -> TrainState:
+    """Initial state of the seeds `seeds` (S,), pure."""
+    keys = jax.vmap(lambda s: jax.random.split(jax.random.PRNGKey(s), 3))(seeds)
+    k_env, k_agent, k_run = keys[:, 0], keys[:, 1], keys[:, 2]
+    env_state = setup.batched.reset_worlds(world_keys(setup, k_env))
+    obs = by_seed(env_state.obs, seeds.shape[0])
+    agent = jax.vmap(lambda o, k: rlpd.init_agent(setup.agent_cfg, o, k))(obs, k_agent)
+    stack = lambda x: jnp.broadcast_to(x, seeds.shape + x.shape)  # noqa: E731
+    zeros = jnp.zeros(seeds.shape, jnp.int32)
+    return TrainState(
+        env=env_state, agent=agent, online=jax.tree.map(stack, replay.init(setup.online_spec)),
+        demo=jax.tree.map(stack, replay.init(setup.demo_spec)), rng=k_run, env_steps=zeros, updates=zeros,
+    )
+
+
+def _sample_updates(setup: Setup, online: replay.ReplayState, demo: replay.ReplayState, key: jax.Array):
+    """(U, B) batches for one seed, each half online, half demos, symmetry applied."""
+    u, b = setup.cfg.run.updates_per_iter, setup.cfg.run.batch_size
+    ko, kd = jax.random.split(key)
+    on = replay.sample(setup.online_spec, online, ko, u * (b // 2))
+    de = replay.sample(setup.demo_spec, demo, kd, u * (b // 2))
+    split = lambda x: x.reshape((u, b // 2) + x.shape[1:])  # noqa: E731
+    return jax.tree.map(lambda x, y: jnp.concatenate([split(x), split(y)], 1), on, de)
+
+
+def seed_updates(setup: Setup, agents: rlpd.RLPDAgent, online: replay.ReplayState, demo: replay.ReplayState,
+                 keys: jax.Array) -> tuple[rlpd.RLPDAgent, dict[str, Any]]:
+    """`updates_per_iter` critic updates per seed (leading axis S everywhere), on fresh 50/50 batches."""
+    batches = jax.vmap(lambda o, d, k: _sample_updates(setup, o, d, k))(online, demo, keys)
+    return jax.vmap(rlpd.update)(agents, batches)
+
+
+def train_iter(setup: Setup, ts: TrainState, learn: bool) -> tuple[TrainState, dict[str, Any]]:
+    """One env step of every world of every seed + (if `learn`) `updates_per_iter` critic updates per
+    seed. Pure; seeds are a batch axis (per-seed RNG streams, so a seed's run does not depend on the
+    others)."""
+    s = ts.rng.shape[0]
+    n, a_dim = setup.cfg.run.num_worlds, setup.agent_cfg.network.action_dim
+    keys = jax.vmap(lambda k: jax.random.split(k, 4))(ts.rng)
+    rng, k_act, k_env, k_samp = keys[:, 0], keys[:, 1], keys[:, 2], keys[:, 3]
+    obs = by_seed(ts.env.obs, s)
+    if learn:
+        actions = jax.vmap(lambda ag, o, k: pol.policy_apply(ag, o, k, deterministic=False))(ts.agent, obs, k_act)
+    else:
+        actions = jax.vmap(lambda k: jax.random.uniform(k, (n, a_dim), minval=-1.0, maxval=1.0))(k_act)
+    new = setup.batched.step_worlds(ts.env, flat_worlds(actions), world_keys(setup, k_env))
+    success = by_seed(new.metrics["success"], s)
+    transition = {
+        "observations": obs, "actions": actions, "rewards": by_seed(new.reward, s),
+        "masks": 1.0 - success,  # success terminates; the time limit keeps bootstrapping
+        "dones": by_seed(new.done, s) > 0, "next_observations": by_seed(new.obs, s),
+        "reset_pose": by_seed(ts.env.info["reset_pose"], s), "valid": by_seed(new.info["reset_step"], s) == 0,
+    }
+    online = jax.vmap(lambda st, tr: replay.insert(setup.online_spec, st, tr))(ts.online, transition)
+    ts = ts.replace(env=new, online=online, rng=rng, env_steps=ts.env_steps + n)
+    info: dict[str, Any] = {"done": by_seed(new.done, s), "success": success}
+    if learn:
+        agent, upd = seed_updates(setup, ts.agent, ts.online, ts.demo, k_samp)
+        ts = ts.replace(agent=agent, updates=ts.updates + setup.cfg.run.updates_per_iter)
+        info.update({k: jnp.mean(v, axis=tuple(range(1, jnp.ndim(v)))) for k, v in upd.items()})
+    return ts, info
+
+
+def train_call(setup: Setup, ts: TrainState, learn: bool) -> tuple[TrainState, dict[str, Any]]:
+    """`iters_per_call` iterations under lax.scan (`rlpd.scan_loop`: straight-line on XLA:CPU with convs); info leaves
+    come back as (S, iters, ...)."""
+    n = setup.cfg.run.iters_per_call
+    ts, info = rlpd.scan_loop(lambda t, _: train_iter(setup, t, learn), ts, None, n, setup.agent_cfg)
+    return ts, jax.tree.map(lambda x: jnp.moveaxis(x, 0, 1), info)
+
+
+EVAL_METRICS = ("success", "goal_distance", "goal_angle")  # env metrics eval records as each episode ends
+
+
+def eval_round(setup: Setup, agents: rlpd.RLPDAgent, keys: jax.Array):
+    """One episode per world of the eval env (N = `eval_worlds` per seed) with the deterministic policy
+    (the very `policy_apply` deploy uses). Returns ({name: (S, N)}, frames): `episode_len` and, as each
+    episode ended, the env metrics of `EVAL_METRICS` (success in {0, 1}; the TCP's distance (m) and
+    angle error (rad) to the goal), and the frames of the first local seed's world 0 (zeros after its
+    episode ends). A `while_loop` that stops once every world's episode has ended, so a policy that
+    succeeds early makes evaluation cheap."""
+    s, n, env = keys.shape[0], setup.eval_worlds, setup.eval_batched
+    horizon = setup.env.params.max_episode_steps
+    ks = jax.vmap(lambda k: jax.random.split(k, horizon + 1))(keys)  # (S, T + 1, 2)
+    step_keys = jnp.moveaxis(ks[:, 1:], 1, 0)  # (T, S, 2)
+    s0 = env.reset_worlds(world_keys(setup, ks[:, 0], n))
+    frames0 = {c: jnp.zeros((horizon,) + s0.obs[c].shape[1:], s0.obs[c].dtype) for c in setup.cameras}
+
+    def cond(carry):
+        t, _, finished, _, _, _ = carry
+        return (t < horizon) & ~jnp.all(finished)
+
+    def body(carry):
+        t, st, finished, ended, length, frames = carry
+        a = jax.vmap(lambda ag, o: pol.policy_apply(ag, o, deterministic=True))(agents, by_seed(st.obs, s))
+        st = env.step_worlds(st, flat_worlds(a), world_keys(setup, step_keys[t], n))
+        ends = (st.done > 0) & ~finished
+        ended = {k: jnp.where(ends, st.metrics[k].astype(jnp.float32), v) for k, v in ended.items()}
+        length = jnp.where(finished, length, length + 1)
+        frames = {c: frames[c].at[t].set(jnp.where(finished[0], 0, st.obs[c][0])) for c in setup.cameras}
+        return t + 1, st, finished | ends, ended, length, frames
+
+    init = (jnp.zeros((), jnp.int32), s0, jnp.zeros(s * n, bool),
+            {k: jnp.zeros(s * n, jnp.float32) for k in EVAL_METRICS}, jnp.zeros(s * n, jnp.int32), frames0)
+    _, _, _, ended, length, frames = jax.lax.while_loop(cond, body, init)
+    stats = {"episode_len": length, **ended}
+    return ({k: v.reshape(s, n) for k, v in stats.items()}, jax.tree.map(lambda x: x[None], frames))
+
+
+class Trainer:
+    """Compiled functions for one Setup, each traced once; the seed axis is sharded over local devices
+    (shard_map) when `num_devices` > 1, so every device runs whole seeds with their worlds."""
+
+    def __init__(self, setup: Setup) -> None:
+        self.setup = setup
+        self.trace_counts: collections.Counter = collections.Counter()
+        self.devices = local_devices(setup.cfg)
+
+        def counted(name, fn):
+            def wrapper(*a):
+                self.trace_counts[name] += 1
+                return fn(*a)
+            return wrapper
+
+        if len(self.devices) > 1:
+            from jax.sharding import Mesh, PartitionSpec
+
+            mesh = Mesh(np.asarray(self.devices), ("seeds",))
+            seeds = PartitionSpec("seeds")  # every input/output leaf leads with seeds (or seed-major worlds)
+
+            def shard(fn, out_specs):
+                return jax.shard_map(fn, mesh=mesh, in_specs=seeds, out_specs=out_specs, check_vma=False)
+        else:
+            def shard(fn, out_specs):
+                return fn
+            seeds = None
+        self.init = jax.jit(counted("init", shard(lambda sd: init_state(setup, sd), seeds)))
+        step_specs = (seeds, seeds)
+        self.collect = jax.jit(counted("collect", shard(lambda ts: train_call(setup, ts, False), step_specs)),
+                               donate_argnums=0)
+        self.train = jax.jit(counted("train", shard(lambda ts: train_call(setup, ts, True), step_specs)),
+                             donate_argnums=0)
+        self.evaluate = jax.jit(counted("eval", shard(lambda ag, k: eval_round(setup, ag, k), (seeds,) * 2)))
+        self.insert_demos = partial(replay.insert_episodes, setup.demo_spec)
+        # Demos: one expert episode per eval-env world per call (one device; sharded envs collect on a fresh one).
+        self.num_demos = setup.cfg.run.num_demos or setup.env.params.num_demos
+        self.demo_rollout = None if len(self.devices) > 1 else jax.jit(counted("demos", lambda k: dm.expert_rollout(
+            setup.eval_batched, k, record=2 * self.num_demos)))  # 2x the demos needed: one round, bounded memory
+        self._compiled: dict[Any, Any] = {}  # "demos" / "eval" / learn -> future of the AOT-compiled program
+
+    def precompile(self, ts: TrainState | None = None, demos: bool = True) -> None:
+        """Trace `init`, the demo rollout, `evaluate`, `collect` and `train` now and compile them ahead of
+        time in background threads, each as soon as it is traced, so the compiles overlap each other and the
+        start of the run. Without `ts`, the others are traced against `init`'s abstract output, so nothing
+        waits for `init` to compile or run (one device; with a sharded seed axis pass the real state).
+        On many cores the slowest compile (`train`) goes first; on few, the order the run needs them.
+        `demos=False` (a run whose demo file exists) skips the demo rollout. Idempotent."""
+        if self._compiled:
+            return
+        from concurrent.futures import ThreadPoolExecutor
+
+        many = (os.cpu_count() or 1) >= 8
+        pool = ThreadPoolExecutor(max_workers=6 if many else 2, thread_name_prefix="xla-compile")
+        keys = jax.random.split(jax.random.PRNGKey(0), self.setup.cfg.run.num_seeds)
+        if ts is None:
+            if len(self.devices) > 1:
+                raise ValueError("precompile() needs the real TrainState when the seed axis is sharded")
+            lo = self.init.lower(self._seeds())
+            self._compiled["init"] = pool.submit(lo.compile)
+            ts = lo.out_info
+        lowerers = {  # tracing stays on this thread
+            "demos": (lambda: self.demo_rollout.lower(jax.random.PRNGKey(0))) if demos and self.demo_rollout else None,
+            "eval": lambda: self.evaluate.lower(ts.agent, keys),
+            False: lambda: self.collect.lower(ts),
+            True: lambda: self.train.lower(ts),
+        }
+        order = (True, False, "demos", "eval") if many else ("demos", "eval", False, True)
+        for k in order:
+            if lowerers[k] is not None:
+                self._compiled[k] = pool.submit(lowerers[k]().compile)
+        pool.shutdown(wait=False)
+
+    def step(self, ts: TrainState, learn: bool) -> tuple[TrainState, dict[str, Any]]:
+        """One `train` (learn) or `collect` call; the precompiled executable when there is one."""
+        if learn in self._compiled:
+            return self._compiled[learn].result()(ts)
+        return (self.train if learn else self.collect)(ts)
+
+    def demo_call(self, key: jax.Array) -> dict[str, Any]:
+        """One `expert_rollout` on the eval env; the precompiled executable when there is one."""
+        if "demos" in self._compiled:
+            return self._compiled["demos"].result()(key)
+        return self.demo_rollout(key)
+
+    def eval_call(self, agents: rlpd.RLPDAgent, keys: jax.Array):
+        """One `eval_round`; the precompiled executable when there is one."""
+        if "eval" in self._compiled:
+            return self._compiled["eval"].result()(agents, keys)
+        return self.evaluate(agents, keys)
+
+    def _seeds(self) -> jax.Array:
+        run = self.setup.cfg.run
+        return jnp.arange(run.seed, run.seed + run.num_seeds)
+
+    def initial_state(self, seeds: jax.Array | None = None) -> TrainState:
+        """`init` for `seeds` (default: the config's; as many as `num_seeds`); the precompiled executable
+        when there is one."""
+        seeds = self._seeds() if seeds is None else jnp.asarray(seeds, jnp.int32)
+        n = self.setup.cfg.run.num_seeds
+        if seeds.shape != (n,):
+            raise ValueError(f"seeds of shape {seeds.shape} are invalid; allowed: ({n},)")
+        if "init" in self._compiled:
+            return self._compiled["init"].result()(seeds)
+        return self.init(seeds)

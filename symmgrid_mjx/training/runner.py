@@ -1,0 +1,216 @@
+"""The host loop of a training run: demos, the collect/train calls, evaluation, checkpoints and resume.
+
+`run(cfg, progress_fn=...)` drives `training.programs.Trainer` to `cfg.run.env_steps` per seed and reports
+every call and every evaluation to `progress_fn` (a `training.logs.Progress`), as brax's trainers do;
+what is written, plotted or printed is the caller's business (`training.logs.RunLogger` for the CLI).
+It owns the run directory's state: `config.json` (written once setup has succeeded), `demos.npz` and
+`checkpoints/` (orbax; training state, the deployable policy, and the host counters, so `--resume`
+continues the episode count and the running training success).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from functools import partial
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from symmgrid_mjx import checkpoint as ckpt
+from symmgrid_mjx import policy as pol
+from symmgrid_mjx.buffer import replay
+from symmgrid_mjx.envs import demos as dm
+from symmgrid_mjx.training import metrics as mt
+from symmgrid_mjx.training.config import TrainConfig
+from symmgrid_mjx.training.logs import Progress, ProgressFn
+from symmgrid_mjx.training.programs import Trainer, make_setup
+
+TRAIN_WINDOW = 50  # episodes in the running training success
+# What a trainer compiled for one config can be reused for: these fields change no program.
+SCHEDULE_FIELDS = ("run.run_dir", "run.env_steps", "run.eval_every", "run.eval_episodes", "run.checkpoint_every")
+
+
+def evaluate(trainer: Trainer, agents: Any, key: jax.Array, episodes: int, record: bool = False):
+    """Per seed, the means over exactly `episodes` deterministic episodes of `eval_round`'s stats
+    ({name: (S,)}: success rate, episode length, final goal distance (m) and angle (rad)), and the
+    frames of seed 0, world 0 when `record`."""
+    parts: list[dict[str, np.ndarray]] = []
+    frames = None
+    for r in range(-(-episodes // trainer.setup.eval_worlds)):
+        keys = jax.random.split(jax.random.fold_in(key, r), trainer.setup.cfg.run.num_seeds)
+        stats, fr = trainer.eval_call(agents, keys)
+        if record and r == 0:
+            frames = jax.tree.map(lambda x: np.asarray(x[0]), fr)
+        parts.append({k: np.asarray(v) for k, v in stats.items()})
+    means = {k: np.concatenate([p[k] for p in parts], 1)[:, :episodes].mean(1) for k in parts[0]}
+    return means, frames
+
+
+def _strip_schedule(cfg: TrainConfig) -> dict[str, Any]:
+    d = cfg.to_dict()
+    for path in SCHEDULE_FIELDS:
+        section, name = path.split(".")
+        d[section].pop(name)
+    return d
+
+
+def _demos(trainer: Trainer, run_dir: Path) -> list[dict[str, Any]]:
+    path = run_dir / "demos.npz"
+    if path.is_file():
+        return dm.load_demos(path)[0]
+    cfg = trainer.setup.cfg
+    rollout = trainer.demo_call if trainer.demo_rollout is not None else None
+    eps, stats = dm.collect_demos(cfg.env, trainer.num_demos, seed=cfg.run.seed + 10_000,
+                                  num_worlds=cfg.run.num_worlds, progress=False, rollout=rollout)
+    dm.save_demos(path, eps, {"task": cfg.task, "image_size": cfg.env.image_size, **stats})
+    return eps
+
+
+def _seed_slice(tree: Any, i: int) -> Any:
+    return jax.tree.map(lambda x: x[i], tree)
+
+
+def _write_config(run_dir: Path, cfg: TrainConfig) -> None:
+    tmp = run_dir / ".config.json.tmp"
+    tmp.write_text(json.dumps(cfg.to_dict(), indent=2, sort_keys=True))
+    os.replace(tmp, run_dir / "config.json")
+
+
+def holds_run(run_dir: str | Path) -> bool:
+    return any((Path(run_dir) / f).exists() for f in ("config.json", "metrics.jsonl", ckpt.CKPT_DIR))
+
+
+def run(cfg: TrainConfig, *, resume: bool = False, progress_fn: ProgressFn | None = None,
+        trainer: Trainer | None = None) -> dict[str, Any]:
+    """Train every seed to `cfg.run.env_steps`; returns a summary. Writes the run's state under
+    `cfg.run.run_dir` and reports progress to `progress_fn`.
+
+    `trainer`: reuse the compiled programs of an earlier run whose config differs at most in
+    `SCHEDULE_FIELDS` (sweeps and tests: no recompilation)."""
+    report = progress_fn or (lambda p: None)
+    r = cfg.run
+    run_dir = Path(r.run_dir)
+    if not resume and holds_run(run_dir):
+        raise ValueError(f"--run-dir {str(run_dir)!r} is invalid: it already holds a run; allowed: a new directory, "
+                         f"or --resume {str(run_dir)!r} to continue that run")
+    t_start = time.perf_counter()
+    if trainer is None:
+        trainer = Trainer(make_setup(cfg))
+    elif _strip_schedule(trainer.setup.cfg) != _strip_schedule(cfg):
+        raise ValueError("trainer was compiled for a different config; allowed: differences in "
+                         + ", ".join(SCHEDULE_FIELDS))
+    setup = trainer.setup
+    run_dir.mkdir(parents=True, exist_ok=True)
+    _write_config(run_dir, cfg)  # setup succeeded: from here on the directory holds this run
+    startup: dict[str, float] = {}
+
+    def lap(name: str) -> None:
+        startup[name] = time.perf_counter() - t_start - sum(startup.values())
+
+    lap("setup_s")
+    need_demos = not (run_dir / "demos.npz").is_file()
+    if len(trainer.devices) == 1:
+        trainer.precompile(demos=need_demos)  # traced against init's abstract output: every compile starts now
+        lap("trace_s")
+    ts = trainer.initial_state()
+    jax.block_until_ready(ts.env_steps)
+    lap("init_s")
+    if len(trainer.devices) > 1:
+        trainer.precompile(ts, demos=need_demos)
+        lap("trace_s")
+    spec = pol.spec_from_observation(jax.device_get(ts.env.obs), setup.agent_cfg.network.action_dim, cfg.task,
+                                     batched=True)
+    seeds = list(range(r.seed, r.seed + r.num_seeds))
+    host = {"wall_s": 0.0, "episodes": [0] * len(seeds), "recent": [[] for _ in seeds]}
+    if resume:
+        if ckpt.latest_checkpoint(run_dir) is None:
+            raise ValueError(f"--resume {str(run_dir)!r} is invalid: it has no checkpoint yet; allowed: a run "
+                             "directory with one")
+        target = {"agent": ts.agent, "rng": ts.rng, "env_steps": ts.env_steps, "updates": ts.updates}
+        restored, meta = ckpt.restore_checkpoint(run_dir, target)
+        ts = ts.replace(**restored)
+        host.update({k: meta["metadata"][k] for k in host if k in meta["metadata"]})
+    eps = _demos(trainer, run_dir)
+    demo = trainer.insert_demos(_seed_slice(ts.demo, 0), eps)  # the same demos for every seed
+    lap("demos_s")
+    ts = ts.replace(demo=jax.tree.map(lambda x: jnp.broadcast_to(x, (r.num_seeds,) + x.shape), demo))
+    recent = [mt.RunningMean(TRAIN_WINDOW, values) for values in host["recent"]]
+    episodes = list(host["episodes"])
+    random_phase = [0, 0]  # (successes, episodes) while acting uniformly at random (before learning starts)
+    steps = int(ts.env_steps[0])
+    next_eval, next_ckpt = steps, steps + r.checkpoint_every
+    wall_offset = float(host["wall_s"])
+    summary: dict[str, Any] = {}
+    eval_key = jax.random.PRNGKey(r.seed + 1)
+    wall = wall_offset
+    learn = False
+    clock = {"eval_s": 0.0, "collect_s": 0.0, "train_s": 0.0}  # seconds in the jitted calls, compiles included
+
+    def save() -> None:
+        state = {"agent": ts.agent, "rng": ts.rng, "env_steps": ts.env_steps, "updates": ts.updates}
+        meta = {"wall_s": wall, "task": cfg.task, "K": cfg.symmetry.K, "width": cfg.symmetry.width, "seeds": seeds,
+                "episodes": episodes, "recent": [rm.values for rm in recent]}
+        ckpt.save_checkpoint(run_dir, int(ts.env_steps[0]), state, policy=_seed_slice(ts.agent, 0).policy_params(),
+                             spec=spec, metadata=meta)
+
+    while True:
+        steps = int(ts.env_steps[0])
+        if steps >= next_eval or steps >= r.env_steps:
+            record = steps >= r.env_steps or steps == 0
+            t0 = time.perf_counter()
+            ev, frames = evaluate(trainer, ts.agent, jax.random.fold_in(eval_key, steps), r.eval_episodes, record)
+            clock["eval_s"] += time.perf_counter() - t0
+            wall = time.perf_counter() - t_start + wall_offset
+            if "first_eval_s" not in startup:
+                startup["first_eval_s"] = time.perf_counter() - t0
+                report(Progress("startup", steps, [], info=dict(startup)))
+            rows = [{"seed": sd, "env_steps": steps, "updates": int(ts.updates[i]), "wall_s": wall,
+                     "robot_minutes": steps / 10.0 / 60.0, **{f"eval_{k}": float(v[i]) for k, v in ev.items()},
+                     "eval_episodes": r.eval_episodes, **clock} for i, sd in enumerate(seeds)]
+            report(Progress("eval", steps, rows, frames=frames if record else None))
+            sr = ev["success"]
+            summary = {"env_steps": steps, "eval_success": float(sr.mean()),
+                       "eval_success_per_seed": [float(x) for x in sr],
+                       "eval_goal_distance": float(ev["goal_distance"].mean()),
+                       "eval_goal_angle": float(ev["goal_angle"].mean()), "wall_s": wall}
+            next_eval = steps + r.eval_every
+            if steps >= r.env_steps:
+                break
+        # Sizes only (a slice of the whole buffer would copy its frames); once learning, always.
+        learn = learn or int(jax.vmap(partial(replay.size, setup.online_spec))(ts.online)[0]) >= r.learning_starts
+        t0 = time.perf_counter()
+        ts, info = trainer.step(ts, learn)
+        info = jax.device_get(info)
+        clock["train_s" if learn else "collect_s"] += time.perf_counter() - t0
+        wall = time.perf_counter() - t_start + wall_offset
+        rows = []
+        for i, sd in enumerate(seeds):
+            done, succ = np.asarray(info["done"][i]), np.asarray(info["success"][i])
+            ended = done > 0
+            if ended.any():
+                recent[i].add(*succ[ended].tolist())
+                episodes[i] += int(ended.sum())
+                if not learn:
+                    random_phase[0] += int((succ[ended] > 0).sum())
+                    random_phase[1] += int(ended.sum())
+            row = {"seed": sd, "env_steps": int(ts.env_steps[i]), "updates": int(ts.updates[i]), "wall_s": wall,
+                   "robot_minutes": int(ts.env_steps[i]) / 10.0 / 60.0, "episodes": episodes[i],
+                   "train_success": recent[i].value if len(recent[i]) else 0.0}
+            row.update({k: float(np.mean(v[i])) for k, v in info.items() if k not in ("done", "success", "reward")})
+            rows.append(row)
+        report(Progress("train", int(ts.env_steps[0]), rows))
+        if int(ts.env_steps[0]) >= next_ckpt:
+            save()
+            next_ckpt += r.checkpoint_every
+    save()
+    summary.update(startup=startup, run_dir=str(run_dir), trace_counts=dict(trainer.trace_counts), episodes=episodes,
+                   clock=clock, train_success=[rm.value if len(rm) else 0.0 for rm in recent],
+                   random_policy_success=random_phase[0] / random_phase[1] if random_phase[1] else None,
+                   random_policy_episodes=random_phase[1])
+    return summary
+
