@@ -58,7 +58,6 @@ def env_throughput(d: Doc) -> Rows:
     rows = []
     for r in d.get("rows", []):
         setting = [f"loop {r['loop']}"] if "loop" in r else []
-        setting += ["cull off"] if r.get("cull_hidden_geoms") is False else []
         cams = f"{r.get('cameras', 0)} x {r.get('resolution')}^2" if r.get("cameras") else "0"
         fig = num(r["env_steps_per_s"]) if "env_steps_per_s" in r else str(r.get("error", "not run"))
         rows.append([r.get("impl"), ", ".join(setting) or "-", num(r.get("nworld")), cams, fig,

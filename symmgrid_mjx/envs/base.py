@@ -193,7 +193,9 @@ class Env(BraxEnv):
         render_devices: list[str] | None = None,
     ) -> None:
         """`num_worlds` worlds (per device); `render_devices` (Warp names, e.g. ["cuda:0", "cuda:1"]) makes
-        one render context per device for a world batch sharded over devices."""
+        one render context per device for a world batch sharded over devices. Under MJX-Warp the worlds
+        share one contact buffer sized for `num_worlds`: vmapping the env over N worlds yourself (brax's
+        wrappers), pass `num_worlds=N`."""
         if not isinstance(num_worlds, int) or num_worlds < 1:
             raise _invalid("num_worlds", num_worlds, "a positive integer")
         self.config = config
@@ -205,7 +207,9 @@ class Env(BraxEnv):
         self.task = task_cls(m, self.params)
         self.ids = assets.ModelIds.from_model(m)
         self.impedance = CONTROLLERS[config.controller]
-        mjx_impl = "warp" if config.impl == "c" else config.impl  # "c": Warp's Data layout and renderer
+        # "c" keeps Warp's Data layout where cameras render (mjx.render reads it); state only, it uses MJX-JAX's,
+        # a plain per-world pytree (Warp's shares contact buffers across worlds, which brax's pmap rejects).
+        mjx_impl = config.impl if config.impl != "c" else ("warp" if config.camera_names else "jax")
 
         def put(mm: mujoco.MjModel) -> Any:
             mx = mjx.put_model(mm, impl=mjx_impl)

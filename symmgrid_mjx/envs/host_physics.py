@@ -36,7 +36,7 @@ DERIVED_FIELDS = (
     "qacc", "sensordata", "xpos", "xquat", "xmat", "geom_xpos", "geom_xmat", "site_xpos", "site_xmat",
     "cam_xpos", "cam_xmat", "subtree_com", "qfrc_bias", "qfrc_actuator", "qfrc_constraint",
 )
-IMPL_FIELDS = ("light_xpos", "light_xdir")  # under the Warp impl these live in `d._impl`
+IMPL_FIELDS = ("light_xpos", "light_xdir")  # under the Warp impl these live in `d._impl` (MJX-JAX's Data has none)
 
 
 def _field(d: mjx.Data, name: str) -> jax.Array:
@@ -62,7 +62,7 @@ class HostPhysics:
             self._batches[n] = (b, {f: b.bind(f) for f in self.outputs})
         return self._batches[n]
 
-    def _run(self, step: bool, sizes: tuple[int, ...], packed: np.ndarray) -> np.ndarray:
+    def _run(self, step: bool, outputs: tuple[str, ...], sizes: tuple[int, ...], packed: np.ndarray) -> np.ndarray:
         """The callback: `packed` (..., sum of the inputs' per-world sizes) float32, its leading dims the
         worlds (as vmap hands them over); returns (..., sum of the outputs' sizes) float32. One array each
         way: JAX's CPU callback costs about 20 us per array on top of ~0.5 ms a call."""
@@ -79,23 +79,24 @@ class HostPhysics:
                 b.step()
             else:
                 b.forward()
-            out = np.concatenate([views[f].reshape(n, -1) for f in self.outputs], axis=1, dtype=np.float32)
+            out = np.concatenate([views[f].reshape(n, -1) for f in outputs], axis=1, dtype=np.float32)
         return out.reshape(lead + out.shape[1:])
 
     def _call(self, d: mjx.Data, step: bool) -> mjx.Data:
         lead = d.qpos.shape[:-1]  # worlds batched in `d` itself (vmap adds its own at call time)
-        fields = {f: _field(d, f) for f in self.outputs}
+        outputs = tuple(f for f in self.outputs if f not in IMPL_FIELDS or hasattr(d._impl, f))
+        fields = {f: _field(d, f) for f in outputs}
         shapes = {f: tuple(x.shape[len(lead) :]) for f, x in fields.items()}
-        sizes = tuple(math.prod(shapes[f]) for f in self.outputs)
+        sizes = tuple(math.prod(shapes[f]) for f in outputs)
         packed = jnp.concatenate(
             [fields[f].reshape(lead + (-1,)).astype(jnp.float32) for f in self.inputs], axis=-1
         )
         out_type = jax.ShapeDtypeStruct(lead + (sum(sizes),), jnp.float32)
         out = jax.pure_callback(
-            lambda a: self._run(step, sizes, a), out_type, packed, vmap_method="broadcast_all"
+            lambda a: self._run(step, outputs, sizes, a), out_type, packed, vmap_method="broadcast_all"
         )
         vals, at = {}, 0
-        for f, k in zip(self.outputs, sizes, strict=True):
+        for f, k in zip(outputs, sizes, strict=True):
             vals[f] = out[..., at : at + k].reshape(lead + shapes[f]).astype(fields[f].dtype)
             at += k
         impl = {f: vals.pop(f) for f in IMPL_FIELDS if f in vals}

@@ -133,7 +133,8 @@ def _main_deploy(argv: list[str] | None) -> int:
     ap.add_argument("--task", default=None, help="robot env task (default: the checkpoint's)")
     ap.add_argument("--max-steps", type=int, default=None, help="episode limit (default: the task's)")
     ap.add_argument("--camera-ids", default=None, help="OpenCV devices NAME=ID,...; default: server images")
-    ap.add_argument("--image-size", type=int, default=128)
+    ap.add_argument("--image-size", type=int, default=None,
+                    help="camera image size the robot env produces (default: the checkpoint's)")
     ap.add_argument("--timeout", type=float, default=1.0, help="per-request timeout, s")
     ap.add_argument("--seed", type=int, default=0, help="reset randomisation seed")
     ap.add_argument("--no-randomize-reset", action="store_true")
@@ -171,6 +172,9 @@ def _main_deploy(argv: list[str] | None) -> int:
     if task not in serl.TASK_PARAMS:
         print(f"deploy: error: checkpoint task {task!r} unknown; pass --task", file=sys.stderr)
         return 2
+    if args.image_size is None:  # the size the policy was trained at (its spec's first camera)
+        sizes = [shape[0] for key, (shape, _) in policy.spec.obs_dict().items() if key != "state"]
+        args.image_size = sizes[0] if sizes else 128
     try:
         check_spec_compatible(policy.spec, env_spec_dict(task, args.image_size))
     except ValueError as e:

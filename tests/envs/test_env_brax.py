@@ -55,9 +55,9 @@ def test_brax_wrap_rolls_episodes_and_auto_resets_exactly(reach_env):
 
 
 def _device_put_replicated(x, devices):
-    """JAX's drop-in for `jax.device_put_replicated` (removed in jax 0.10, still called by brax 0.14's PPO)."""
-    sharding = jax.sharding.NamedSharding(jax.sharding.Mesh(np.array(devices), ("d",)), jax.sharding.PartitionSpec("d"))
-    return jax.tree.map(lambda a: jax.device_put(jnp.stack([jnp.asarray(a)] * len(devices)), sharding), x)
+    """For `jax.device_put_replicated` (removed in jax 0.10, still called by brax 0.14's PPO): one copy per
+    device along a new leading axis, left for pmap to place."""
+    return jax.tree.map(lambda a: jnp.stack([jnp.asarray(a)] * len(devices)), x)
 
 
 @pytest.mark.slow

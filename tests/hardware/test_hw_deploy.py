@@ -63,8 +63,8 @@ def test_deploy_one_short_episode_is_recorded(server: FakeRobotProcess, runs, tm
 
 def test_deploy_refuses_a_mismatched_checkpoint(server: FakeRobotProcess, runs, tmp_path) -> None:
     before = FrankaClient(server.url).status()["requests"]
-    r = _deploy("--checkpoint", str(runs["small"]), "--robot", server.url, "--episodes", "1",
-                "--out", str(tmp_path / "x.jsonl"))
+    r = _deploy("--checkpoint", str(runs["small"]), "--robot", server.url, "--episodes", "1", "--image-size", "128",
+                "--out", str(tmp_path / "x.jsonl"))  # without --image-size, deploy takes the checkpoint's 64
     assert r.returncode == 2
     err = r.stderr.strip()
     assert "\n" not in err and "policy spec mismatch" in err

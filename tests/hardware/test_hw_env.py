@@ -78,7 +78,7 @@ def test_sim_real_parity_state_command_and_policy(env: RealFrankaEnv, tmp_path) 
         _batch(s.gripper_pos, b), _batch(env.reset_pose7, b))
     np.testing.assert_allclose(obs["state"], np.asarray(sim_state[0]), rtol=1e-5, atol=1e-6)
     assert np.abs(obs["state"]).max() > 1e-4  # a non-trivial state
-    # The commanded pose, as Env._physics_step computes it (clip(nan_to_num(a)) then commanded_pose).
+    # The commanded pose, as Env.physics_step computes it (clip(nan_to_num(a)) then commanded_pose).
     def sim_command(a, p):
         return serl.commanded_pose(jnp.clip(jnp.nan_to_num(a), -1, 1), p, TASK)
 
