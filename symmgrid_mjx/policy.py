@@ -18,8 +18,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from symmgrid_mjx.agents import networks as nets
 from symmgrid_mjx import checkpoint as ckpt
+from symmgrid_mjx.agents import networks as nets
 
 SPEC_FORMAT = 1
 

@@ -24,6 +24,7 @@ from flax import struct
 
 from symmgrid_mjx.robot import fr3, serl
 
+
 @dataclasses.dataclass(frozen=True)
 class ImpedanceParams:
     translational_stiffness: float = 2000.0
