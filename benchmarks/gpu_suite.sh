@@ -19,8 +19,10 @@ echo "GPU: $GPU (file tag: $TAG)"
 
 for mode in "$@"; do
   case $mode in
-    env)  # env-steps/s of 8,192 worlds, physics only and with both wrist cameras at 64^2 and 128^2
-      python benchmarks/env_throughput.py --worlds 8192 --res 64,128 --steps 20 --device-tag "$TAG" ;;
+    env)  # env-steps/s of 8,192 worlds with both wrist cameras at 128^2: one jitted call per step, and
+          # blocks of 20 steps in one lax.scan (as training steps); baseline: mujoco.mj_step, one world on the CPU
+      python benchmarks/env_throughput.py --worlds 8192 --res 128 --steps 20 --repeats 5 --baseline-steps 40 \
+        --skip-physics-only --loops python,scan --gl egl --device-tag "$TAG" ;;
     learner)  # RLPD critic updates/s, the default trunk against patch4 (the GPU profile's), 128^2 and 64^2
       python benchmarks/learner_throughput.py --resolutions 128,64 --trunks default,patch4 --calls 20 \
         --device-tag "$TAG" ;;

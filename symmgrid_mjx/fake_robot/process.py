@@ -79,11 +79,11 @@ class FakeRobotProcess:
         self.proc.wait(timeout=10)
 
     def stop(self) -> int:
-        """SIGTERM (a clean shutdown), SIGKILL after 10 s; returns the exit code."""
+        """SIGTERM (a clean shutdown), SIGKILL after 30 s; returns the exit code."""
         if self.alive():
             self.proc.terminate()
-            try:
-                self.proc.wait(timeout=10)
+            try:  # generous: on a loaded 2-core machine the threads' shutdown has taken over 10 s
+                self.proc.wait(timeout=30)
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait(timeout=10)
