@@ -288,7 +288,8 @@ class Trainer:
         time in background threads, each as soon as it is traced, so the compiles overlap each other and the
         start of the run. Without `ts`, the others are traced against `init`'s abstract output, so nothing
         waits for `init` to compile or run (one device; with a sharded seed axis pass the real state).
-        On many cores the slowest compile (`train`) goes first; on few, the order the run needs them.
+        On many cores the slowest compile (`train`) goes first; on few, the order the run needs them (the
+        untrained policy's evaluation comes before the demos).
         `demos=False` (a run whose demo file exists) skips the demo rollout. Idempotent."""
         if self._compiled:
             return
@@ -309,7 +310,7 @@ class Trainer:
             False: lambda: self.collect.lower(ts),
             True: lambda: self.train.lower(ts),
         }
-        order = (True, False, "demos", "eval") if many else ("demos", "eval", False, True)
+        order = (True, False, "eval", "demos") if many else ("eval", "demos", False, True)
         for k in order:
             if lowerers[k] is not None:
                 self._compiled[k] = pool.submit(lowerers[k]().compile)

@@ -135,10 +135,6 @@ def run(cfg: TrainConfig, *, resume: bool = False, progress_fn: ProgressFn | Non
         restored, meta = ckpt.restore_checkpoint(run_dir, target)
         ts = ts.replace(**restored)
         host.update({k: meta["metadata"][k] for k in host if k in meta["metadata"]})
-    eps = _demos(trainer, run_dir)
-    demo = trainer.insert_demos(_seed_slice(ts.demo, 0), eps)  # the same demos for every seed
-    lap("demos_s")
-    ts = ts.replace(demo=jax.tree.map(lambda x: jnp.broadcast_to(x, (r.num_seeds,) + x.shape), demo))
     recent = [mt.RunningMean(TRAIN_WINDOW, values) for values in host["recent"]]
     episodes = list(host["episodes"])
     random_phase = [0, 0]  # (successes, episodes) while acting uniformly at random (before learning starts)
@@ -148,7 +144,7 @@ def run(cfg: TrainConfig, *, resume: bool = False, progress_fn: ProgressFn | Non
     summary: dict[str, Any] = {}
     eval_key = jax.random.PRNGKey(r.seed + 1)
     wall = wall_offset
-    learn = False
+    learn = have_demos = False
     clock = {"eval_s": 0.0, "collect_s": 0.0, "train_s": 0.0}  # seconds in the jitted calls, compiles included
 
     def save() -> None:
@@ -181,6 +177,12 @@ def run(cfg: TrainConfig, *, resume: bool = False, progress_fn: ProgressFn | Non
             next_eval = steps + r.eval_every
             if steps >= r.env_steps:
                 break
+        if not have_demos:  # after the untrained policy's evaluation, so that comes without waiting for them
+            t0 = time.perf_counter()
+            demo = trainer.insert_demos(_seed_slice(ts.demo, 0), _demos(trainer, run_dir))  # the same for every seed
+            ts = ts.replace(demo=jax.tree.map(lambda x: jnp.broadcast_to(x, (r.num_seeds,) + x.shape), demo))
+            startup["demos_s"] = time.perf_counter() - t0
+            have_demos = True
         # Sizes only (a slice of the whole buffer would copy its frames); once learning, always.
         learn = learn or int(jax.vmap(partial(replay.size, setup.online_spec))(ts.online)[0]) >= r.learning_starts
         t0 = time.perf_counter()
