@@ -166,12 +166,18 @@ def _k_entry(ev: dict[int, dict[str, np.ndarray]], args: argparse.Namespace, spa
 
 
 def from_metrics(pairs: list[str], args: argparse.Namespace, out: Path) -> None:
-    """Study JSON from runs' metrics.jsonl files (K=path each), e.g. runs cut by a time limit. The nAUC
-    span is --env-steps, which must not exceed the last evaluation every seed of every K reached."""
-    args.title_note = f"{args.device_name or ''}, runs cut by a time limit; shown to {args.env_steps} env steps"
+    """Study JSON from finished or cut runs' metrics.jsonl files (K=path each), with each run's config.json
+    where it lies beside its metrics. The nAUC span is --env-steps, which must not exceed the last evaluation
+    every seed of every K reached."""
+    args.title_note = f"{args.device_name or ''}, from the runs' metrics; shown to {args.env_steps} env steps"
     doc: dict = {"benchmark": f"{args.task}_study", "command": " ".join(["python", *sys.argv]),
-                 "device": args.device_name, "date": utc_date(), "settings": vars(args), "K": {},
-                 "source": "metrics.jsonl of runs cut before their budget"}
+                 "device": args.device_name, "date": utc_date(), "settings": {"threshold": args.threshold,
+                                                                              "env_steps": args.env_steps},
+                 "K": {}, "source": "the runs' metrics.jsonl", "run_configs": {}}
+    for pair in pairs:
+        config = Path(pair.split("=", 1)[1]).with_name("config.json")
+        if config.is_file():
+            doc["run_configs"][pair.split("=", 1)[0]] = json.loads(config.read_text())
     curves: dict[int, dict] = {}
     for pair in pairs:
         k, path = pair.split("=", 1)

@@ -204,8 +204,9 @@ KINDS: dict[str, tuple[str, str, str, Callable[[Doc], Rows]]] = {
     "train_breakdown": ("Where a training call's time goes", "The real Trainer call: whole (train), without updates "
                         "(collect), updates alone, one eval round.", "seeds;worlds x image;train ms/call;"
                         "collect ms/call;updates ms/call;ms per seed-update;eval round s", train_breakdown),
-    "peg_insert_study": ("Peg insertion from pixels: K = 1 against K = 27", "Eval success of 50 deterministic "
-                         "episodes; wall-clock includes compile; nAUC over the span the JSON records.",
+    "peg_insert_study": ("Peg insertion from pixels: K = 1 against K = 27", "Eval success of the deterministic "
+                         "policy (50 episodes per eval on GPUs, 8 in the CPU profile); wall-clock includes "
+                         "compile; nAUC over the span the JSON records.",
                          "K;seed;seed's device;env steps to 90%;wall-clock to 90% s;nAUC;final eval success",
                          peg_insert_study),
     "robot_latency": ("Robot adapter latency", "Loopback round trips against `fake-robot`.",
