@@ -28,6 +28,7 @@ from symmgrid_mjx.envs import EnvConfig
 from symmgrid_mjx.symmetry import SymmetryConfig
 
 CAPACITY_UNITS = ("real", "virtual")
+OUT_OF_BOX = ("keep", "resample")  # of SymmetryConfig's: what training can use
 PROFILE_NAMES = ("auto", "gpu", "cpu", "none")
 
 
@@ -102,6 +103,9 @@ class TrainConfig:
         object.__setattr__(self, "agent", dataclasses.replace(self.agent, network=net))
         object.__setattr__(self, "symmetry", dataclasses.replace(
             self.symmetry, box_low=tuple(params.box_low[:2]), box_high=tuple(params.box_high[:2]), box_frame="base"))
+        if self.symmetry.out_of_box not in OUT_OF_BOX:
+            raise ValueError(f"out_of_box={self.symmetry.out_of_box!r} is invalid; allowed: {', '.join(OUT_OF_BOX)} "
+                             "(mask needs masked losses, which RLPD lacks)")
         if self.run.updates_per_iter % self.agent.critic_actor_ratio:
             raise ValueError(f"updates_per_iter={self.run.updates_per_iter!r} is invalid; allowed: a multiple of "
                              f"critic_actor_ratio={self.agent.critic_actor_ratio}")

@@ -47,6 +47,8 @@ def test_one_flag_per_user_field():
     (["train", "--batch-size", "three"], "--batch-size='three' is invalid; allowed: a int"),
     (["train", "--conv-trunk", "patch8"], "conv_trunk='patch8' is invalid"),
     (["train", "--impl", "fft"], "impl='fft' is invalid"),
+    (["train", "--out-of-box", "mask"], "out_of_box='mask' is invalid; allowed: keep, resample"),
+    (["train", "--hidden-dims", "a,b"], "--hidden-dims='a,b' is invalid"),
     (["train", "--resume", "/nonexistent/run"], "allowed: a run directory"),
 ])
 def test_cli_errors_exit_2_with_one_line(argv, needle, capsys):
