@@ -99,7 +99,11 @@ class TrainConfig:
         if any(not c.startswith("wrist") for c in cams):
             raise ValueError(f"task {self.env.task!r} has an exocentric camera; its homography is not wired into "
                              "training yet; allowed: the wrist cameras")
-        net = dataclasses.replace(self.agent.network, action_dim=params.action_dim, image_keys=tuple(cams))
+        # Seeds vmapped on one device turn lax.conv into grouped convs; patch matmuls are faster there, lax.conv
+        # alone (the same function). `training.programs.make_setup` decides again once devices=0 is resolved.
+        per_device = self.run.num_seeds // max(self.run.devices, 1)
+        net = dataclasses.replace(self.agent.network, action_dim=params.action_dim, image_keys=tuple(cams),
+                                  conv_lowering="patches" if per_device > 1 else "xla")
         object.__setattr__(self, "agent", dataclasses.replace(self.agent, network=net))
         object.__setattr__(self, "symmetry", dataclasses.replace(
             self.symmetry, box_low=tuple(params.box_low[:2]), box_high=tuple(params.box_high[:2]), box_frame="base"))

@@ -100,7 +100,7 @@ def make_setup(cfg: TrainConfig) -> Setup:
     online = replay.ReplaySpec.create(layout, cfg.symmetry, run.num_worlds, run.online_capacity, shapes,
                                       action_dim, capacity_unit=run.capacity_unit)
     demo = replay.ReplaySpec.create(layout, cfg.symmetry, 1, run.demo_capacity, shapes, action_dim)
-    # Seeds vmapped together turn lax.conv into grouped convs; patch matmuls are faster there, lax.conv alone.
+    # As TrainConfig decides it, now that the device count is known (see training.config).
     lowering = "patches" if per_dev > 1 else "xla"
     agent_cfg = dataclasses.replace(cfg.agent, network=dataclasses.replace(cfg.agent.network, conv_lowering=lowering))
     return Setup(cfg, env, batched, online, demo, agent_cfg, tuple(cameras), per_dev, eval_batched, eval_worlds)
