@@ -254,7 +254,7 @@ def _parser_for(t: Any, flag: str) -> tuple[Any, dict[str, Any]]:
                 return t(s)
             except ValueError:
                 raise argparse.ArgumentTypeError(f"{flag}={s!r} is invalid; allowed: a {t.__name__}") from None
-        return typed, {}
+        return typed, {"metavar": t.__name__.upper()}
     raise TypeError(f"config field type {t!r} has no flag parser")
 
 
