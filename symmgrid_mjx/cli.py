@@ -12,6 +12,8 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from symmgrid_mjx.argparsing import OneLineParser
+
 
 class CliError(Exception):
     """A user-facing error: printed as one line, exit code 2."""
@@ -199,16 +201,8 @@ def cmd_train(args: argparse.Namespace) -> None:
     print(json.dumps({k: v for k, v in summary.items() if k != "trace_counts"}), flush=True)
 
 
-class _Parser(argparse.ArgumentParser):
-    """argparse with a one-line error (no usage block) and exit status 2."""
-
-    def error(self, message: str) -> None:  # type: ignore[override]
-        print(f"{self.prog}: error: {message} (see --help)", file=sys.stderr)
-        raise SystemExit(2)
-
-
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="python -m symmgrid_mjx", description="SymmGrid RLPD on MJX FR3 tasks")
+    p = OneLineParser(prog="python -m symmgrid_mjx", description="SymmGrid RLPD on MJX FR3 tasks")
     sub = p.add_subparsers(dest="command", required=True)
 
     def common(sp: argparse.ArgumentParser, image_size: int = 128) -> None:

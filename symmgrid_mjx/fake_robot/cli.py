@@ -12,19 +12,13 @@ once requests are served; the HTTP server runs in the main thread.
 
 from __future__ import annotations
 
-import argparse
 import os
 import signal
 import sys
 from typing import Any
 
+from symmgrid_mjx.argparsing import OneLineParser, exit_code
 from symmgrid_mjx.hardware.client import TOKEN_HEADER
-
-
-class _ArgParser(argparse.ArgumentParser):
-    def error(self, message: str) -> None:  # one line, exit 2
-        print(f"{self.prog}: error: {message}", file=sys.stderr)
-        raise SystemExit(2)
 
 
 def _default_gl_backend() -> None:
@@ -38,14 +32,11 @@ def _default_gl_backend() -> None:
 def main(argv: list[str] | None = None) -> int:
     """Run the fake robot server; returns the exit code (0 after SIGINT/SIGTERM, 1 bind/start failure,
     2 bad arguments)."""
-    try:
-        return _main(argv)
-    except SystemExit as e:  # --help (0) or a bad argument (2, one line already printed)
-        return e.code if isinstance(e.code, int) else 1
+    return exit_code(_main, argv)
 
 
 def _main(argv: list[str] | None) -> int:
-    ap = _ArgParser(prog="fake-robot", description="Simulated FR3 behind SERL's franka_server HTTP API.")
+    ap = OneLineParser(prog="fake-robot", description="Simulated FR3 behind SERL's franka_server HTTP API.")
     ap.add_argument("--task", default="peg_insert", help="a simulated task of envs.registry")
     ap.add_argument("--host", default="127.0.0.1", help="bind address (default loopback only)")
     ap.add_argument("--port", type=int, default=5000, help="TCP port (0: pick a free one)")

@@ -16,7 +16,6 @@ attempted), 2 bad arguments or checkpoint, 130 interrupted.
 
 from __future__ import annotations
 
-import argparse
 import datetime
 import json
 import os
@@ -27,15 +26,10 @@ from typing import Any
 
 import numpy as np
 
+from symmgrid_mjx.argparsing import OneLineParser, exit_code
 from symmgrid_mjx.fileio import atomic_write_npz
 from symmgrid_mjx.hardware.client import URL_FORM, parse_robot_url
 from symmgrid_mjx.robot import serl
-
-
-class _ArgParser(argparse.ArgumentParser):
-    def error(self, message: str) -> None:  # one line, exit 2
-        print(f"{self.prog}: error: {message}", file=sys.stderr)
-        raise SystemExit(2)
 
 
 def _parse_camera_ids(text: str) -> dict[str, int | str]:
@@ -117,14 +111,11 @@ def _default_out(checkpoint: Path) -> Path:
 
 def main_deploy(argv: list[str] | None = None) -> int:
     """Run `deploy`; returns the exit code (see the module doc)."""
-    try:
-        return _main_deploy(argv)
-    except SystemExit as e:  # --help (0) or a bad argument (2, one line already printed)
-        return e.code if isinstance(e.code, int) else 1
+    return exit_code(_main_deploy, argv)
 
 
 def _main_deploy(argv: list[str] | None) -> int:
-    ap = _ArgParser(prog="deploy", description="Run a trained policy on an FR3 robot server at 10 Hz.")
+    ap = OneLineParser(prog="deploy", description="Run a trained policy on an FR3 robot server at 10 Hz.")
     ap.add_argument("--checkpoint", required=True, help="run dir (latest checkpoint) or a ckpt_* dir")
     ap.add_argument("--robot", required=True, help="robot server URL, e.g. http://127.0.0.1:5000/")
     ap.add_argument("--episodes", type=int, required=True, help="number of episodes (>= 1)")

@@ -264,7 +264,7 @@ def config_flags() -> dict[str, str]:
     for path in field_paths():
         if path in DERIVED:
             continue
-        flag = "--" + path.rsplit(".", 1)[-1].replace("_", "-")
+        flag = flag_of(path)
         if flag in flags:
             raise AssertionError(f"config fields {flags[flag]!r} and {path!r} would share the flag {flag}")
         flags[flag] = path

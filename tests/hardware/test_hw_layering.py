@@ -14,7 +14,8 @@ from pathlib import Path
 import symmgrid_mjx.hardware
 
 HW_DIR = Path(symmgrid_mjx.hardware.__file__).parent
-ALLOWED = ("symmgrid_mjx.hardware", "symmgrid_mjx.robot", "symmgrid_mjx.policy", "symmgrid_mjx.fileio")
+ALLOWED = ("symmgrid_mjx.hardware", "symmgrid_mjx.robot", "symmgrid_mjx.policy", "symmgrid_mjx.fileio",
+           "symmgrid_mjx.argparsing")
 FORBIDDEN_EXTERNAL = ("mujoco", "warp", "brax")
 
 # Installed on sys.meta_path before anything else is imported: importing a blocked module (or a
