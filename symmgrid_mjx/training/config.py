@@ -97,8 +97,8 @@ class TrainConfig:
         params = self.env.params
         cams = self.env.camera_names
         if any(not c.startswith("wrist") for c in cams):
-            raise ValueError(f"task {self.env.task!r} has an exocentric camera; its homography is not wired into "
-                             "training yet; allowed: the wrist cameras")
+            raise ValueError(f"cameras={cams!r} is invalid for task {self.env.task!r}: a fixed camera's homography is "
+                             "not wired into training yet; allowed: the wrist cameras")
         # Seeds vmapped on one device turn lax.conv into grouped convs; patch matmuls are faster there, lax.conv
         # alone (the same function). `training.programs.make_setup` decides again once devices=0 is resolved.
         per_device = self.run.num_seeds // max(self.run.devices, 1)
