@@ -1,15 +1,15 @@
 #!/usr/bin/env bash
 # The GPU benchmarks, from any directory on a machine with one NVIDIA GPU:
-#   bash benchmarks/gpu_suite.sh [env|learner|buffer|study ...]     (default: all four)
+#   bash benchmarks/gpu_suite.sh [env|learner|buffer|study|prestudy ...]     (default: all five)
 # Each mode writes benchmarks/results/<benchmark>_<gpu>.json (e.g. env_throughput_h100.json; the study also
 # its _curves.png, and its run dirs under runs/); then RESULTS.md is regenerated from every JSON there.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-[ $# -gt 0 ] || set -- env learner buffer study
+[ $# -gt 0 ] || set -- env learner buffer study prestudy
 for mode in "$@"; do
   case $mode in
-    env|learner|buffer|study) ;;
-    *) echo "unknown mode $mode; allowed: env, learner, buffer, study" >&2; exit 2 ;;
+    env|learner|buffer|study|prestudy) ;;
+    *) echo "unknown mode $mode; allowed: env, learner, buffer, study, prestudy" >&2; exit 2 ;;
   esac
 done
 GPU=$(nvidia-smi --query-gpu=name --format=csv,noheader | head -1)
@@ -23,14 +23,23 @@ for mode in "$@"; do
           # blocks of 20 steps in one lax.scan (as training steps); baseline: mujoco.mj_step, one world on the CPU
       python benchmarks/env_throughput.py --worlds 8192 --res 128 --steps 20 --repeats 5 --baseline-steps 40 \
         --skip-physics-only --loops python,scan --gl egl --device-tag "$TAG" ;;
-    learner)  # RLPD critic updates/s, the default trunk against patch4 (the GPU profile's), 128^2 and 64^2
+    learner)  # RLPD critic updates/s, the default trunk against patch4 (the GPU profile's), 128^2 and 64^2; and the
+              # aggregate of a vmapped grid of runs (K per run as data) next to one agent with sampling
       python benchmarks/learner_throughput.py --resolutions 128,64 --trunks default,patch4 --calls 20 \
-        --device-tag "$TAG" ;;
+        --grid-runs 10,50 --device-tag "$TAG" ;;
     buffer)  # K = 27 symmetric sampling on the device against host NumPy + cv2.remap
       python benchmarks/buffer_throughput.py --iters 50 --capacity 20000 --device-tag "$TAG" ;;
     study)  # peg insertion from pixels, K = 1 (SERL) against K = 27, 3 seeds each, to 16,384 env steps
       python benchmarks/peg_insert_study.py --K-values 1,27 --seeds 3 --num-worlds 32 --updates-per-iter 16 \
         --image-size 64 --env-steps 16384 --eval-every 2048 --device-tag "$TAG" ;;
+    prestudy)  # the K x W pre-study in the robot's regime: 4 K x 3 W x 5 seeds (K = 1 once per seed: 50 runs) to
+               # 10,000 env steps; resumable (rerun the same line after a cut: finished programs are kept)
+      if [ -f runs/prestudy_peg/study.json ]; then
+        python benchmarks/prestudy.py --study-dir runs/prestudy_peg --resume --device-tag "$TAG"
+      else
+        python benchmarks/prestudy.py --study-dir runs/prestudy_peg --device-tag "$TAG" -- \
+          --K 1,3,9,27 --width 0.1,0.175,0.3 --seeds 5 --parallel-runs 25
+      fi ;;
   esac
 done
 python benchmarks/report.py

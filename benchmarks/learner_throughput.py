@@ -6,6 +6,10 @@ Modes (same agent, same batched DrQ augmentation):
   naive     one jitted update per Python call (U critic calls, then 1 actor call): the baseline
   sampling  (when `symmgrid_mjx.buffer` imports) `update`, and the call also draws the U 50/50 batches
             from on-device replay with K x K symmetric sampling (K = --K, 27)
+  grid      --grid-runs R agents vmapped in one call, as a pre-study trains them (`symmgrid_mjx study`):
+            each its own buffer and K (cycling through --grid-K) as data, the demo buffer shared, patch
+            matmul convs (the trainer's lowering for vmapped runs); updates_per_s is the aggregate over
+            the R runs. Its same-run baseline is the `sampling` row (one agent).
 Rows vary the dtype, the conv trunk, the conv lowering (what the trainer picks from the seeds per device)
 and `--agent` override sets (the empty set is the baseline). Compile time is measured separately (lower +
 compile); steady state is timed over whole calls after a warm-up, ending with block_until_ready. Needs only
@@ -248,6 +252,42 @@ def bench_sampling(
             "buffer_real_transitions": spec.capacity}
 
 
+def bench_grid(cfg: AgentConfig, res: int, batch: int, u: int, ks: list[int], runs: int, calls: int,
+               warmup: int, lane: int) -> dict[str, Any]:
+    """R = `runs` agents and buffers vmapped, K per run as data (`ks` cycled), one shared demo buffer."""
+    spec, demo = make_buffers(res, max(ks), 1, lane)
+    online = jax.tree.map(lambda x: jnp.tile(x[None], (runs,) + (1,) * x.ndim), demo)  # R distinct buffers
+    grid = _symmetry.GridParams(K=jnp.asarray([ks[i % len(ks)] for i in range(runs)], jnp.int32),
+                                width=jnp.full((runs,), 0.30, jnp.float32))
+    example = jax.tree.map(lambda x: x[0, :1], random_batches(1, 1, res)["observations"])
+    agents = jax.vmap(lambda k: RLPDAgent.create(cfg, example, k))(jax.random.split(jax.random.PRNGKey(0), runs))
+
+    def one(a: RLPDAgent, on: Any, g: Any, key: jax.Array) -> tuple[RLPDAgent, Any]:
+        keys = jax.random.split(key, u)
+        batches = jax.vmap(lambda kk: _buffer.sample_mixed(spec, on, spec, demo, kk, batch, grid=g))(keys)
+        return update(a, batches)
+
+    def step(a: RLPDAgent, on: Any, g: Any, key: jax.Array) -> tuple[RLPDAgent, Any]:
+        return jax.vmap(one)(a, on, g, jax.random.split(key, runs))
+
+    jstep = jax.jit(step, donate_argnums=0)
+    key = jax.random.PRNGKey(1)
+    t = time.perf_counter()
+    compiled = jstep.lower(agents, online, grid, key).compile()
+    compile_s = time.perf_counter() - t
+    for i in range(warmup):
+        agents, info = compiled(agents, online, grid, jax.random.fold_in(key, i))
+    _block(agents)
+    t = time.perf_counter()
+    for i in range(calls):
+        agents, info = compiled(agents, online, grid, jax.random.fold_in(key, 1000 + i))
+    _block((agents, info))
+    dt = time.perf_counter() - t
+    return {"compile_s": compile_s, "timed_s": dt, "critic_updates": calls * u * runs, "runs": runs,
+            "grid_K": [ks[i % len(ks)] for i in range(runs)], "updates_per_s": calls * u * runs / dt,
+            "updates_per_s_per_run": calls * u / dt, "buffer_real_transitions_per_run": spec.capacity}
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--device-tag", default=None, help="suffix of the JSON name (default: detected)")
@@ -267,6 +307,8 @@ def main(argv: list[str] | None = None) -> int:
                         "network.conv_features=16,16,16,16' (the empty set = the baseline)")
     p.add_argument("--K", type=int, default=27, help="grid size for the sampling rows")
     p.add_argument("--calls", type=int, default=None, help="timed update calls per row")
+    p.add_argument("--grid-runs", default="0", help="comma list of run counts R for the grid mode (0: no grid rows)")
+    p.add_argument("--grid-K", default="1,3,9,27", help="K values the grid's runs cycle through")
     p.add_argument("--modes", default=None,
                    help="comma list of update (one rlpd.update call), naive (one update per call), sampling "
                         "(K x K buffer sampling inside the call); default all, with --quick bf16 rows update only")
@@ -302,9 +344,13 @@ def main(argv: list[str] | None = None) -> int:
     warmup = 0 if quick_cpu else 3  # compile is separate (lower + compile); quick skips the warm-up call
     naive_rounds = calls
     worlds, lane = (16, 8) if quick_cpu else (64, 32)
-    modes = (a.modes or "update,naive,sampling").split(",")
-    if any(m not in ("update", "naive", "sampling") for m in modes):
-        p.error(f"--modes {a.modes} is invalid; allowed: update, naive, sampling")
+    grid_runs = [int(x) for x in a.grid_runs.split(",") if int(x) > 0]
+    grid_ks = [int(x) for x in a.grid_K.split(",")]
+    modes = (a.modes or "update,naive,sampling" + (",grid" if grid_runs else "")).split(",")
+    if any(m not in ("update", "naive", "sampling", "grid") for m in modes):
+        p.error(f"--modes {a.modes} is invalid; allowed: update, naive, sampling, grid")
+    if "grid" in modes and not grid_runs:
+        p.error("--modes grid needs --grid-runs R (R > 0)")
     sampling = _buffer is not None
     rows: list[dict[str, Any]] = []
     baselines: set[tuple[int, str]] = set()
@@ -324,8 +370,20 @@ def main(argv: list[str] | None = None) -> int:
                     "critic_actor_ratio": cfg.critic_actor_ratio, "conv_lowering": low, "agent_overrides": ov,
                     "update_loop": "unroll" if rlpd.cpu_unrolls(cfg) else "scan"}
             for mode in modes:
-                if (mode == "sampling" and not sampling) or (quick_cpu and not a.modes and dtype != "float32"
-                                                            and mode != "update"):
+                if (mode in ("sampling", "grid") and not sampling) or (quick_cpu and not a.modes and dtype != "float32"
+                                                                      and mode != "update"):
+                    continue
+                if mode == "grid":
+                    for runs in grid_runs:
+                        gcfg = make_config(dtype, ratio, {**overrides, "network.conv_lowering": "patches"})
+                        m = bench_grid(gcfg, res, a.batch, a.utd, grid_ks, runs, calls, warmup, worlds * lane)
+                        r = {**base, "conv_lowering": "patches", "mode": "grid", "K": max(grid_ks),
+                             "sampling_included": True, **m}
+                        rows.append(r)
+                        print(f"  {res:>3}^2 {dtype:<8} {trunk:<8} patches  {ov or '-':<12} grid R={runs:<4} "
+                              f"{r['updates_per_s']:9.2f} critic upd/s aggregate"
+                              f"  (compile {r['compile_s']:.1f} s, timed {r['timed_s']:.2f} s)", flush=True)
+                        _write(rows)
                     continue
                 agent = make_agent(res, dtype, ratio, overrides)  # fresh per row: the calls donate it
                 k = a.K if mode == "sampling" else None

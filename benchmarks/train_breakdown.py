@@ -27,7 +27,6 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from _common import atomic_write_json, header  # noqa: E402
 
@@ -69,8 +68,8 @@ def bench(overrides: dict[str, Any], seeds: int, calls: int) -> dict[str, Any]:
     trainer = programs.Trainer(programs.make_setup(cfg))
     setup = trainer.setup
     ts = trainer.initial_state()
-    demo = trainer.insert_demos(jax.tree.map(lambda x: x[0], ts.demo), [_fake_episode(setup)] * 4)  # content is moot
-    box = {"ts": ts.replace(demo=jax.tree.map(lambda x: jnp.broadcast_to(x, (seeds,) + x.shape), demo))}
+    demo = trainer.insert_demos(ts.demo, [_fake_episode(setup)] * 4)  # content is moot
+    box = {"ts": ts.replace(demo=demo)}
     jax.block_until_ready(box["ts"])
     build_s = time.perf_counter() - t0
 
@@ -87,7 +86,7 @@ def bench(overrides: dict[str, Any], seeds: int, calls: int) -> dict[str, Any]:
 
     def updates_only(ts: programs.TrainState, key: jax.Array):
         def body(agent, k):
-            agent, info = programs.seed_updates(setup, agent, ts.online, ts.demo, jax.random.split(k, seeds))
+            agent, info = programs.seed_updates(setup, agent, ts.online, ts.demo, ts.grid, jax.random.split(k, seeds))
             return agent, info["critic_loss"]
         n = run.iters_per_call
         return rlpd.scan_loop(body, ts.agent, jax.random.split(key, n), n, setup.agent_cfg)

@@ -1,4 +1,4 @@
-"""Command line: `python -m symmgrid_mjx {train,demos,rollout,fake-robot,deploy} ...`.
+"""Command line: `python -m symmgrid_mjx {train,study,demos,rollout,fake-robot,deploy} ...`.
 
 Owns argument parsing and the one-line error contract: bad input exits 2 with `error: ...` naming
 the bad value and what is allowed, never a traceback. Each subcommand hands off to one library call.
@@ -201,6 +201,64 @@ def cmd_train(args: argparse.Namespace) -> None:
     print(json.dumps({k: v for k, v in summary.items() if k != "trace_counts"}), flush=True)
 
 
+STUDY_OWNED = frozenset({"symmetry.K", "symmetry.width", "run.num_seeds", "run.run_dir"})  # the study's own flags
+
+
+def _int_list(name: str):
+    def parse(v: str) -> tuple[int, ...]:
+        try:
+            return tuple(int(x) for x in v.split(",") if x.strip())
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name}={v!r} is invalid; allowed: comma-separated integers") from None
+    return parse
+
+
+def _float_list(name: str):
+    def parse(v: str) -> tuple[float, ...]:
+        try:
+            return tuple(float(x) for x in v.split(",") if x.strip())
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name}={v!r} is invalid; allowed: comma-separated numbers") from None
+    return parse
+
+
+def cmd_study(args: argparse.Namespace) -> None:
+    import json
+
+    import jax
+
+    from symmgrid_mjx.study import StudyConfig, load_study, run_study, train_config
+    from symmgrid_mjx.training import config as tc
+
+    _quiet_warp()
+    platform = "gpu" if jax.default_backend() == "gpu" else "cpu"
+    over = tc.overrides_from_args(args)
+    try:
+        if args.resume:
+            if over or args.K or args.width or args.seeds:
+                raise CliError(f"{args.resume!r} is resumed as it was started; allowed with --resume: --compile-cache "
+                               "and --no-progress")
+            study, base, _ = load_study(args.resume)
+            study_dir = args.resume
+        else:
+            task, seed = over.pop("env.task", "peg_insert"), over.pop("run.seed", 0)
+            grid = {k: v for k, v in (("K", args.K), ("width", args.width), ("seeds", args.seeds)) if v is not None}
+            study = StudyConfig(task=task, seed=seed, regime=args.regime, parallel_runs=args.parallel_runs,
+                                threshold=args.threshold, **grid)
+            from symmgrid_mjx.envs import get_task
+
+            get_task(study.task)  # unknown task: a clear error before any compile
+            base = train_config(study, over, platform)
+            study_dir = args.study_dir or _fresh_dir(f"studies/{study.task}_{study.regime}")
+    except ValueError as e:
+        raise CliError(str(e)) from None
+    cache = compile_cache(args.compile_cache)
+    if cache:
+        print(f"compilation cache: {cache} (--compile-cache off to disable)", flush=True)
+    result = run_study(study, base, study_dir, resume=bool(args.resume), progress=args.progress)
+    print(json.dumps({k: result[k] for k in ("study_dir", "runs", "wallclock_s") if k in result}), flush=True)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = OneLineParser(prog="python -m symmgrid_mjx", description="SymmGrid RLPD on MJX FR3 tasks")
     sub = p.add_subparsers(dest="command", required=True)
@@ -232,6 +290,24 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--compile-cache", default="auto", metavar="DIR|auto|off",
                    help=f"JAX persistent compilation cache (auto: {DEFAULT_COMPILE_CACHE} on CPU, off on GPU)")
     t.set_defaults(fn=cmd_train)
+
+    st = sub.add_parser("study", help="the K x width pre-study: a grid of runs in one program, a table and a heatmap")
+    st.add_argument("--K", type=_int_list("--K"), default=None, metavar="K1,K2,...", help="default 1,3,9,27")
+    st.add_argument("--width", type=_float_list("--width"), default=None, metavar="W1,W2,...",
+                    help="workspace widths in m, default 0.1,0.175,0.3")
+    st.add_argument("--seeds", type=int, default=None, help="seeds per (K, W), default 5")
+    st.add_argument("--regime", default="robot", choices=["robot", "throughput"],
+                    help="robot: one world per run, the authors' updates per transition and buffer (default)")
+    st.add_argument("--parallel-runs", type=int, default=0, metavar="N",
+                    help="runs per program call (0: the whole grid at once; fewer if it does not fit in memory)")
+    st.add_argument("--threshold", type=float, default=0.9, help="success rate for steps-to-threshold")
+    st.add_argument("--study-dir", default=None, help="default studies/<task>_<regime> (a free name)")
+    st.add_argument("--resume", default=None, metavar="STUDY_DIR", help="continue a killed study")
+    st.add_argument("--progress", default=True, action=argparse.BooleanOptionalAction, help="show the progress bar")
+    st.add_argument("--compile-cache", default="auto", metavar="DIR|auto|off",
+                    help=f"JAX persistent compilation cache (auto: {DEFAULT_COMPILE_CACHE} on CPU, off on GPU)")
+    add_config_args(st, exclude=STUDY_OWNED)
+    st.set_defaults(fn=cmd_study)
 
     fr = sub.add_parser("fake-robot", help="serve SERL's robot HTTP API from a CPU MuJoCo twin", add_help=False)
     fr.set_defaults(fn=None, hw="fake_robot")

@@ -9,6 +9,7 @@ from symmgrid_mjx.buffer.replay import (
     insert_episodes,
     insert_sequence,
     make_buffer,
+    real_capacity,
     sample,
     sample_mixed,
     size,
@@ -16,5 +17,5 @@ from symmgrid_mjx.buffer.replay import (
 
 __all__ = [
     "BufferFns", "ReplaySpec", "ReplayState", "init", "insert", "insert_episodes", "insert_sequence",
-    "make_buffer", "sample", "sample_mixed", "size",
+    "make_buffer", "real_capacity", "sample", "sample_mixed", "size",
 ]

@@ -2,18 +2,22 @@
 
 Owns: storage of real transitions from N parallel worlds (each image frame stored once; next-obs
 frames by pointer), uniform sampling of (real transition, copy k) with the symmetry applied by
-`symmgrid_mjx.symmetry.apply_copy`, 50/50 demo+online mixing and episode loading. `init`, `insert`,
-`insert_sequence`, `sample` and `sample_mixed` are pure and jittable (spec static, state donated:
-see `make_buffer`); `insert_episodes` is a host loader around a jitted `insert_sequence`.
+`symmgrid_mjx.symmetry.apply_copy`, 50/50 demo+online mixing, episode loading and the capacity
+arithmetic (`real_capacity`). `init`, `insert`, `insert_sequence`, `sample` and `sample_mixed` are
+pure and jittable (spec static, state donated: see `make_buffer`); `insert_episodes` is a host loader
+around a jitted `insert_sequence`. Per-run values are data, so runs vmapped together share one
+compiled program: the real capacity (`init(spec, capacity)` -> `ReplayState.lane_limit`) and the grid
+(`sample(..., grid=GridParams)`).
 
-Storage: the buffer is split into N lanes, one per world; lane w holds world w's last L transitions
-in time order (ring) and its own frame ring of F >= L + 1 slots per camera. Each insert writes the obs
-frame at the lane's frame cursor f and next_obs at f + 1, then advances the cursor by 1 + done: when
-the episode goes on, the next insert's obs (the same image) overwrites slot f + 1; at an episode end
-the true final frame stays and the reset obs goes to f + 2. A transition stores only the absolute
-index f of its obs frame; next_obs is always frame f + 1. It is valid while frame f is among the last
-F written; the lane's oldest valid transition is tracked at insert, so no stale frame is ever sampled,
-however short the episodes (they then shorten the lane's usable length instead; see `size`).
+Storage: the buffer is split into N lanes, one per world; lane w holds world w's last l transitions
+in time order (a ring of l = `lane_limit` <= L = `lane_capacity` slots, L being the static allocation)
+and its own frame ring of F >= L + 1 slots per camera. Each insert writes the obs frame at the lane's
+frame cursor f and next_obs at f + 1, then advances the cursor by 1 + done: when the episode goes on,
+the next insert's obs (the same image) overwrites slot f + 1; at an episode end the true final frame
+stays and the reset obs goes to f + 2. A transition stores only the absolute index f of its obs frame;
+next_obs is always frame f + 1. It is valid while frame f is among the last F written; the lane's
+oldest valid transition is tracked at insert, so no stale frame is ever sampled, however short the
+episodes (they then shorten the lane's usable length instead; see `size`).
 
 An optional `valid` field (N,) marks transitions never to be sampled, e.g. the reset step of an env
 with delayed auto-reset (`envs.BatchedEnv`): they keep the frame stream intact but are skipped by
@@ -31,10 +35,27 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from symmgrid_mjx.symmetry import SymmetryConfig, TransitionLayout, apply_copy, draw_copies
+from symmgrid_mjx.symmetry import GridParams, SymmetryConfig, TransitionLayout, apply_copy, draw_copies
 
 Batch = dict[str, Any]
 _TRANSITION_KEYS = ("observations", "actions", "rewards", "masks", "dones", "next_observations", "reset_pose")
+
+
+def _check_positive(name: str, v: object) -> None:
+    if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 1:
+        raise ValueError(f"{name}={v!r} is invalid; allowed: a positive integer")
+
+
+def real_capacity(capacity: int, unit: str, K: int) -> int:
+    """Host: real transitions for `capacity` counted in `unit` ("real", or "virtual" = real x K^2)."""
+    _check_positive("capacity", capacity)
+    _check_positive("K", K)
+    if unit not in ("real", "virtual"):
+        raise ValueError(f"capacity_unit={unit!r} is invalid; allowed: real, virtual")
+    real = int(capacity) if unit == "real" else int(capacity) // (int(K) * int(K))
+    if real < 1:
+        raise ValueError(f"virtual capacity={capacity} < K^2={int(K) * int(K)}; allowed: >= K^2")
+    return real
 
 
 @dataclasses.dataclass(frozen=True)
@@ -42,7 +63,7 @@ class ReplaySpec:
     """Static description of one buffer. Hashable; build with `ReplaySpec.create`."""
 
     num_worlds: int  # N, the leading axis of every insert
-    lane_capacity: int  # L real transitions per world
+    lane_capacity: int  # L real transitions per world allocated (a run may use fewer: lane_limit)
     frame_capacity: int  # F frame slots per world and camera
     state_dim: int
     action_dim: int
@@ -62,21 +83,28 @@ class ReplaySpec:
         capacity_unit: Literal["real", "virtual"] = "real",
         episode_length_hint: int = 20,
         image_dtype: str = "uint8",
+        max_transitions: int | None = None,
     ) -> ReplaySpec:
         """capacity in real transitions, or in virtual entries (real = virtual // K^2, as the paper's
-        3.6M with K = 27 -> 4938). Real capacity is rounded up to a multiple of num_worlds.
-        episode_length_hint: the shortest mean episode length for which every lane holds its full L
-        transitions (frame slots F = L + ceil(L / hint) + 1; shorter episodes stay correct)."""
+        3.6M with K = 27 -> 4938; see `real_capacity`). Real capacity is rounded up to a multiple of
+        num_worlds. episode_length_hint: the shortest mean episode length for which every lane holds
+        its full L transitions (frame slots F = L + ceil(L / hint) + 1; shorter episodes stay correct).
+        max_transitions: the most transitions (all worlds) the run will ever insert; caps the
+        allocation at L <= ceil(max_transitions / N) and F <= 2 ceil(max_transitions / N), which
+        changes no stored or sampled value. For runs of different capacities in one allocation,
+        create with the largest and pass each run's to `init`."""
         for name, v in (("num_worlds", num_worlds), ("capacity", capacity), ("action_dim", action_dim),
                         ("episode_length_hint", episode_length_hint)):
-            if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 1:
-                raise ValueError(f"{name}={v!r} is invalid; allowed: a positive integer")
-        if capacity_unit not in ("real", "virtual"):
-            raise ValueError(f"capacity_unit={capacity_unit!r} is invalid; allowed: real, virtual")
-        real = capacity if capacity_unit == "real" else capacity // symmetry.num_copies
-        if real < 1:
-            raise ValueError(f"virtual capacity={capacity} < K^2={symmetry.num_copies}; allowed: >= K^2")
-        lane = math.ceil(real / num_worlds)
+            _check_positive(name, v)
+        if max_transitions is not None:
+            _check_positive("max_transitions", max_transitions)
+        lane = math.ceil(real_capacity(capacity, capacity_unit, symmetry.K) / num_worlds)
+        frames = lane + math.ceil(lane / episode_length_hint) + 1
+        if max_transitions is not None:
+            # T inserts write at most 2T frames (the cursor moves <= 2 per insert): with lane <= T and
+            # F <= 2T no transition or frame the run writes is ever evicted that the full buffer keeps.
+            steps = math.ceil(max_transitions / num_worlds)
+            lane, frames = min(lane, steps), min(frames, 2 * steps)
         keys = set(image_shapes)
         if keys != set(layout.image_keys):
             raise ValueError(f"image keys {sorted(keys)} are invalid; allowed: {sorted(layout.image_keys)}")
@@ -84,12 +112,11 @@ class ReplaySpec:
         for k, s, _ in shapes:
             if len(s) != 3:
                 raise ValueError(f"image shape {s} of {k!r} is invalid; allowed: (H, W, C)")
-        return cls(int(num_worlds), lane, lane + math.ceil(lane / episode_length_hint) + 1,
-                   layout.state_dim, int(action_dim), shapes, symmetry, layout)
+        return cls(int(num_worlds), lane, frames, layout.state_dim, int(action_dim), shapes, symmetry, layout)
 
     @property
     def capacity(self) -> int:
-        """Real transitions held when full."""
+        """Real transitions held when full (the allocation; a run's `lane_limit` may use less)."""
         return self.num_worlds * self.lane_capacity
 
     @property
@@ -106,7 +133,8 @@ class ReplaySpec:
 
 
 class ReplayState(NamedTuple):
-    """Buffer contents; transition fields are (N, L, ...), frames (N, F, H, W, C)."""
+    """Buffer contents; transition fields are (N, L, ...), frames (N, F, H, W, C). Vmappable (one run
+    per row): `lane_limit` is a run's own ring length inside the shared allocation."""
 
     state: jnp.ndarray
     next_state: jnp.ndarray
@@ -121,11 +149,23 @@ class ReplayState(NamedTuple):
     t: jnp.ndarray  # () transitions inserted per lane
     frame_next: jnp.ndarray  # (N,) absolute index of the next obs frame to write
     oldest: jnp.ndarray  # (N,) absolute index of the lane's oldest valid transition
+    lane_limit: jnp.ndarray  # () int32 real transitions per lane (ring length), <= lane_capacity
 
 
-def init(spec: ReplaySpec) -> ReplayState:
-    """An empty buffer (all storage allocated on the default device)."""
+def init(spec: ReplaySpec, capacity: int | jax.Array | None = None) -> ReplayState:
+    """An empty buffer (all storage allocated on the default device). capacity: this run's real
+    transitions, <= spec.capacity (default: spec.capacity); lane_limit = ceil(capacity / N) clipped to
+    [1, L]. It may be traced, e.g. vmap(lambda c: init(spec, c))(per_run_capacities); the lane_limit
+    of a run whose capacity is counted in virtual entries comes from `real_capacity` (host)."""
     n, lane, f = spec.num_worlds, spec.lane_capacity, spec.frame_capacity
+    if capacity is None:
+        limit = jnp.asarray(lane, jnp.int32)
+    else:
+        if isinstance(capacity, int | np.integer):
+            _check_positive("capacity", capacity)
+            capacity = min(int(capacity), spec.capacity)  # fits int32
+        c = jnp.asarray(capacity, jnp.int32)
+        limit = jnp.clip((c + n - 1) // n, 1, lane).astype(jnp.int32)
     z = lambda *s, dt=jnp.float32: jnp.zeros((n, lane) + s, dt)  # noqa: E731
     return ReplayState(
         state=z(spec.state_dim), next_state=z(spec.state_dim), actions=z(spec.action_dim),
@@ -133,6 +173,7 @@ def init(spec: ReplaySpec) -> ReplayState:
         valid=z(dt=jnp.bool_),
         frames={k: jnp.zeros((n, f) + s, d) for k, s, d in spec.image_shapes},
         t=jnp.zeros((), jnp.int32), frame_next=jnp.zeros((n,), jnp.int32), oldest=jnp.zeros((n,), jnp.int32),
+        lane_limit=limit,
     )
 
 
@@ -161,7 +202,7 @@ def _check(spec: ReplaySpec, tr: Mapping[str, Any], lead: tuple[int, ...]) -> No
 def insert(spec: ReplaySpec, state: ReplayState, transition: Mapping[str, Any]) -> ReplayState:
     """Add one transition per world; every leaf has a leading axis N (see the module docstring)."""
     _check(spec, transition, (spec.num_worlds,))
-    n, lane, f = spec.num_worlds, spec.lane_capacity, spec.frame_capacity
+    n, lane, f = spec.num_worlds, state.lane_limit, spec.frame_capacity
     obs, nxt, sk = transition["observations"], transition["next_observations"], spec.layout.state_key
     w = jnp.arange(n)
     slot = state.t % lane
@@ -189,7 +230,7 @@ def insert(spec: ReplaySpec, state: ReplayState, transition: Mapping[str, Any]) 
         masks=put(state.masks, transition["masks"]), dones=put(state.dones, dones),
         reset_pose=put(state.reset_pose, transition["reset_pose"]), obs_frame=obs_frame,
         valid=put(state.valid, transition.get("valid", jnp.ones((n,), jnp.bool_))), frames=frames,
-        t=t, frame_next=f0 + 1 + dones.astype(jnp.int32), oldest=oldest,
+        t=t, frame_next=f0 + 1 + dones.astype(jnp.int32), oldest=oldest, lane_limit=state.lane_limit,
     )
 
 
@@ -228,7 +269,7 @@ def _gather(spec: ReplaySpec, state: ReplayState, key: jax.Array, batch_size: in
     u = jax.random.randint(key, (n_cand,), 0, jnp.maximum(cum[-1], 1))
     w = jnp.searchsorted(cum, u, side="right").astype(jnp.int32)
     j = state.t - 1 - (u - (cum[w] - lane_n[w]))  # absolute transition index, uniform over stored ones
-    slot = j % spec.lane_capacity
+    slot = j % state.lane_limit
     ok = state.valid[w, slot]
     keep = jnp.argsort(~ok, stable=True)[:batch_size]  # i.i.d. candidates: first valid ones stay uniform
     w, slot, ok = w[keep], slot[keep], ok[keep]
@@ -242,16 +283,19 @@ def _gather(spec: ReplaySpec, state: ReplayState, key: jax.Array, batch_size: in
     return obs, nxt, rest, state.reset_pose[w, slot], ok
 
 
-def sample(spec: ReplaySpec, state: ReplayState, key: jax.Array, batch_size: int) -> Batch:
+def sample(
+    spec: ReplaySpec, state: ReplayState, key: jax.Array, batch_size: int, grid: GridParams | None = None
+) -> Batch:
     """Draw (real transition, copy k) uniformly and return the copy: {observations, actions, rewards,
     masks, next_observations, copy_index, copy_valid}. batch_size is static. The buffer must be
-    non-empty. copy_valid is 1.0 unless the config's out_of_box is "mask"/"resample" (see draw_copies)."""
+    non-empty. grid: this run's (K, width) as data (default: spec.symmetry's; see draw_copies).
+    copy_valid is 1.0 unless the config's out_of_box is "mask"/"resample" (see draw_copies)."""
     k_idx, k_copy = jax.random.split(key)
     obs, nxt, rest, reset_pose, ok = _gather(spec, state, k_idx, batch_size)
     sk = spec.layout.state_key
-    k, valid = draw_copies(spec.symmetry, spec.layout, k_copy, obs[sk], nxt[sk], reset_pose)
+    k, valid = draw_copies(spec.symmetry, spec.layout, k_copy, obs[sk], nxt[sk], reset_pose, grid)
     valid = valid * ok.astype(valid.dtype)  # 0 only if < batch_size of 2x candidates were samplable
-    obs, nxt = apply_copy(spec.symmetry, spec.layout, obs, nxt, reset_pose, k)
+    obs, nxt = apply_copy(spec.symmetry, spec.layout, obs, nxt, reset_pose, k, grid)
     return {"observations": obs, **rest, "next_observations": nxt, "copy_index": k, "copy_valid": valid}
 
 
@@ -263,14 +307,16 @@ def sample_mixed(
     key: jax.Array,
     batch_size: int,
     fraction_a: float = 0.5,
+    grid: GridParams | None = None,
 ) -> Batch:
     """RLPD's mix: round(fraction_a * batch) rows from buffer a (online), the rest from b (demos),
-    concatenated a-first. Both buffers must share observation shapes."""
+    concatenated a-first, both with the same grid (default: each spec's). Both buffers must share
+    observation shapes."""
     na = int(round(fraction_a * batch_size))
     if not 0 < na < batch_size:
         raise ValueError(f"fraction_a={fraction_a} gives {na} of {batch_size}; allowed: 0 < rows < batch")
     ka, kb = jax.random.split(key)
-    a, b = sample(spec_a, state_a, ka, na), sample(spec_b, state_b, kb, batch_size - na)
+    a, b = sample(spec_a, state_a, ka, na, grid), sample(spec_b, state_b, kb, batch_size - na, grid)
     return jax.tree.map(lambda x, y: jnp.concatenate([x, y], 0), a, b)
 
 
@@ -284,10 +330,11 @@ class BufferFns(NamedTuple):
 
 
 def make_buffer(spec: ReplaySpec) -> BufferFns:
-    """jit(init), jit(insert, donate state), jit(insert_sequence, donate), jit(sample, static batch)."""
+    """jit(init(capacity=None)), jit(insert, donate state), jit(insert_sequence, donate),
+    jit(sample(state, key, batch, grid=None), static batch)."""
     return BufferFns(
-        init=jax.jit(lambda: init(spec)),
+        init=jax.jit(lambda capacity=None: init(spec, capacity)),
         insert=jax.jit(lambda s, tr: insert(spec, s, tr), donate_argnums=0),
         insert_sequence=jax.jit(lambda s, tr: insert_sequence(spec, s, tr), donate_argnums=0),
-        sample=jax.jit(lambda s, key, b: sample(spec, s, key, b), static_argnums=2),
+        sample=jax.jit(lambda s, key, b, grid=None: sample(spec, s, key, b, grid), static_argnums=2),
     )

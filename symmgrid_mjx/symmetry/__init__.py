@@ -4,8 +4,11 @@ Imports neither envs nor agents; it works on arrays plus a declared `TransitionL
 """
 
 from symmgrid_mjx.symmetry.grid import (
+    GridParams,
     SymmetryConfig,
+    copy_translation,
     grid_offsets,
+    grid_params,
     grid_translations,
     identity_copy_index,
 )
@@ -39,9 +42,10 @@ from symmgrid_mjx.symmetry.transforms import (
 )
 
 __all__ = [
-    "TCP_POSITION", "Calibration", "PositionEntry", "SymmetryConfig", "TransitionLayout", "apply_copy",
-    "base_to_relative", "calibrate_homography", "camera_plane_homography", "copy_displacements",
-    "crop_homography", "draw_copies", "grid_offsets", "grid_translations", "homography_in_reset_frame",
+    "TCP_POSITION", "Calibration", "GridParams", "PositionEntry", "SymmetryConfig", "TransitionLayout",
+    "apply_copy", "base_to_relative", "calibrate_homography", "camera_plane_homography", "copy_displacements",
+    "copy_translation", "crop_homography", "draw_copies", "grid_offsets", "grid_params", "grid_translations",
+    "homography_in_reset_frame",
     "identity_copy_index", "intrinsics_from_fovy", "inverse_shift_homographies", "mujoco_camera_to_opencv",
     "precompute_inverse_homographies", "project", "relative_to_base", "rescale_homography",
     "shift_homography", "tcp_box_xy", "translate_state", "translation_matrix", "warp_images",

@@ -1,15 +1,19 @@
 """The K x K grid of planar translations (SymmGrid's symmetry workspace) and its validated config.
 
-Owns: `SymmetryConfig` (K, width, the frame the translations are applied in, the out-of-box policy)
-and the grid formula. Pure NumPy, evaluated once on the host (at trace time); nothing here is jitted.
+Owns: `SymmetryConfig` (K, width, the frame the translations are applied in, the out-of-box policy),
+`GridParams` (K and width as arrays: per-run data under jit/vmap) and the grid formula, twice: the
+NumPy reference `grid_offsets`/`grid_translations` (host, float64) and `copy_translation`, the same
+formula in jax.numpy on traced (K, width), which is what the learner's jitted sampling uses.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Literal
+from typing import Literal, NamedTuple
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 Frame = Literal["relative", "base"]
@@ -32,6 +36,39 @@ def grid_translations(K: int, width: float) -> np.ndarray:
     o = grid_offsets(K, width)
     gx, gy = np.meshgrid(o, o, indexing="ij")
     return np.stack([gx.ravel(), gy.ravel()], -1)
+
+
+class GridParams(NamedTuple):
+    """K and width of one run's grid as arrays, so runs with different grids share one compiled program.
+
+    K: int32, width: float32 (metres); scalars for one run, or stacked along a leading axis for a
+    batch of runs (vmap over it). Build from a config with `grid_params`.
+    """
+
+    K: jax.Array
+    width: jax.Array
+
+
+def grid_params(config: SymmetryConfig) -> GridParams:
+    """The config's (K, width) as int32/float32 scalars."""
+    return GridParams(jnp.asarray(config.K, jnp.int32), jnp.asarray(config.width, jnp.float32))
+
+
+def copy_translation(grid: GridParams, k: jax.Array) -> jax.Array:
+    """(..., 2) float32 translation t_k of copy k = i * K + j (x-major, as `grid_translations`).
+
+    Jittable; K, width and k broadcast together. Offsets (2b - 1 - K) W / (2K), b = i + 1, are exactly
+    0.0 for the centre of an odd grid (K = 1 included). k must lie in [0, K^2).
+    """
+    K = jnp.asarray(grid.K, jnp.int32)
+    w = jnp.asarray(grid.width, jnp.float32)
+    k = jnp.asarray(k, jnp.int32)
+    den = (2 * K).astype(jnp.float32)
+
+    def offset(i: jax.Array) -> jax.Array:
+        return (2 * i + 1 - K).astype(jnp.float32) * w / den
+
+    return jnp.stack([offset(k // K), offset(k % K)], -1)
 
 
 def identity_copy_index(K: int) -> int | None:

@@ -4,20 +4,20 @@ Owns: `TransitionLayout` (which state entries are positions, which image keys ar
 each exocentric camera's plane->pixel M), frame conversions between the reset-relative frame and the
 robot base plane, the out-of-box test, copy drawing (keep / mask / resample) and `apply_copy`, which
 translates the state and warps the exocentric images of obs and next_obs with the same copy. All of it
-is jax.numpy, shape-polymorphic over leading batch axes, and meant to run inside the learner's jit;
-host-side constants (grid, homography tables) are built once per (config, layout) at trace time.
+is jax.numpy, shape-polymorphic over leading batch axes, and meant to run inside the learner's jit.
+The grid (K, width) is data (`GridParams`, default: the config's), so one compiled program serves runs
+with different grids vmapped together; the config fixes only what needs a static shape (K_max for
+"resample") and the layout's M matrices are host constants.
 
 Frames: `state` tcp xyz is relative to the reset pose (rel = R_reset^T (p - p_reset)). A relative
 translation d_rel is the base displacement d_base = R_reset d_rel and vice versa. The exocentric warp
-always uses the world-plane displacement D = d_base[:2]. With frame="base" the K^2 inverse homographies
-are a fixed table; with frame="relative" D depends on each transition's reset rotation, so H(D)^-1 is
-built per sample on device (a rank-1 3x3 update, negligible next to the warp).
+always uses the world-plane displacement D = d_base[:2]; H(D)^-1 is built per sample on device for
+either frame (a rank-1 3x3 update, negligible next to the warp, and exactly I at D = 0).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import functools
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -26,12 +26,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from symmgrid_mjx.robot import serl
-from symmgrid_mjx.symmetry.grid import Frame, SymmetryConfig
-from symmgrid_mjx.symmetry.homography import (
-    inverse_shift_homographies,
-    precompute_inverse_homographies,
-    warp_images,
-)
+from symmgrid_mjx.symmetry.grid import Frame, GridParams, SymmetryConfig, copy_translation, grid_params
+from symmgrid_mjx.symmetry.homography import inverse_shift_homographies, warp_images
 
 Obs = Mapping[str, jnp.ndarray]
 
@@ -223,15 +219,11 @@ def _inside(config: SymmetryConfig, xy: jnp.ndarray) -> jnp.ndarray:
     return jnp.all((xy >= lo) & (xy <= hi), -1)
 
 
-@functools.lru_cache(maxsize=64)
-def _tables(config: SymmetryConfig, layout: TransitionLayout) -> dict[str, np.ndarray]:
-    """Host constants per (config, layout): grid (K^2, 2) and, for frame="base", H^-1 tables."""
-    t = config.translations()
-    out = {"t": t.astype(np.float32)}
-    if config.frame == "base":
-        for key in layout.exo_keys:
-            out["hinv/" + key] = precompute_inverse_homographies(layout.homography(key), t)
-    return out
+def _grid(config: SymmetryConfig, grid: GridParams | None, batch: tuple[int, ...]) -> GridParams:
+    """The grid as int32/float32 arrays broadcast to the sample batch shape."""
+    g = grid_params(config) if grid is None else grid
+    return GridParams(jnp.broadcast_to(jnp.asarray(g.K, jnp.int32), batch),
+                      jnp.broadcast_to(jnp.asarray(g.width, jnp.float32), batch))
 
 
 def draw_copies(
@@ -241,31 +233,40 @@ def draw_copies(
     state: jnp.ndarray,
     next_state: jnp.ndarray,
     reset_pose: jnp.ndarray,
+    grid: GridParams | None = None,
 ) -> tuple[jnp.ndarray, jnp.ndarray]:
     """Draw copy indices k (...,) int32 per `config.out_of_box`; returns (k, copy_valid float32).
 
-    A copy is in the box when the translated TCP of both obs and next_obs is. "keep": k uniform,
-    valid = 1. "mask": k uniform, valid = in-box. "resample": k uniform over that transition's in-box
-    copies; k = -1 (the untranslated original, valid = 0) where none is.
+    grid: K and width as data (default `grid_params(config)`), scalars or broadcastable to the batch
+    shape. A copy is in the box when the translated TCP of both obs and next_obs is. "keep": k uniform
+    in [0, K^2), valid = 1. "mask": k uniform, valid = in-box. "resample": k uniform over that
+    transition's in-box copies; k = -1 (the untranslated original, valid = 0) where none is. "resample"
+    tests config.K^2 candidates (a static shape), so it needs grid.K <= config.K; under jit this is not
+    checked, and copies with index >= config.K^2 would never be drawn.
     """
     state, next_state, reset_pose = jnp.asarray(state), jnp.asarray(next_state), jnp.asarray(reset_pose)
     batch = state.shape[:-1]
-    n = config.num_copies
+    g = _grid(config, grid, batch)
+    n = g.K * g.K
     if config.out_of_box == "keep":
         return jax.random.randint(key, batch, 0, n, jnp.int32), jnp.ones(batch, jnp.float32)
-    t = jnp.asarray(_tables(config, layout)["t"])
     xy0 = tcp_box_xy(config, layout, state, reset_pose)
     xy1 = tcp_box_xy(config, layout, next_state, reset_pose)
     if config.out_of_box == "mask":
         k = jax.random.randint(key, batch, 0, n, jnp.int32)
-        d_rel, d_base = copy_displacements(config, t[k], reset_pose)
+        d_rel, d_base = copy_displacements(config, copy_translation(g, k), reset_pose)
         delta = _box_delta(config, d_rel, d_base)
         ok = _inside(config, xy0 + delta) & _inside(config, xy1 + delta)
         return k, ok.astype(jnp.float32)
-    # resample: test all K^2 copies of each transition (cheap: B x K^2 x 2), then draw among in-box ones.
+    # resample: test all K_max^2 candidates of each transition (cheap: B x K_max^2 x 2); those with
+    # index >= K^2 are not copies of this grid. Then draw uniformly among the in-box ones.
+    cand = jnp.arange(config.num_copies, dtype=jnp.int32)
+    g1 = GridParams(g.K[..., None], g.width[..., None])
+    t = copy_translation(g1, cand)  # (..., K_max^2, 2)
     d_rel, d_base = copy_displacements(config, t, reset_pose[..., None, :])
-    delta = _box_delta(config, d_rel, d_base)  # (..., K^2, 2)
+    delta = _box_delta(config, d_rel, d_base)
     ok = _inside(config, xy0[..., None, :] + delta) & _inside(config, xy1[..., None, :] + delta)
+    ok = ok & (cand < n[..., None])
     k = jax.random.categorical(key, jnp.where(ok, 0.0, -jnp.inf), axis=-1).astype(jnp.int32)
     anyok = jnp.any(ok, -1)
     return jnp.where(anyok, k, -1), anyok.astype(jnp.float32)
@@ -278,21 +279,22 @@ def apply_copy(
     next_obs: Obs,
     reset_pose: jnp.ndarray,
     k: jnp.ndarray,
+    grid: GridParams | None = None,
 ) -> tuple[dict[str, jnp.ndarray], dict[str, jnp.ndarray]]:
     """Copy k of (obs, next_obs): positions translated, exocentric images warped, same k for both.
 
-    Leading axes of every leaf must match k's shape; k = -1 means the untranslated original. Keys not
-    declared in the layout pass through unchanged; declared image keys may be absent. K = 1 returns
-    the inputs unchanged (a plain buffer).
+    Leading axes of every leaf must match k's shape; k = -1 means the untranslated original. grid: K
+    and width as data (default `grid_params(config)`), scalars or broadcastable to k's shape. Keys not
+    declared in the layout pass through unchanged; declared image keys may be absent. The untranslated
+    copy (K = 1, the centre of an odd grid, k = -1) has displacement exactly 0 and an identity warp
+    that reproduces the images bit-exactly, so K = 1 is a plain buffer.
     """
     obs, next_obs = dict(obs), dict(next_obs)
-    if config.K == 1:
-        return obs, next_obs
-    tab = _tables(config, layout)
-    k, reset_pose = jnp.asarray(k), jnp.asarray(reset_pose)
-    kk = jnp.clip(k, 0, config.num_copies - 1)
+    k, reset_pose = jnp.asarray(k, jnp.int32), jnp.asarray(reset_pose)
+    g = _grid(config, grid, k.shape)
     orig = (k < 0)[..., None]
-    t = jnp.where(orig, 0.0, jnp.asarray(tab["t"])[kk])
+    t = copy_translation(g, jnp.clip(k, 0, g.K * g.K - 1))
+    t = jnp.where(orig, 0.0, t)
     d_rel, d_base = copy_displacements(config, t, reset_pose)
     sk = layout.state_key
     obs[sk] = translate_state(layout, obs[sk], d_rel, d_base)
@@ -300,11 +302,7 @@ def apply_copy(
     for key in layout.exo_keys:
         if key not in obs:  # a state-only call (e.g. tests, box checks)
             continue
-        if config.frame == "base":
-            table = jnp.asarray(tab["hinv/" + key])
-            hinv = jnp.where(orig[..., None], jnp.eye(3, dtype=jnp.float32), table[kk])
-        else:
-            hinv = inverse_shift_homographies(layout.homography(key), d_base[..., :2])
+        hinv = inverse_shift_homographies(layout.homography(key), d_base[..., :2])
         # one warp call for obs and next_obs
         both = jnp.stack([jnp.asarray(obs[key]), jnp.asarray(next_obs[key])], 0)
         warped = warp_images(both, jnp.broadcast_to(hinv, (2,) + hinv.shape))

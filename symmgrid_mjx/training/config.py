@@ -42,7 +42,8 @@ class RunConfig:
     profile: str = "auto"  # which defaults filled the config: auto (by the JAX backend), gpu, cpu, none
     num_worlds: int = 64  # simulated worlds per seed, stepped together
     batch_size: int = 256  # per critic update, half online, half demos
-    updates_per_iter: int = 16  # critic updates per env step of all worlds (a multiple of critic_actor_ratio)
+    updates_per_iter: int = 16  # critic updates per iteration (a multiple of critic_actor_ratio)
+    steps_per_update: int = 1  # env steps of every world per iteration, before its updates
     online_capacity: int = 200_000
     capacity_unit: str = "real"  # online_capacity counts real transitions, or virtual entries (x K^2, the paper)
     demo_capacity: int = 10_000
@@ -51,15 +52,18 @@ class RunConfig:
     env_steps: int = 60_000  # per seed
     eval_every: int = 4096
     eval_episodes: int = 50
-    iters_per_call: int = 8  # env steps of all worlds per jitted call
+    iters_per_call: int = 8  # iterations per jitted call
     checkpoint_every: int = 16384
     run_dir: str = ""  # "" -> runs/<task>_K<K>_W<width>_s<seed> (a free name)
+    # The rows of the batch axis as (K, width, seed), when they differ in K or W (a study's grid; K <= symmetry.K);
+    # empty: the num_seeds seeds seed, seed+1, ... of symmetry.K and symmetry.width. K and W are data: one program.
+    runs: tuple[tuple[int, float, int], ...] = ()
 
     def __post_init__(self) -> None:
         def bad(name: str, allowed: str) -> ValueError:
             return ValueError(f"{name}={getattr(self, name)!r} is invalid; allowed: {allowed}")
 
-        for name in ("num_seeds", "num_worlds", "batch_size", "updates_per_iter", "online_capacity",
+        for name in ("num_seeds", "num_worlds", "batch_size", "updates_per_iter", "steps_per_update", "online_capacity",
                      "demo_capacity", "env_steps", "eval_every", "eval_episodes", "iters_per_call",
                      "checkpoint_every"):
             v = getattr(self, name)
@@ -75,12 +79,19 @@ class RunConfig:
             raise bad("batch_size", "an even number (half online, half demos)")
         if not isinstance(self.devices, int) or self.devices < 0:
             raise bad("devices", "0 (all local devices) or a positive integer")
-        if self.devices > 1 and self.num_seeds % self.devices:
-            raise bad("devices", f"a divisor of num_seeds={self.num_seeds} (each device trains whole seeds)")
         if not isinstance(self.learning_starts, int) or self.learning_starts < 0:
             raise bad("learning_starts", "a non-negative integer")
         if self.num_demos is not None and (not isinstance(self.num_demos, int) or self.num_demos < 1):
             raise bad("num_demos", "a positive integer")
+        runs = tuple((int(k), float(w), int(sd)) for k, w, sd in self.runs)
+        for k, w, sd in runs:
+            if k < 1 or not 0.0 < w < float("inf") or sd < 0:
+                raise ValueError(f"run (K={k}, width={w}, seed={sd}) is invalid; allowed: K >= 1, width > 0, seed >= 0")
+        object.__setattr__(self, "runs", runs)
+        if runs:  # the batch axis is the runs
+            object.__setattr__(self, "num_seeds", len(runs))
+        if self.devices > 1 and self.num_seeds % self.devices:
+            raise bad("devices", f"a divisor of num_seeds={self.num_seeds} (each device trains whole runs)")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -105,8 +116,13 @@ class TrainConfig:
         net = dataclasses.replace(self.agent.network, action_dim=params.action_dim, image_keys=tuple(cams),
                                   conv_lowering="patches" if per_device > 1 else "xla")
         object.__setattr__(self, "agent", dataclasses.replace(self.agent, network=net))
-        object.__setattr__(self, "symmetry", dataclasses.replace(
-            self.symmetry, box_low=tuple(params.box_low[:2]), box_high=tuple(params.box_high[:2]), box_frame="base"))
+        sym = dataclasses.replace(self.symmetry, box_low=tuple(params.box_low[:2]), box_high=tuple(params.box_high[:2]),
+                                  box_frame="base")
+        for k, w, _ in self.run.runs:  # each run's K and W as data; symmetry.K bounds K (a shape where resampling)
+            dataclasses.replace(sym, K=k, width=w)
+            if k > sym.K:
+                raise ValueError(f"run K={k} is invalid; allowed: K <= symmetry.K={sym.K} (the largest K of the grid)")
+        object.__setattr__(self, "symmetry", sym)
         if self.symmetry.out_of_box not in OUT_OF_BOX:
             raise ValueError(f"out_of_box={self.symmetry.out_of_box!r} is invalid; allowed: {', '.join(OUT_OF_BOX)} "
                              "(mask needs masked losses, which RLPD lacks)")
@@ -117,6 +133,23 @@ class TrainConfig:
     @property
     def task(self) -> str:
         return self.env.task
+
+    def rows(self) -> tuple[tuple[int, float, int], ...]:
+        """(K, width, seed) of each row of the batch axis, in order."""
+        if self.run.runs:
+            return self.run.runs
+        s = self.symmetry
+        return tuple((s.K, s.width, self.run.seed + i) for i in range(self.run.num_seeds))
+
+    def env_steps_per_call(self) -> int:
+        """Transitions each row collects per jitted call."""
+        r = self.run
+        return r.iters_per_call * r.steps_per_update * r.num_worlds
+
+    def max_transitions(self) -> int:
+        """The most transitions a row can insert in the run (the loop stops at the first call past env_steps)."""
+        per_call = self.env_steps_per_call()
+        return -(-self.run.env_steps // per_call) * per_call
 
     def to_dict(self) -> dict[str, Any]:
         return to_dict(self)
@@ -172,8 +205,8 @@ def load_run_config(run_dir: str | Path) -> TrainConfig:
 # ----------------------------------------------------------------------------------------------
 # Nested dataclasses <-> plain dicts, and the flags generated from their fields.
 
-# Fields the task or the trainer fills in: no flag.
-DERIVED = frozenset({"agent.network.action_dim", "agent.network.image_keys", "agent.network.conv_lowering",
+# Fields the task, the trainer or the study fills in: no flag.
+DERIVED = frozenset({"run.runs", "agent.network.action_dim", "agent.network.image_keys", "agent.network.conv_lowering",
                      "symmetry.box_low", "symmetry.box_high", "symmetry.box_frame", "symmetry.workspace_limit"})
 
 
@@ -207,7 +240,7 @@ def from_dict(cls: type, d: Mapping[str, Any]) -> Any:
         if _is_dataclass_type(t) and isinstance(v, Mapping):
             v = from_dict(t, v)
         elif isinstance(v, list):
-            v = tuple(v)
+            v = tuple(tuple(x) if isinstance(x, list) else x for x in v)
         kw[k] = v
     return cls(**kw)
 
@@ -271,13 +304,15 @@ def config_flags() -> dict[str, str]:
     return flags
 
 
-def add_config_args(p: argparse.ArgumentParser) -> None:
-    """One flag per user-settable config field, grouped by sub-config; an unset flag is absent from the
-    parsed namespace (so profiles fill it)."""
+def add_config_args(p: argparse.ArgumentParser, exclude: frozenset[str] = frozenset()) -> None:
+    """One flag per user-settable config field (but the dotted paths in `exclude`), grouped by sub-config; an
+    unset flag is absent from the parsed namespace (so profiles fill it)."""
     paths = field_paths()
     defaults = {path: v for path, v in _flat_values(TrainConfig())}
     groups: dict[str, argparse._ArgumentGroup] = {}
     for flag, path in config_flags().items():
+        if path in exclude:
+            continue
         section = path.split(".")[0]
         g = groups.setdefault(section, p.add_argument_group(f"{section} ({_SECTION_HELP[section]})"))
         typ, extra = _parser_for(paths[path], flag)

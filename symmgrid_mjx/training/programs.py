@@ -1,12 +1,13 @@
 """The training run's jitted programs: pure functions of a static `Setup` and a `TrainState` pytree.
 
-- `train_iter(setup, ts, learn)`: act in N worlds per seed with `policy.policy_apply` (uniform random
-  before learning starts), step the batched env, insert the transitions (reset steps of the delayed
-  auto-reset are marked invalid), then `updates_per_iter` critic updates (+ actor updates at the
-  critic-to-actor ratio) per seed on 50/50 online/demo batches drawn with the symmetry applied
-  (`agents.rlpd.update`). Seeds are a batch axis of this one step (agents and buffers vmapped; the worlds
-  of all seeds stepped and rendered as one flat batch), each with its own RNG stream, so a seed's run does
-  not depend on the others.
+- `train_iter(setup, ts, learn)`: `steps_per_update` times: act in N worlds per run with
+  `policy.policy_apply` (uniform random before learning starts), step the batched env, insert the
+  transitions (reset steps of the delayed auto-reset are marked invalid); then `updates_per_iter` critic
+  updates (+ actor updates at the critic-to-actor ratio) per run on 50/50 online/demo batches drawn with
+  the symmetry applied (`agents.rlpd.update`). Runs are a batch axis of this one step (agents and online
+  buffers vmapped, the demo buffer shared; the worlds of all runs stepped and rendered as one flat batch),
+  each with its own RNG stream, K, width and buffer capacity as data, so a run does not depend on the
+  others and a grid of (K, W, seed) is one program.
 - `train_call`: `iters_per_call` iterations; this is what gets jitted and donated.
 - `eval_round`: the deterministic policy (the very `policy_apply` deploy uses), one episode per world of
   the eval env, in a `while_loop` that stops once every world's episode has ended.
@@ -21,7 +22,6 @@ from __future__ import annotations
 import collections
 import dataclasses
 import os
-from functools import partial
 from typing import Any
 
 import jax
@@ -34,7 +34,7 @@ from symmgrid_mjx.agents import rlpd
 from symmgrid_mjx.buffer import replay
 from symmgrid_mjx.envs import BatchedEnv, make_env
 from symmgrid_mjx.envs import demos as dm
-from symmgrid_mjx.symmetry import TransitionLayout
+from symmgrid_mjx.symmetry import GridParams, TransitionLayout
 from symmgrid_mjx.training.config import TrainConfig
 
 
@@ -55,13 +55,15 @@ class Setup:
 
 
 class TrainState(struct.PyTreeNode):
-    """Leading axis S (seeds on this device) on every field, except `env`: its S * num_worlds worlds
-    are one flat batch, seed-major (mjx.render renders one flat world batch per device)."""
+    """Leading axis S (runs on this device; "seeds" when only seeds differ) on every field, except `env`:
+    its S * num_worlds worlds are one flat batch, run-major (mjx.render renders one flat world batch per
+    device), and `demo`, one buffer the runs share."""
 
     env: Any
     agent: rlpd.RLPDAgent
     online: replay.ReplayState
-    demo: replay.ReplayState
+    demo: replay.ReplayState  # no run axis
+    grid: GridParams  # each run's K and width
     rng: jax.Array
     env_steps: jax.Array  # transitions collected per seed
     updates: jax.Array  # critic updates done per seed
@@ -97,13 +99,21 @@ def make_setup(cfg: TrainConfig) -> Setup:
     layout = TransitionLayout.create(ego_keys=tuple(cameras), exo={})
     shapes = {c: (cfg.env.image_size, cfg.env.image_size, 3) for c in cameras}
     action_dim = cfg.agent.network.action_dim
-    online = replay.ReplaySpec.create(layout, cfg.symmetry, run.num_worlds, run.online_capacity, shapes,
-                                      action_dim, capacity_unit=run.capacity_unit)
+    # One allocation for every run's buffer, whatever its K: the largest real capacity any K gives (K = 1), capped
+    # at what a run can insert; each run's own capacity is data (`Rows.capacity`).
+    capacity = replay.real_capacity(run.online_capacity, run.capacity_unit, 1)
+    online = replay.ReplaySpec.create(layout, cfg.symmetry, run.num_worlds, capacity, shapes, action_dim,
+                                      max_transitions=cfg.max_transitions())
     demo = replay.ReplaySpec.create(layout, cfg.symmetry, 1, run.demo_capacity, shapes, action_dim)
     # As TrainConfig decides it, now that the device count is known (see training.config).
     lowering = "patches" if per_dev > 1 else "xla"
     agent_cfg = dataclasses.replace(cfg.agent, network=dataclasses.replace(cfg.agent.network, conv_lowering=lowering))
     return Setup(cfg, env, batched, online, demo, agent_cfg, tuple(cameras), per_dev, eval_batched, eval_worlds)
+
+
+def online_capacities(cfg: TrainConfig) -> list[int]:
+    """Each run's online buffer capacity in real transitions (virtual entries // K^2 when so counted)."""
+    return [replay.real_capacity(cfg.run.online_capacity, cfg.run.capacity_unit, k) for k, _, _ in cfg.rows()]
 
 
 MAX_EVAL_WORLDS = 256  # per seed; more episodes than this run in rounds
@@ -133,46 +143,64 @@ def world_keys(setup: Setup, keys: jax.Array, n: int | None = None) -> jax.Array
     return flat_worlds(jax.vmap(lambda k: jax.random.split(k, n or setup.cfg.run.num_worlds))(keys))
 
 
-def init_state(setup: Setup, seeds: jax.Array) -> TrainState:
-    """Initial state of the seeds `seeds` (S,), pure."""
+class Rows(struct.PyTreeNode):
+    """The batch axis's rows as data: seed (S,) int32, the symmetry grid (S,) and the online capacity (S,)."""
+
+    seed: jax.Array
+    grid: GridParams
+    capacity: jax.Array
+
+
+def rows_of(cfg: TrainConfig) -> Rows:
+    """Every run of `cfg` as `Rows` (host arrays)."""
+    rows = cfg.rows()
+    return Rows(seed=np.array([sd for _, _, sd in rows], np.int32),
+                grid=GridParams(K=np.array([k for k, _, _ in rows], np.int32),
+                                width=np.array([w for _, w, _ in rows], np.float32)),
+                capacity=np.array(online_capacities(cfg), np.int32))
+
+
+def init_state(setup: Setup, rows: Rows) -> TrainState:
+    """Initial state of the runs `rows` (S,), pure. Runs that share a seed share their initial worlds,
+    agent parameters and RNG stream (common random numbers across K and W)."""
+    seeds = rows.seed
     keys = jax.vmap(lambda s: jax.random.split(jax.random.PRNGKey(s), 3))(seeds)
     k_env, k_agent, k_run = keys[:, 0], keys[:, 1], keys[:, 2]
     env_state = setup.batched.reset_worlds(world_keys(setup, k_env))
     obs = by_seed(env_state.obs, seeds.shape[0])
     agent = jax.vmap(lambda o, k: rlpd.init_agent(setup.agent_cfg, o, k))(obs, k_agent)
-    stack = lambda x: jnp.broadcast_to(x, seeds.shape + x.shape)  # noqa: E731
     zeros = jnp.zeros(seeds.shape, jnp.int32)
     return TrainState(
-        env=env_state, agent=agent, online=jax.tree.map(stack, replay.init(setup.online_spec)),
-        demo=jax.tree.map(stack, replay.init(setup.demo_spec)), rng=k_run, env_steps=zeros, updates=zeros,
+        env=env_state, agent=agent, online=jax.vmap(lambda c: replay.init(setup.online_spec, c))(rows.capacity),
+        demo=replay.init(setup.demo_spec), grid=rows.grid, rng=k_run, env_steps=zeros, updates=zeros,
     )
 
 
-def _sample_updates(setup: Setup, online: replay.ReplayState, demo: replay.ReplayState, key: jax.Array):
-    """(U, B) batches for one seed, each half online, half demos, symmetry applied."""
+def _sample_updates(setup: Setup, online: replay.ReplayState, demo: replay.ReplayState, grid: GridParams,
+                    key: jax.Array):
+    """(U, B) batches for one run, each half online, half demos, the run's symmetry applied to both."""
     u, b = setup.cfg.run.updates_per_iter, setup.cfg.run.batch_size
     ko, kd = jax.random.split(key)
-    on = replay.sample(setup.online_spec, online, ko, u * (b // 2))
-    de = replay.sample(setup.demo_spec, demo, kd, u * (b // 2))
+    on = replay.sample(setup.online_spec, online, ko, u * (b // 2), grid=grid)
+    de = replay.sample(setup.demo_spec, demo, kd, u * (b // 2), grid=grid)
     split = lambda x: x.reshape((u, b // 2) + x.shape[1:])  # noqa: E731
     return jax.tree.map(lambda x, y: jnp.concatenate([split(x), split(y)], 1), on, de)
 
 
 def seed_updates(setup: Setup, agents: rlpd.RLPDAgent, online: replay.ReplayState, demo: replay.ReplayState,
-                 keys: jax.Array) -> tuple[rlpd.RLPDAgent, dict[str, Any]]:
-    """`updates_per_iter` critic updates per seed (leading axis S everywhere), on fresh 50/50 batches."""
-    batches = jax.vmap(lambda o, d, k: _sample_updates(setup, o, d, k))(online, demo, keys)
+                 grid: GridParams, keys: jax.Array) -> tuple[rlpd.RLPDAgent, dict[str, Any]]:
+    """`updates_per_iter` critic updates per run (leading axis S everywhere but the shared `demo`), on fresh
+    50/50 batches."""
+    batches = jax.vmap(lambda o, g, k: _sample_updates(setup, o, demo, g, k))(online, grid, keys)
     return jax.vmap(rlpd.update)(agents, batches)
 
 
-def train_iter(setup: Setup, ts: TrainState, learn: bool) -> tuple[TrainState, dict[str, Any]]:
-    """One env step of every world of every seed + (if `learn`) `updates_per_iter` critic updates per
-    seed. Pure; seeds are a batch axis (per-seed RNG streams, so a seed's run does not depend on the
-    others)."""
+def collect_step(setup: Setup, ts: TrainState, learn: bool) -> tuple[TrainState, dict[str, Any]]:
+    """One env step of every world of every run, inserted into each run's online buffer."""
     s = ts.rng.shape[0]
     n, a_dim = setup.cfg.run.num_worlds, setup.agent_cfg.network.action_dim
-    keys = jax.vmap(lambda k: jax.random.split(k, 4))(ts.rng)
-    rng, k_act, k_env, k_samp = keys[:, 0], keys[:, 1], keys[:, 2], keys[:, 3]
+    keys = jax.vmap(lambda k: jax.random.split(k, 3))(ts.rng)
+    rng, k_act, k_env = keys[:, 0], keys[:, 1], keys[:, 2]
     obs = by_seed(ts.env.obs, s)
     if learn:
         actions = jax.vmap(lambda ag, o, k: pol.policy_apply(ag, o, k, deterministic=False))(ts.agent, obs, k_act)
@@ -188,9 +216,20 @@ def train_iter(setup: Setup, ts: TrainState, learn: bool) -> tuple[TrainState, d
     }
     online = jax.vmap(lambda st, tr: replay.insert(setup.online_spec, st, tr))(ts.online, transition)
     ts = ts.replace(env=new, online=online, rng=rng, env_steps=ts.env_steps + n)
-    info: dict[str, Any] = {"done": by_seed(new.done, s), "success": success}
+    return ts, {"done": by_seed(new.done, s), "success": success}
+
+
+def train_iter(setup: Setup, ts: TrainState, learn: bool) -> tuple[TrainState, dict[str, Any]]:
+    """`steps_per_update` collect steps (the policy fixed meanwhile, as SERL's actor between parameter
+    pulls) + (if `learn`) `updates_per_iter` critic updates per run. Pure; info's `done`/`success` are
+    (S, steps_per_update, N)."""
+    steps = setup.cfg.run.steps_per_update
+    ts, info = rlpd.scan_loop(lambda t, _: collect_step(setup, t, learn), ts, None, steps, setup.agent_cfg)
+    info = {k: jnp.moveaxis(v, 0, 1) for k, v in info.items()}
     if learn:
-        agent, upd = seed_updates(setup, ts.agent, ts.online, ts.demo, k_samp)
+        keys = jax.vmap(jax.random.split)(ts.rng)
+        ts, k_samp = ts.replace(rng=keys[:, 0]), keys[:, 1]
+        agent, upd = seed_updates(setup, ts.agent, ts.online, ts.demo, ts.grid, k_samp)
         ts = ts.replace(agent=agent, updates=ts.updates + setup.cfg.run.updates_per_iter)
         info.update({k: jnp.mean(v, axis=tuple(range(1, jnp.ndim(v)))) for k, v in upd.items()})
     return ts, info
@@ -243,8 +282,9 @@ def eval_round(setup: Setup, agents: rlpd.RLPDAgent, keys: jax.Array):
 
 
 class Trainer:
-    """Compiled functions for one Setup, each traced once; the seed axis is sharded over local devices
-    (shard_map) when `num_devices` > 1, so every device runs whole seeds with their worlds."""
+    """Compiled functions for one Setup, each traced once; the run axis is sharded over local devices
+    (shard_map) when `num_devices` > 1, so every device runs whole runs with their worlds (the shared demo
+    buffer is replicated)."""
 
     def __init__(self, setup: Setup) -> None:
         self.setup = setup
@@ -260,23 +300,26 @@ class Trainer:
         if len(self.devices) > 1:
             from jax.sharding import Mesh, PartitionSpec
 
-            mesh = Mesh(np.asarray(self.devices), ("seeds",))
-            seeds = PartitionSpec("seeds")  # every input/output leaf leads with seeds (or seed-major worlds)
+            mesh = Mesh(np.asarray(self.devices), ("runs",))
+            seeds = PartitionSpec("runs")  # every leaf leads with runs (or run-major worlds), but the demo buffer
+            state = TrainState(env=seeds, agent=seeds, online=seeds, demo=PartitionSpec(), grid=seeds, rng=seeds,
+                               env_steps=seeds, updates=seeds)
 
-            def shard(fn, out_specs):
-                return jax.shard_map(fn, mesh=mesh, in_specs=seeds, out_specs=out_specs, check_vma=False)
+            def shard(fn, in_specs, out_specs):
+                return jax.shard_map(fn, mesh=mesh, in_specs=in_specs, out_specs=out_specs, check_vma=False)
         else:
-            def shard(fn, out_specs):
+            def shard(fn, in_specs, out_specs):
                 return fn
-            seeds = None
-        self.init = jax.jit(counted("init", shard(lambda sd: init_state(setup, sd), seeds)))
-        step_specs = (seeds, seeds)
-        self.collect = jax.jit(counted("collect", shard(lambda ts: train_call(setup, ts, False), step_specs)),
-                               donate_argnums=0)
-        self.train = jax.jit(counted("train", shard(lambda ts: train_call(setup, ts, True), step_specs)),
+            seeds = state = None
+        self.init = jax.jit(counted("init", shard(lambda rows: init_state(setup, rows), seeds, state)))
+        step_specs = (state, seeds)
+        self.collect = jax.jit(counted("collect", shard(lambda ts: train_call(setup, ts, False), (state,),
+                                                        step_specs)), donate_argnums=0)
+        self.train = jax.jit(counted("train", shard(lambda ts: train_call(setup, ts, True), (state,), step_specs)),
                              donate_argnums=0)
-        self.evaluate = jax.jit(counted("eval", shard(lambda ag, k: eval_round(setup, ag, k), (seeds,) * 2)))
-        self.insert_demos = partial(replay.insert_episodes, setup.demo_spec)
+        self.evaluate = jax.jit(counted("eval", shard(lambda ag, k: eval_round(setup, ag, k), (seeds,) * 2,
+                                                      (seeds,) * 2)))
+        self._mesh = mesh if len(self.devices) > 1 else None
         # Demos: one expert episode per eval-env world per call (one device; sharded envs collect on a fresh one).
         self.num_demos = setup.cfg.run.num_demos or setup.env.params.num_demos
         self.demo_rollout = None if len(self.devices) > 1 else jax.jit(counted("demos", lambda k: dm.expert_rollout(
@@ -301,7 +344,7 @@ class Trainer:
         if ts is None:
             if len(self.devices) > 1:
                 raise ValueError("precompile() needs the real TrainState when the seed axis is sharded")
-            lo = self.init.lower(self._seeds())
+            lo = self.init.lower(self._rows())
             self._compiled["init"] = pool.submit(lo.compile)
             ts = lo.out_info
         lowerers = {  # tracing stays on this thread
@@ -315,6 +358,15 @@ class Trainer:
             if lowerers[k] is not None:
                 self._compiled[k] = pool.submit(lowerers[k]().compile)
         pool.shutdown(wait=False)
+
+    def insert_demos(self, demo: replay.ReplayState, episodes: list[dict[str, Any]]) -> replay.ReplayState:
+        """The episodes loaded into the shared demo buffer (replicated over the devices when sharded)."""
+        demo = replay.insert_episodes(self.setup.demo_spec, demo, episodes)
+        if self._mesh is not None:
+            from jax.sharding import NamedSharding, PartitionSpec
+
+            demo = jax.device_put(demo, NamedSharding(self._mesh, PartitionSpec()))
+        return demo
 
     def step(self, ts: TrainState, learn: bool) -> tuple[TrainState, dict[str, Any]]:
         """One `train` (learn) or `collect` call; the precompiled executable when there is one."""
@@ -334,17 +386,20 @@ class Trainer:
             return self._compiled["eval"].result()(agents, keys)
         return self.evaluate(agents, keys)
 
-    def _seeds(self) -> jax.Array:
-        run = self.setup.cfg.run
-        return jnp.arange(run.seed, run.seed + run.num_seeds)
+    def _rows(self) -> Rows:
+        return jax.tree.map(jnp.asarray, rows_of(self.setup.cfg))
 
-    def initial_state(self, seeds: jax.Array | None = None) -> TrainState:
-        """`init` for `seeds` (default: the config's; as many as `num_seeds`); the precompiled executable
-        when there is one."""
-        seeds = self._seeds() if seeds is None else jnp.asarray(seeds, jnp.int32)
-        n = self.setup.cfg.run.num_seeds
-        if seeds.shape != (n,):
-            raise ValueError(f"seeds of shape {seeds.shape} are invalid; allowed: ({n},)")
+    def initial_state(self, seeds: jax.Array | None = None, rows: Rows | None = None) -> TrainState:
+        """`init` for `rows` (default: the config's runs), or for their K and W with other `seeds` (as many as
+        the runs); the precompiled executable when there is one."""
+        rows = self._rows() if rows is None else jax.tree.map(jnp.asarray, rows)
+        if rows.seed.shape != (self.setup.cfg.run.num_seeds,):
+            raise ValueError(f"{rows.seed.shape[0]} runs are invalid; allowed: {self.setup.cfg.run.num_seeds}")
+        if seeds is not None:
+            seeds = jnp.asarray(seeds, jnp.int32)
+            if seeds.shape != rows.seed.shape:
+                raise ValueError(f"seeds of shape {seeds.shape} are invalid; allowed: {rows.seed.shape}")
+            rows = rows.replace(seed=seeds)
         if "init" in self._compiled:
-            return self._compiled["init"].result()(seeds)
-        return self.init(seeds)
+            return self._compiled["init"].result()(rows)
+        return self.init(rows)

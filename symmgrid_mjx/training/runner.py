@@ -28,21 +28,26 @@ from symmgrid_mjx.envs import demos as dm
 from symmgrid_mjx.training import metrics as mt
 from symmgrid_mjx.training.config import TrainConfig
 from symmgrid_mjx.training.logs import Progress, ProgressFn
-from symmgrid_mjx.training.programs import Trainer, make_setup
+from symmgrid_mjx.training.programs import Trainer, make_setup, online_capacities, rows_of
 
 TRAIN_WINDOW = 50  # episodes in the running training success
 # What a trainer compiled for one config can be reused for: these fields change no program.
-SCHEDULE_FIELDS = ("run.run_dir", "run.env_steps", "run.eval_every", "run.eval_episodes", "run.checkpoint_every")
+SCHEDULE_FIELDS = ("run.run_dir", "run.env_steps", "run.eval_every", "run.eval_episodes", "run.checkpoint_every",
+                   "run.runs")  # K, W and seed are data; the row count is num_seeds
 
 
-def evaluate(trainer: Trainer, agents: Any, key: jax.Array, episodes: int, record: bool = False):
-    """Per seed, the means over exactly `episodes` deterministic episodes of `eval_round`'s stats
+def evaluate(trainer: Trainer, agents: Any, key: jax.Array, episodes: int, record: bool = False,
+             cfg: TrainConfig | None = None):
+    """Per run, the means over exactly `episodes` deterministic episodes of `eval_round`'s stats
     ({name: (S,)}: success rate, episode length, final goal distance (m) and angle (rad)), and the
-    frames of seed 0, world 0 when `record`."""
+    frames of run 0, world 0 when `record`. The episodes' starts depend on the run's seed alone, so runs
+    that share a seed are evaluated on the same starts."""
     parts: list[dict[str, np.ndarray]] = []
     frames = None
+    seeds = jnp.asarray([sd for _, _, sd in (cfg or trainer.setup.cfg).rows()], jnp.uint32)
     for r in range(-(-episodes // trainer.setup.eval_worlds)):
-        keys = jax.random.split(jax.random.fold_in(key, r), trainer.setup.cfg.run.num_seeds)
+        round_key = jax.random.fold_in(key, r)
+        keys = jax.vmap(lambda sd, k=round_key: jax.random.fold_in(k, sd))(seeds)
         stats, fr = trainer.eval_call(agents, keys)
         if record and r == 0:
             frames = jax.tree.map(lambda x: np.asarray(x[0]), fr)
@@ -104,6 +109,7 @@ def run(cfg: TrainConfig, *, resume: bool = False, progress_fn: ProgressFn | Non
     elif _strip_schedule(trainer.setup.cfg) != _strip_schedule(cfg):
         raise ValueError("trainer was compiled for a different config; allowed: differences in "
                          + ", ".join(SCHEDULE_FIELDS))
+
     setup = trainer.setup
     run_dir.mkdir(parents=True, exist_ok=True)
     _write_config(run_dir, cfg)  # setup succeeded: from here on the directory holds this run
@@ -117,7 +123,7 @@ def run(cfg: TrainConfig, *, resume: bool = False, progress_fn: ProgressFn | Non
     if len(trainer.devices) == 1:
         trainer.precompile(demos=need_demos)  # traced against init's abstract output: every compile starts now
         lap("trace_s")
-    ts = trainer.initial_state()
+    ts = trainer.initial_state(rows=rows_of(cfg))
     jax.block_until_ready(ts.env_steps)
     lap("init_s")
     if len(trainer.devices) > 1:
@@ -125,7 +131,9 @@ def run(cfg: TrainConfig, *, resume: bool = False, progress_fn: ProgressFn | Non
         lap("trace_s")
     spec = pol.spec_from_observation(jax.device_get(ts.env.obs), setup.agent_cfg.network.action_dim, cfg.task,
                                      batched=True)
-    seeds = list(range(r.seed, r.seed + r.num_seeds))
+    rows_kws = [dict(seed=sd) if not r.runs else dict(run=i, K=k, width=w, seed=sd)
+                for i, (k, w, sd) in enumerate(cfg.rows())]
+    seeds = [sd for _, _, sd in cfg.rows()]
     host = {"wall_s": 0.0, "episodes": [0] * len(seeds), "recent": [[] for _ in seeds]}
     if resume:
         if ckpt.latest_checkpoint(run_dir) is None:
@@ -135,6 +143,12 @@ def run(cfg: TrainConfig, *, resume: bool = False, progress_fn: ProgressFn | Non
         restored, meta = ckpt.restore_checkpoint(run_dir, target)
         ts = ts.replace(**restored)
         host.update({k: meta["metadata"][k] for k in host if k in meta["metadata"]})
+    per_call = cfg.env_steps_per_call()  # what this call inserts must fit a reused trainer's allocation
+    to_insert = -(-(r.env_steps - int(ts.env_steps[0])) // per_call) * per_call
+    if setup.online_spec.capacity < min(max(online_capacities(cfg)), to_insert):
+        raise ValueError(f"the trainer's online buffer ({setup.online_spec.capacity} transitions, sized for a shorter "
+                         f"run) is too small for env_steps={r.env_steps}; allowed: a trainer compiled for at least as "
+                         "many env steps")
     recent = [mt.RunningMean(TRAIN_WINDOW, values) for values in host["recent"]]
     episodes = list(host["episodes"])
     random_phase = [0, 0]  # (successes, episodes) while acting uniformly at random (before learning starts)
@@ -150,7 +164,7 @@ def run(cfg: TrainConfig, *, resume: bool = False, progress_fn: ProgressFn | Non
     def save() -> None:
         state = {"agent": ts.agent, "rng": ts.rng, "env_steps": ts.env_steps, "updates": ts.updates}
         meta = {"wall_s": wall, "task": cfg.task, "K": cfg.symmetry.K, "width": cfg.symmetry.width, "seeds": seeds,
-                "episodes": episodes, "recent": [rm.values for rm in recent]}
+                "runs": [list(x) for x in cfg.rows()], "episodes": episodes, "recent": [rm.values for rm in recent]}
         ckpt.save_checkpoint(run_dir, int(ts.env_steps[0]), state, policy=_seed_slice(ts.agent, 0).policy_params(),
                              spec=spec, metadata=meta)
 
@@ -159,15 +173,16 @@ def run(cfg: TrainConfig, *, resume: bool = False, progress_fn: ProgressFn | Non
         if steps >= next_eval or steps >= r.env_steps:
             record = steps >= r.env_steps or steps == 0
             t0 = time.perf_counter()
-            ev, frames = evaluate(trainer, ts.agent, jax.random.fold_in(eval_key, steps), r.eval_episodes, record)
+            ev, frames = evaluate(trainer, ts.agent, jax.random.fold_in(eval_key, steps), r.eval_episodes, record, cfg)
             clock["eval_s"] += time.perf_counter() - t0
             wall = time.perf_counter() - t_start + wall_offset
             if "first_eval_s" not in startup:
                 startup["first_eval_s"] = time.perf_counter() - t0
                 report(Progress("startup", steps, [], info=dict(startup)))
-            rows = [{"seed": sd, "env_steps": steps, "updates": int(ts.updates[i]), "wall_s": wall,
-                     "robot_minutes": steps / 10.0 / 60.0, **{f"eval_{k}": float(v[i]) for k, v in ev.items()},
-                     "eval_episodes": r.eval_episodes, **clock} for i, sd in enumerate(seeds)]
+            rows = [{**rows_kws[i], "env_steps": steps, "updates": int(ts.updates[i]), "episodes": episodes[i],
+                     "wall_s": wall, "robot_minutes": steps / 10.0 / 60.0,
+                     **{f"eval_{k}": float(v[i]) for k, v in ev.items()}, "eval_episodes": r.eval_episodes, **clock}
+                    for i in range(len(seeds))]
             report(Progress("eval", steps, rows, frames=frames if record else None))
             sr = ev["success"]
             summary = {"env_steps": steps, "eval_success": float(sr.mean()),
@@ -179,8 +194,7 @@ def run(cfg: TrainConfig, *, resume: bool = False, progress_fn: ProgressFn | Non
                 break
         if not have_demos:  # after the untrained policy's evaluation, so that comes without waiting for them
             t0 = time.perf_counter()
-            demo = trainer.insert_demos(_seed_slice(ts.demo, 0), _demos(trainer, run_dir))  # the same for every seed
-            ts = ts.replace(demo=jax.tree.map(lambda x: jnp.broadcast_to(x, (r.num_seeds,) + x.shape), demo))
+            ts = ts.replace(demo=trainer.insert_demos(ts.demo, _demos(trainer, run_dir)))  # one buffer, every run
             startup["demos_s"] = time.perf_counter() - t0
             have_demos = True
         # Sizes only (a slice of the whole buffer would copy its frames); once learning, always.
@@ -191,7 +205,7 @@ def run(cfg: TrainConfig, *, resume: bool = False, progress_fn: ProgressFn | Non
         clock["train_s" if learn else "collect_s"] += time.perf_counter() - t0
         wall = time.perf_counter() - t_start + wall_offset
         rows = []
-        for i, sd in enumerate(seeds):
+        for i in range(len(seeds)):
             done, succ = np.asarray(info["done"][i]), np.asarray(info["success"][i])
             ended = done > 0
             if ended.any():
@@ -200,7 +214,7 @@ def run(cfg: TrainConfig, *, resume: bool = False, progress_fn: ProgressFn | Non
                 if not learn:
                     random_phase[0] += int((succ[ended] > 0).sum())
                     random_phase[1] += int(ended.sum())
-            row = {"seed": sd, "env_steps": int(ts.env_steps[i]), "updates": int(ts.updates[i]), "wall_s": wall,
+            row = {**rows_kws[i], "env_steps": int(ts.env_steps[i]), "updates": int(ts.updates[i]), "wall_s": wall,
                    "robot_minutes": int(ts.env_steps[i]) / 10.0 / 60.0, "episodes": episodes[i],
                    "train_success": recent[i].value if len(recent[i]) else 0.0}
             row.update({k: float(np.mean(v[i])) for k, v in info.items() if k not in ("done", "success", "reward")})

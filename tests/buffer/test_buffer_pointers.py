@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from conftest import LAYOUT, SHAPES, Stream, cfg, unstamp
 
-from symmgrid_mjx.buffer import ReplaySpec, init, insert, make_buffer, size
+from symmgrid_mjx.buffer import ReplaySpec, init, insert, make_buffer, real_capacity, size
 from symmgrid_mjx.symmetry import SymmetryConfig
 
 
@@ -16,7 +16,7 @@ def _spec(K=27, n=3, capacity=30, unit="real", hint=5, frame="relative"):  # F =
 
 def _check_all_valid(spec, st, expected_valid):
     """Exhaustive: every valid transition's obs/next frames carry its ids. Returns #wrap cases seen."""
-    F, L = spec.frame_capacity, spec.lane_capacity
+    F, L = spec.frame_capacity, int(st.lane_limit)
     t = int(st.t)
     wraps = 0
     for w in range(spec.num_worlds):
@@ -39,16 +39,19 @@ def _check_all_valid(spec, st, expected_valid):
     return wraps
 
 
-@pytest.mark.parametrize("max_len", [1, 5, 40])
-def test_pointers_exhaustive_over_7x_capacity(max_len):
+@pytest.mark.parametrize("max_len, run_capacity", [(1, None), (5, None), (40, None), (1, 21), (5, 21)])
+def test_pointers_exhaustive_over_7x_capacity(max_len, run_capacity):
+    """run_capacity 21 of an allocation of 30 (3 worlds): a ring of 7 per lane in slots for 10."""
     spec = _spec()
     fns = make_buffer(spec)
-    st = fns.init()
+    st = fns.init(run_capacity)
+    L = spec.lane_capacity if run_capacity is None else 7
+    assert int(st.lane_limit) == L
     stream = Stream(spec.num_worlds, seed=max_len, max_len=max_len)
     frames_hi = np.zeros(spec.num_worlds, int)  # host model of the frame cursor
     obs_abs = [[] for _ in range(spec.num_worlds)]
     wraps = ends = 0
-    for step in range(7 * spec.lane_capacity):
+    for step in range(7 * L):
         tr = stream.step()
         for w in range(spec.num_worlds):
             obs_abs[w].append(frames_hi[w])
@@ -57,13 +60,15 @@ def test_pointers_exhaustive_over_7x_capacity(max_len):
         ends += tr["dones"].sum()
         st = fns.insert(st, tr)
         t = step + 1
-        expected = [sum(1 for j in range(max(0, t - spec.lane_capacity), t)
+        expected = [sum(1 for j in range(max(0, t - L), t)
                         if obs_abs[w][j] >= hi[w] - spec.frame_capacity) for w in range(spec.num_worlds)]
-        if step % 3 == 0 or step > 6 * spec.lane_capacity:
+        if step % 3 == 0 or step > 6 * L:
             wraps += _check_all_valid(spec, jax.device_get(st), expected)
     assert ends > 5 and wraps > 0  # episode ends and the ring's wrap (obs at slot F-1, next at 0) covered
     if max_len == 40:  # long episodes: the lanes are full
         assert int(size(spec, st)) == spec.capacity
+    if run_capacity is not None:  # nothing was written past the run's ring
+        assert not np.any(np.asarray(st.state)[:, L:]) and not np.any(np.asarray(st.valid)[:, L:])
 
 
 @pytest.mark.parametrize("frame", ["relative", "base"])
@@ -122,6 +127,13 @@ def test_bytes_per_transition_independent_of_K_and_matches_allocation():
 
 def test_capacity_units_and_validation():
     lay, c27 = LAYOUT, SymmetryConfig(K=27, width=0.3)
+    assert real_capacity(3_600_000, "virtual", 27) == 4938 and real_capacity(4938, "real", 27) == 4938
+    assert real_capacity(8, "virtual", 2) == 2 and real_capacity(7, "virtual", 1) == 7
+    for args, match in [((100, "virtual", 27), "K\\^2=729"), ((10, "rows", 3), "capacity_unit='rows'"),
+                        ((0, "real", 3), "capacity=0"), ((10, "real", 0), "K=0")]:
+        with pytest.raises(ValueError, match=match) as e:
+            real_capacity(*args)
+        assert "\n" not in str(e.value)
     assert ReplaySpec.create(lay, c27, 1, 3_600_000, SHAPES, 6, "virtual").capacity == 4938
     s = ReplaySpec.create(lay, c27, 8, 4938 * 729, SHAPES, 6, "virtual")
     assert s.capacity == 4944 and s.lane_capacity == 618  # rounded up to a multiple of N

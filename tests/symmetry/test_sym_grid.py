@@ -1,9 +1,19 @@
-"""Grid formula, identity/odd/even properties and SymmetryConfig validation."""
+"""Grid formula (NumPy reference and the traced one), identity/odd/even properties, config validation."""
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from symmgrid_mjx.symmetry import SymmetryConfig, grid_offsets, grid_translations, identity_copy_index
+from symmgrid_mjx.symmetry import (
+    GridParams,
+    SymmetryConfig,
+    copy_translation,
+    grid_offsets,
+    grid_params,
+    grid_translations,
+    identity_copy_index,
+)
 
 
 def test_paper_grid_k27_w030():
@@ -69,3 +79,26 @@ def test_config_hashable_and_defaults():
     assert a.pitch == pytest.approx(0.30 / 27)
     with pytest.raises(ValueError, match="K=0"):
         grid_offsets(0, 0.3)
+
+
+def test_traced_grid_matches_the_numpy_reference_in_one_compile():
+    traces = []
+
+    def fn(grid, k):
+        traces.append(1)
+        return copy_translation(grid, k)
+
+    jfn = jax.jit(fn)
+    kmax = 27 * 27
+    for K, W in ((1, 0.3), (2, 0.2), (3, 0.1), (4, 0.175), (9, 0.15), (26, 0.3), (27, 0.3)):
+        t = np.asarray(jfn(GridParams(jnp.int32(K), jnp.float32(W)), jnp.arange(kmax) % (K * K)), np.float64)
+        ref = grid_translations(K, W)[np.arange(kmax) % (K * K)]
+        np.testing.assert_allclose(t, ref, rtol=4e-7, atol=0)  # float32 rounding of W and the division
+        assert np.array_equal(t == 0.0, ref == 0.0)  # the centre of an odd grid is exactly 0.0
+    assert len(traces) == 1
+    g = grid_params(SymmetryConfig(K=9, width=0.15))
+    assert (g.K.dtype, g.width.dtype, int(g.K), float(g.width)) == (jnp.int32, jnp.float32, 9, np.float32(0.15))
+    # K, width and k broadcast together: one row per grid
+    both = copy_translation(GridParams(jnp.array([[1], [3]], jnp.int32), jnp.array([[0.3], [0.1]])), jnp.zeros(5))
+    np.testing.assert_allclose(both[0], 0.0, atol=0)
+    np.testing.assert_allclose(both[1], np.broadcast_to(grid_translations(3, 0.1)[0], (5, 2)), rtol=4e-7)

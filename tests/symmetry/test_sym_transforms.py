@@ -1,4 +1,5 @@
-"""Transition transforms against SERL's own pose math, box policies, K = 1, plain/jit/vmap."""
+"""Transition transforms against SERL's own pose math, box policies, K = 1, plain/jit/vmap, and the grid
+(K, width) as per-run data: one compiled program for a vmapped batch of grids."""
 
 import jax
 import jax.numpy as jnp
@@ -9,6 +10,7 @@ from scipy.spatial.transform import Rotation as R
 
 from symmgrid_mjx.robot import serl
 from symmgrid_mjx.symmetry import (
+    GridParams,
     PositionEntry,
     SymmetryConfig,
     TransitionLayout,
@@ -17,6 +19,7 @@ from symmgrid_mjx.symmetry import (
     draw_copies,
     grid_translations,
     inverse_shift_homographies,
+    precompute_inverse_homographies,
     project,
     warp_images,
 )
@@ -134,8 +137,8 @@ def _box_cfg(mode, frame="relative"):
     return SymmetryConfig(K=9, width=0.3, frame=frame, out_of_box=mode, box_low=lo, box_high=hi)
 
 
-def _brute_in_box(cfg, tcp7, nxt7, reset7, k):
-    t = np.c_[grid_translations(cfg.K, cfg.width)[k], np.zeros(len(k))]
+def _brute_in_box(cfg, tcp7, nxt7, reset7, k, K=None, W=None):
+    t = np.c_[grid_translations(K or cfg.K, W or cfg.width)[k], np.zeros(len(k))]
     rot = R.from_quat(reset7[:, 3:]).as_matrix()
     d = np.einsum("bij,bj->bi", rot, t) if cfg.frame == "relative" else t
     lo, hi = np.array(cfg.box_low), np.array(cfg.box_high)
@@ -232,3 +235,135 @@ def test_layout_from_task_and_hashable():
     with pytest.raises(ValueError, match="front"):
         TransitionLayout.from_task(serl.OBJECT_RELOCATION)
     assert TransitionLayout.from_task(serl.PEG_INSERT).exo_keys == ()
+
+
+def _grid(K, W):
+    return GridParams(jnp.asarray(K, jnp.int32), jnp.asarray(W, jnp.float32))
+
+
+@pytest.mark.parametrize("frame", ["relative", "base"])
+def test_grid_as_data_gives_the_compile_time_copies(frame):
+    """Every copy k of (K, W) passed as data equals grid_translations(K, W)[k], under a config whose
+    own K and width differ, and equals what the config (K, W) itself gives."""
+    rng = np.random.default_rng(7)
+    layout = _layout()
+    st, nst, reset7, *_ = _episode_states(rng, 1)
+    fn = jax.jit(lambda g, o, n, r, k: apply_copy(SymmetryConfig(K=27, width=0.3, frame=frame), layout, o, n, r,
+                                                  k, g))
+    for K, W in ((1, 0.3), (2, 0.05), (3, 0.1), (9, 0.175), (27, 0.3)):
+        k = jnp.arange(K * K)
+        zero, nxt, reset = np.zeros((K * K, 19), np.float32), np.repeat(nst, K * K, 0), np.repeat(reset7, K * K, 0)
+        o, n = fn(_grid(K, W), {"state": zero}, {"state": nxt}, reset, k)  # tcp at 0: its translation
+        t = grid_translations(K, W)
+        rot = R.from_quat(reset7[0, 3:]).as_matrix()
+        d_rel = np.c_[t, np.zeros(K * K)] if frame == "relative" else np.c_[t, np.zeros(K * K)] @ rot
+        np.testing.assert_allclose(o["state"][:, 4:7], d_rel, rtol=4e-7, atol=1e-8)
+        np.testing.assert_allclose(n["state"][:, 4:7] - nxt[:, 4:7], d_rel, atol=1e-7)
+        if frame == "relative":  # offsets 0.0 exactly where the grid has them
+            assert np.array_equal(o["state"][:, 4:6] == 0.0, t == 0.0)
+        static = apply_copy(SymmetryConfig(K=K, width=W, frame=frame), layout, {"state": zero}, {"state": nxt},
+                            reset, k)
+        # eager vs jitted float32 arithmetic: an ulp of the offsets (~0.15 m) apart at most
+        np.testing.assert_allclose(o["state"], static[0]["state"], rtol=2e-7, atol=3e-8)
+
+
+def test_one_program_for_a_vmapped_batch_of_grids():
+    """K in 1, 3, 9, 27 x two widths in one jitted vmap: traced once (also for a second batch of grids),
+    each row translated and warped by its own grid, K = 1 rows bit-exact (float images too)."""
+    rng = np.random.default_rng(8)
+    cfg, layout, b = SymmetryConfig(K=27, width=0.3, frame="relative"), _layout(), 32
+    traces = []
+
+    def run(grid, key, st, nst, reset, img, fimg):
+        traces.append(1)
+        k, valid = draw_copies(cfg, layout, key, st, nst, reset, grid)
+        o, n = apply_copy(cfg, layout, {"state": st, "front": img, "wrist_1": fimg},
+                          {"state": nst, "front": img, "wrist_1": fimg}, reset, k, grid)
+        return k, valid, o, n
+
+    jrun = jax.jit(jax.vmap(run))
+    grids = [(K, W) for K in (1, 3, 9, 27) for W in (0.1, 0.3)]
+    r = len(grids)
+    data = [_episode_states(rng, b) for _ in range(r)]
+    st, nst, reset7 = (np.stack([d[i] for d in data]) for i in range(3))
+    img = rng.integers(0, 256, (r, b, 20, 20, 3), dtype=np.uint8)
+    fimg = rng.normal(size=(r, b, 4, 4, 3)).astype(np.float32)
+    for batch in (grids, grids[::-1]):
+        g = GridParams(jnp.array([K for K, _ in batch], jnp.int32), jnp.array([W for _, W in batch], jnp.float32))
+        k, valid, o, n = jax.device_get(jrun(g, jax.random.split(jax.random.key(len(traces)), r), st, nst, reset7,
+                                             img, fimg))
+        for i, (K, W) in enumerate(batch):
+            assert np.all((0 <= k[i]) & (k[i] < K * K)) and np.all(valid[i] == 1.0)
+            t = grid_translations(K, W)[k[i]]
+            np.testing.assert_allclose(o["state"][i, :, 4:6] - st[i, :, 4:6], t, atol=2e-7)
+            np.testing.assert_allclose(n["state"][i, :, 4:6] - nst[i, :, 4:6], t, atol=2e-7)
+            np.testing.assert_array_equal(o["wrist_1"][i].view(np.uint32), fimg[i].view(np.uint32))  # ego
+            d = np.einsum("bij,bj->bi", R.from_quat(reset7[i, :, 3:]).as_matrix(), np.c_[t, np.zeros(b)])
+            ref = warp_images(jnp.asarray(img[i]), inverse_shift_homographies(M, d[:, :2]))
+            assert np.abs(o["front"][i].astype(int) - np.asarray(ref, int)).max() <= 1
+            assert np.array_equal(o["front"][i], n["front"][i])
+            if K == 1:  # the untranslated copy: state and images bit for bit
+                np.testing.assert_array_equal(o["state"][i].view(np.uint32), st[i].view(np.uint32))
+                np.testing.assert_array_equal(o["front"][i], img[i])
+            else:
+                assert len(np.unique(k[i])) > 1 and not np.array_equal(o["front"][i], img[i])
+    assert len(traces) == 1
+
+
+@pytest.mark.parametrize("mode", ["keep", "mask"])
+def test_data_k_draws_exactly_the_first_k2_indices_uniformly(mode):
+    box = {} if mode == "keep" else {"box_low": (-10.0, -10.0), "box_high": (10.0, 10.0)}
+    cfg = SymmetryConfig(K=9, width=0.3, out_of_box=mode, **box)
+    n = 20000
+    st = np.zeros((n, 19), np.float32)
+    reset = np.tile(np.array([0.5, 0, 0.2, 0, 0, 0, 1], np.float32), (n, 1))
+    draw = jax.jit(lambda g, key: draw_copies(cfg, _layout(), key, st, st, reset, g))
+    for K in (1, 2, 3, 5, 12):  # data K may exceed the config's K outside "resample"
+        k, valid = (np.asarray(x) for x in draw(_grid(K, 0.3), jax.random.key(K)))
+        assert set(np.unique(k)) == set(range(K * K))
+        assert np.all(valid == 1.0)
+        if K > 1:
+            assert stats.chisquare(np.bincount(k, minlength=K * K)).pvalue > 1e-3
+
+
+def test_resample_with_a_smaller_data_k_stays_in_its_grid():
+    rng = np.random.default_rng(9)
+    cfg = _box_cfg("resample")  # config K = 9: 81 candidates
+    st, nst, reset7, tcp7, nxt7, _ = _episode_states(rng, 1)
+    n = 4000
+    rep = lambda a: np.repeat(a, n, 0)  # noqa: E731
+    draw = jax.jit(lambda g, key, *a: draw_copies(cfg, _layout(), key, *a, grid=g))
+    seen_partial = False
+    for K, W in ((3, 0.3), (5, 0.2), (7, 0.3), (9, 0.3)):
+        k, valid = (np.asarray(x) for x in draw(_grid(K, W), jax.random.key(K), rep(st), rep(nst), rep(reset7)))
+        ok = _brute_in_box(cfg, np.repeat(tcp7, K * K, 0), np.repeat(nxt7, K * K, 0), np.repeat(reset7, K * K, 0),
+                           np.arange(K * K), K, W)
+        assert k.max() < K * K
+        if ok.any():
+            assert set(np.unique(k)) == set(np.nonzero(ok)[0]) and np.all(valid == 1.0)
+            seen_partial |= 0 < ok.sum() < K * K
+        else:
+            assert np.all(k == -1) and np.all(valid == 0.0)
+    assert seen_partial
+    # a box holding every copy: all K^2 indices of the data grid drawn, none beyond
+    wide = SymmetryConfig(K=9, width=0.3, out_of_box="resample", box_low=(-10.0, -10.0), box_high=(10.0, 10.0))
+    k, _ = draw_copies(wide, _layout(), jax.random.key(0), rep(st), rep(nst), rep(reset7), _grid(4, 0.3))
+    assert set(np.unique(np.asarray(k))) == set(range(16))
+
+
+def test_base_frame_warp_matches_the_precomputed_table():
+    """frame="base" builds H^-1 per sample; the old fixed table of precompute_inverse_homographies (float64
+    on the host) gives the same images, within a grey level where float32 rounding lands on a pixel edge."""
+    rng = np.random.default_rng(10)
+    st, nst, reset7, *_ = _episode_states(rng, 200)
+    img = rng.integers(0, 256, (200, 24, 24, 3), dtype=np.uint8)
+    nimg = rng.integers(0, 256, (200, 24, 24, 3), dtype=np.uint8)
+    for K, W, cfg_k in ((5, 0.2, 5), (27, 0.3, 27), (5, 0.2, 27)):
+        cfg = SymmetryConfig(K=cfg_k, width=0.3 if cfg_k == 27 else W, frame="base")
+        k = jnp.asarray(rng.integers(0, K * K, 200))
+        table = precompute_inverse_homographies(M, grid_translations(K, W))[np.asarray(k)]
+        fn = jax.jit(apply_copy, static_argnums=(0, 1))
+        o, n = fn(cfg, _layout(), {"state": st, "front": img}, {"state": nst, "front": nimg}, reset7, k, _grid(K, W))
+        for out, src in ((o, img), (n, nimg)):
+            diff = np.abs(np.asarray(out["front"], int) - np.asarray(warp_images(jnp.asarray(src), table), int))
+            assert diff.max() <= 1 and (diff > 0).mean() < 1e-3

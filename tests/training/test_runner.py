@@ -114,8 +114,8 @@ def test_resume_continues_counters_rng_and_running_success(tiny_run, tmp_path):
     rows = _rows(resumed_dir)  # every line parses: the torn one was dropped
     assert rows[-1]["env_steps"] == cfg.run.env_steps + 16
     # The episode counter continues, and the running success starts from the saved window, not from zero.
-    before = [r for r in rows if "episodes" in r and r["env_steps"] <= cfg.run.env_steps][-1]
-    after = [r for r in rows if "episodes" in r and r["env_steps"] > cfg.run.env_steps][0]
+    before = [r for r in rows if "train_success" in r and r["env_steps"] <= cfg.run.env_steps][-1]
+    after = [r for r in rows if "train_success" in r and r["env_steps"] > cfg.run.env_steps][0]
     new = after["episodes"] - before["episodes"]
     assert new >= 0 and before["episodes"] > 0
     # a window of n values moves by at most new/n; restarted from empty it would be the mean of `new` alone
@@ -146,7 +146,7 @@ def test_seeds_vmapped_together_equal_seeds_run_alone(tiny_run, multi_seed_train
 
     def drive(trainer, seeds):  # `alone` reuses the run's precompiled programs (a plain jit call would recompile)
         ts = trainer.initial_state(seeds)
-        ts = ts.replace(demo=jax.vmap(lambda d: replay.insert(trainer.setup.demo_spec, d, one))(ts.demo))
+        ts = ts.replace(demo=replay.insert(trainer.setup.demo_spec, ts.demo, one))
         ts, _ = trainer.step(ts, False)
         ts, _ = trainer.step(ts, True)
         return ts

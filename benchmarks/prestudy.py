@@ -1,0 +1,66 @@
+"""The K x width pre-study as a benchmark: run `python -m symmgrid_mjx study` (or resume it), then record it.
+
+  python benchmarks/prestudy.py --study-dir runs/prestudy_peg -- --K 1,3,9,27 --width 0.1,0.175,0.3 --seeds 5
+  python benchmarks/prestudy.py --study-dir runs/prestudy_peg --resume     # a study cut short: go on
+Writes benchmarks/results/prestudy_<task>_<device-tag>.json: device, regime, runs, env_steps, wallclock_s
+(compile included, summed over resumed sessions), per (K, W) the per-seed nAUC (both forms), the summary
+rows and the comparison with the paper; the study directory keeps the curves, heatmap and table.
+The study command's `command` field is what reproduces the figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from _common import write_result  # noqa: E402
+
+
+def record(study_dir: Path, tag: str, study_argv: list[str]) -> Path:
+    res = json.loads((study_dir / "results.json").read_text())
+    grid = [{"K": r["K"], "width": r["width"], "nauc": [p["nauc_standard"] for p in r["per_seed"]],
+             "nauc_paper_form": [p["nauc_paper"] for p in r["per_seed"]],
+             **{k: v for k, v in r.items() if k != "per_seed"}} for r in res["grid"]]
+    out = ROOT / "benchmarks" / "results" / f"prestudy_{res['task']}_{tag}.json"
+    write_result(out, "prestudy", {
+        "study_command": "python -m symmgrid_mjx study " + shlex.join(study_argv), "task": res["task"],
+        "regime": res["regime"], "runs": res["runs"], "runs_planned": res["runs_planned"],
+        "env_steps": res["env_steps"], "wallclock_s": res["wallclock_s"], "programs": res["programs"],
+        "grid": grid, "paper": res["paper"], "study": res["study"], "curves": res["curves"],
+        "train_config": res["train_config"],
+        "notes": "nauc: the standard form (area / span, per seed, over env steps); nauc_paper_form: the authors' "
+                 "script (seed-mean curve over learner steps / (x_end * max y)); K = 1 is trained once per seed "
+                 "and is every width's baseline"})
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    ours, study_argv = (argv[: argv.index("--")], argv[argv.index("--") + 1:]) if "--" in argv else (argv, [])
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--study-dir", required=True)
+    p.add_argument("--resume", action="store_true", help="continue the study in --study-dir")
+    p.add_argument("--device-tag", default=None, help="suffix of the JSON name (default: cpu, h100, h200, ...)")
+    a = p.parse_args(ours)
+    from symmgrid_mjx import cli
+
+    full = (["study", "--resume", a.study_dir] if a.resume else ["study", "--study-dir", a.study_dir, *study_argv])
+    rc = cli.main(full)
+    if rc:
+        return rc
+    from learner_throughput import device_tag
+
+    # A resumed study is recorded by its directory; its config (the `study` and `train_config` fields) says the rest.
+    print(record(Path(a.study_dir), a.device_tag or device_tag(), study_argv or ["--resume", a.study_dir]), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

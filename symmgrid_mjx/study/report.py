@@ -1,0 +1,83 @@
+"""A finished study's results, from its programs' metrics: table, JSON, CSV, heatmap and curves.
+
+`write_results(study_dir)` reads every program's `metrics.jsonl` (evaluation rows), rebuilds each run's
+curve, summarises it with `study.analysis` and writes `results.json`, `results.csv`, `table.md`,
+`heatmap.png` and `curves.png` atomically into the study directory. Host-side NumPy; nothing is jitted.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from symmgrid_mjx.fileio import atomic_write
+from symmgrid_mjx.study import analysis, plots
+from symmgrid_mjx.study.grid import StudyConfig
+from symmgrid_mjx.training.config import TrainConfig
+
+
+def load_curves(study_dir: str | Path) -> list[analysis.RunCurve]:
+    """Each finished run's evaluation curve (padding rows of the last program dropped)."""
+    study_dir = Path(study_dir)
+    d = json.loads((study_dir / "study.json").read_text())
+    ratio = TrainConfig.from_dict(d["train"]).agent.critic_actor_ratio
+    out = []
+    for pdir in sorted((study_dir / "programs").glob("p*")):
+        done = pdir / "done.json"
+        if not done.is_file():
+            continue
+        meta = json.loads(done.read_text())
+        rows = [json.loads(x) for x in (pdir / "metrics.jsonl").read_text().splitlines() if x.strip()]
+        ev = [r for r in rows if "eval_success" in r]
+        for i, (k, w, sd) in enumerate(meta["runs"][: meta["real_runs"]]):
+            mine = sorted((r for r in ev if r.get("run") == i), key=lambda r: r["env_steps"])
+            out.append(analysis.RunCurve(
+                K=int(k), width=float(w), seed=int(sd),
+                env_steps=np.array([r["env_steps"] for r in mine], np.float64),
+                learner_steps=np.array([r["updates"] / ratio for r in mine], np.float64),
+                success=np.array([r["eval_success"] for r in mine], np.float64),
+                episodes=np.array([r["episodes"] for r in mine], np.float64)))
+    return out
+
+
+def with_baselines(curves: list[analysis.RunCurve], widths: tuple[float, ...]) -> list[analysis.RunCurve]:
+    """K = 1 runs (trained once per seed: W changes nothing without copies) listed under every width."""
+    out = [c for c in curves if c.K != 1]
+    for c in (c for c in curves if c.K == 1):
+        out += [dataclasses.replace(c, width=w) for w in widths]
+    return out
+
+
+def write_results(study_dir: str | Path) -> dict[str, Any]:
+    """Summarise the study's finished runs into its directory; returns the results dict (also results.json)."""
+    study_dir = Path(study_dir)
+    d = json.loads((study_dir / "study.json").read_text())
+    study = StudyConfig.from_dict(d["study"])
+    cfg = TrainConfig.from_dict(d["train"])
+    curves = load_curves(study_dir)
+    rows = analysis.summarize(with_baselines(curves, study.width), threshold=study.threshold) if curves else []
+    try:
+        paper = analysis.paper_comparison(rows, study.task)
+    except ValueError as e:  # a grid without the paper's (K, W) or K = 1, or a task the paper did not run
+        paper = {"unavailable": str(e)}
+    result = {
+        "task": study.task, "regime": study.regime, "study": study.to_dict(), "runs": len(curves),
+        "runs_planned": len(study.runs()), "env_steps": cfg.run.env_steps, "wallclock_s": float(d["wall_s"]),
+        "programs": d.get("programs", {}), "grid": rows,
+        "curves": [{"K": c.K, "width": c.width, "seed": c.seed, "env_steps": c.env_steps.tolist(),
+                    "learner_steps": c.learner_steps.tolist(), "success": c.success.tolist(),
+                    "episodes": c.episodes.tolist()} for c in curves],
+        "paper": paper, "train_config": d["train"], "study_dir": str(study_dir),
+    }
+    analysis.write_table(rows, study_dir / "results.csv", study_dir / "grid.json")
+    atomic_write(study_dir / "table.md", lambda tmp: Path(tmp).write_text(analysis.format_table(rows) + "\n"))
+    result = analysis.jsonable(result)
+    atomic_write(study_dir / "results.json", lambda tmp: Path(tmp).write_text(json.dumps(result, indent=1)))
+    if curves:
+        plots.heatmap(rows, study_dir / "heatmap.png")
+        plots.curves(with_baselines(curves, study.width), study_dir / "curves.png")
+    return result

@@ -1,0 +1,163 @@
+"""Running a pre-study: the grid's programs one after another through `training.runner.run`, resumably.
+
+A study directory holds `study.json` (the `StudyConfig`, the training config every program shares and the
+accumulated wall-clock), `demos.npz` (collected once, shared by every program), `programs/pNNN/` (one
+ordinary run directory per program: config.json, metrics.jsonl, the final checkpoint) and, once a program
+has finished, its `done.json`. A killed study resumes with `--resume DIR`: finished programs are kept, an
+unfinished one restarts from scratch (each run is seeded, so it comes out as it would have). Every program
+reuses the first one's compiled `Trainer` (K, W and seed are data). When all are done, `results.json`,
+`results.csv`, `table.md`, `heatmap.png` and `curves.png` are written from the programs' metrics.
+Host-side; the jitted programs are `training.programs`'.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import time
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+from symmgrid_mjx.fileio import atomic_write
+from symmgrid_mjx.study.grid import REGIMES, StudyConfig
+from symmgrid_mjx.training import logs, runner
+from symmgrid_mjx.training import programs as programs_mod
+from symmgrid_mjx.training.config import TrainConfig, resolve_profile
+
+STUDY_FILE = "study.json"
+
+
+def train_config(study: StudyConfig, overrides: Mapping[str, Any], platform: str) -> TrainConfig:
+    """The training config every program of `study` shares: defaults <- the device profile <- the regime <-
+    `overrides` (dotted paths, the user's flags) <- the task and the grid's bounds (symmetry.K = largest K)."""
+    fixed = {"env.task": study.task, "symmetry.K": max(study.K), "symmetry.width": max(study.width),
+             "run.seed": study.seed}
+    clash = sorted(set(overrides) & set(fixed))
+    if clash:
+        raise ValueError(f"{clash[0]} is invalid in a study; allowed: --task, --K, --width, --seed of the study")
+    return resolve_profile({**REGIMES[study.regime], **overrides, **fixed}, platform)
+
+
+def program_config(base: TrainConfig, study: StudyConfig, study_dir: Path, i: int) -> TrainConfig:
+    return base.with_overrides({"run.runs": study.programs()[i], "run.run_dir": str(_program_dir(study_dir, i))})
+
+
+class GridProgress:
+    """The `progress_fn` of every program: its metrics.jsonl (via `training.logs.MetricsLog`) and one progress
+    bar over the env steps of the whole grid."""
+
+    def __init__(self, total: int, done: int, log: Callable[[str], None] = print, progress: bool = True) -> None:
+        from tqdm.auto import tqdm
+
+        self.bar = tqdm(total=total, initial=done, desc="study env steps", unit="step", disable=not progress)
+        self.log = log
+        self.metrics: logs.MetricsLog | None = None
+        self.runs = 0
+        self._steps = 0
+
+    def start(self, run_dir: Path, runs: int) -> None:
+        self.run_dir, self.runs, self._steps = run_dir, runs, 0
+
+    def __call__(self, p: logs.Progress) -> None:
+        if p.kind == "startup":
+            self.log("startup: " + ", ".join(f"{k} {v:.1f}" for k, v in p.info.items()))
+            return
+        if self.metrics is None:  # opened at the first row: the runner refuses a directory that holds metrics
+            self.metrics = logs.MetricsLog(self.run_dir)
+        for row in p.rows[: self.runs]:  # padding rows are not written
+            self.metrics.write(row)
+        if p.kind == "train":
+            self.bar.update(max(p.env_steps - self._steps, 0) * self.runs)
+            self._steps = p.env_steps
+            return
+        self.metrics.flush()
+        sr = [r["eval_success"] for r in p.rows[: self.runs]]
+        self.bar.set_postfix(eval=f"{sum(sr) / len(sr):.2f}")
+        self.log(f"{self.run_dir.name} eval @ {p.env_steps} env steps, {p.rows[0]['wall_s']:.0f} s: mean success "
+                 f"{sum(sr) / len(sr):.2f} over {len(sr)} runs")
+
+    def finish_program(self) -> None:
+        if self.metrics is not None:
+            self.metrics.close()
+            self.metrics = None
+
+    def close(self) -> None:
+        self.finish_program()
+        self.bar.close()
+
+
+def _write_json(path: Path, obj: Any) -> None:
+    atomic_write(path, lambda tmp: Path(tmp).write_text(json.dumps(obj, indent=2, sort_keys=True)))
+
+
+def load_study(study_dir: str | Path) -> tuple[StudyConfig, TrainConfig, dict[str, Any]]:
+    path = Path(study_dir) / STUDY_FILE
+    if not path.is_file():
+        raise ValueError(f"--resume {str(study_dir)!r} is invalid; allowed: a study directory (one with {STUDY_FILE})")
+    d = json.loads(path.read_text())
+    return StudyConfig.from_dict(d["study"]), TrainConfig.from_dict(d["train"]), d
+
+
+def run_study(study: StudyConfig, base: TrainConfig, study_dir: str | Path, *, resume: bool = False,
+              log: Callable[[str], None] = print, progress: bool = True) -> dict[str, Any]:
+    """Train every program of `study` (skipping finished ones when resuming) and write the results."""
+    from symmgrid_mjx.study import report
+
+    study_dir = Path(study_dir)
+    state_path = study_dir / STUDY_FILE
+    if not resume and state_path.exists():
+        raise ValueError(f"--study-dir {str(study_dir)!r} is invalid: it already holds a study; allowed: a new "
+                         f"directory, or --resume {str(study_dir)!r} to continue it")
+    study_dir.mkdir(parents=True, exist_ok=True)
+    state = json.loads(state_path.read_text()) if resume else {
+        "study": study.to_dict(), "train": base.to_dict(), "wall_s": 0.0, "programs": {}}
+    _write_json(state_path, state)
+    programs = study.programs()
+    steps_per_run = base.max_transitions()
+    done_runs = sum(study.real_runs(i) for i in range(len(programs)) if _done(study_dir, i))
+    bar = GridProgress(len(study.runs()) * steps_per_run, done_runs * steps_per_run, log, progress)
+    trainer = None
+    t0, wall0 = time.perf_counter(), float(state["wall_s"])
+    log(f"study: {len(study.runs())} runs ({len(study.K)} K x {len(study.width)} W x {study.seeds} seeds) in "
+        f"{len(programs)} program(s) of {len(programs[0])}, regime {study.regime}, {base.run.env_steps} env steps "
+        f"each; {study_dir}")
+    try:
+        for i in range(len(programs)):
+            pdir = _program_dir(study_dir, i)
+            if _done(study_dir, i):
+                continue
+            if pdir.exists():  # unfinished: restart it
+                shutil.rmtree(pdir)
+            pdir.mkdir(parents=True)
+            if (study_dir / "demos.npz").is_file():
+                shutil.copyfile(study_dir / "demos.npz", pdir / "demos.npz")
+            cfg = program_config(base, study, study_dir, i)
+            bar.start(pdir, study.real_runs(i))
+            tp = time.perf_counter()
+            if trainer is None:  # one compile for every program
+                trainer = programs_mod.Trainer(programs_mod.make_setup(cfg))
+            summary = runner.run(cfg, progress_fn=bar, trainer=trainer)
+            bar.finish_program()
+            if not (study_dir / "demos.npz").is_file() and (pdir / "demos.npz").is_file():
+                shutil.copyfile(pdir / "demos.npz", study_dir / "demos.npz")
+            _write_json(pdir / "done.json", {"wall_s": time.perf_counter() - tp, "runs": programs[i],
+                                             "real_runs": study.real_runs(i),
+                                             "startup": summary.get("startup", {})})
+            state["wall_s"] = wall0 + time.perf_counter() - t0
+            state["programs"][f"p{i:03d}"] = {"wall_s": time.perf_counter() - tp}
+            state["trace_counts"] = dict(trainer.trace_counts)  # of this process's one Trainer
+            _write_json(state_path, state)
+    finally:
+        bar.close()
+    state["wall_s"] = wall0 + time.perf_counter() - t0
+    _write_json(state_path, state)
+    return report.write_results(study_dir)
+
+
+def _program_dir(study_dir: Path, i: int) -> Path:
+    return study_dir / "programs" / f"p{i:03d}"
+
+
+def _done(study_dir: Path, i: int) -> bool:
+    return (_program_dir(study_dir, i) / "done.json").is_file()
