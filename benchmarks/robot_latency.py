@@ -44,7 +44,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--device", default="cpu", help="tag of the result file (robot_latency_<device>.json)")
     ap.add_argument("--out-dir", default=str(Path(__file__).resolve().parent / "results"))
     args = ap.parse_args(argv)
-    server = FakeRobotProcess()  # JAX on the CPU; its stderr is dropped at the end
+    server = FakeRobotProcess(env={"SYMMGRID_ROBOT_TOKEN": ""})  # no token; JAX on the CPU; stderr dropped at the end
     try:
         client = FrankaClient(server.url, timeout=2.0)
         times: dict[str, list[float]] = {"getstate": [], "pose": [], "getimage": [], "total": []}

@@ -1,8 +1,8 @@
 """A simulated FR3 behind SERL's franka_server HTTP API (spec/SERL_INTERFACE.md §1), for tests and demos.
 
 `sim` owns the simulation (`FakeRobot`: CPU MuJoCo in real time with the jitted JAX impedance
-controller, watchdog, cameras), `server` the HTTP front end (`serve`, `FakeRobotServer`: routes,
-counters, fault injection), `cli` the command (`main(argv)`: `python -m symmgrid_mjx fake-robot`), and
+controller, cameras), `server` the HTTP front end (`serve`, `FakeRobotServer`: routes, counters, request
+log, fault injection), `cli` the command (`main(argv)`: `python -m symmgrid_mjx fake-robot`), and
 `process` a child-process launcher (`FakeRobotProcess`). Importing this package loads neither MuJoCo
 nor JAX: the simulator's names load on first use, so `main` can choose the GL backend first.
 """

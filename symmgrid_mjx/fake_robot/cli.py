@@ -1,7 +1,10 @@
 """`main(argv)`: the `fake-robot` command, a simulated FR3 behind SERL's franka_server HTTP API.
 
     python -m symmgrid_mjx fake-robot --task peg_insert [--host 127.0.0.1] [--port 5000]
-        [--token T] [--image-size 128] [--watchdog-s 0.5] [--debug]
+        [--token T] [--image-size 128] [--debug]
+
+The token may instead come from the environment variable SYMMGRID_ROBOT_TOKEN (not visible in `ps`);
+`--token` wins, and an empty value means no token.
 
 Checks the arguments first (a bad one: one line, exit 2), then picks the headless GL backend for the
 cameras (`MUJOCO_GL`: EGL on GPU hosts, else OSMesa, unless set; it must precede the first
@@ -18,7 +21,7 @@ import sys
 from typing import Any
 
 from symmgrid_mjx.argparsing import OneLineParser, exit_code
-from symmgrid_mjx.hardware.client import TOKEN_HEADER
+from symmgrid_mjx.hardware.client import TOKEN_ENV, TOKEN_HEADER
 
 
 def _default_gl_backend() -> None:
@@ -40,19 +43,20 @@ def _main(argv: list[str] | None) -> int:
     ap.add_argument("--task", default="peg_insert", help="a simulated task of envs.registry")
     ap.add_argument("--host", default="127.0.0.1", help="bind address (default loopback only)")
     ap.add_argument("--port", type=int, default=5000, help="TCP port (0: pick a free one)")
-    ap.add_argument("--token", default=None, help=f"require this {TOKEN_HEADER} header")
+    ap.add_argument("--token", default=None,
+                    help=f"require this {TOKEN_HEADER} header (default: ${TOKEN_ENV} if set and non-empty)")
     ap.add_argument("--image-size", type=int, default=128, help="default /getimage size (square)")
-    ap.add_argument("--watchdog-s", type=float, default=0.5, help="hold the pose after this /pose gap")
     ap.add_argument("--debug", action="store_true", help="enable /debug_fault (fault injection, tests)")
     args = ap.parse_args(argv)
     if not 0 <= args.port <= 65535:
         ap.error(f"--port {args.port} invalid; allowed: 0..65535")
     if not 8 <= args.image_size <= 480:
         ap.error(f"--image-size {args.image_size} invalid; allowed: 8..480")
-    if not 0.05 <= args.watchdog_s <= 60:
-        ap.error(f"--watchdog-s {args.watchdog_s} invalid; allowed: 0.05..60")
-    if args.token is not None and not args.token.isprintable():
-        ap.error("--token must be printable")
+    token_src = "--token"
+    if args.token is None:
+        args.token, token_src = os.environ.get(TOKEN_ENV) or None, f"${TOKEN_ENV}"
+    if args.token is not None and (not args.token.isprintable() or not args.token.strip()):
+        ap.error(f"{token_src} must be printable and not blank")
 
     _default_gl_backend()
     from symmgrid_mjx.envs import registry
@@ -66,7 +70,7 @@ def _main(argv: list[str] | None) -> int:
     from symmgrid_mjx.fake_robot.sim import FakeRobot
 
     try:
-        robot = FakeRobot(args.task, image_size=args.image_size, watchdog_s=args.watchdog_s)
+        robot = FakeRobot(args.task, image_size=args.image_size)
     except (OSError, ValueError) as e:  # e.g. a scene file missing from the assets
         print(f"fake-robot: error: cannot build the {args.task} simulation: {str(e).splitlines()[0]}",
               file=sys.stderr)

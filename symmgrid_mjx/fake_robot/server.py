@@ -8,7 +8,10 @@ quaternion -> Euler conversion.
 
 Routes beyond SERL's: `/getimage` (body `{"camera": NAME, "width"?: W, "height"?: H}`, default the
 `--image-size` square; answer: PNG bytes, `Content-Type: image/png`, the RGB image as the simulated
-camera sees it), `/status` (JSON: watchdog, request counters, controller mode), and with `debug`
+camera sees it), `/status` (JSON: controller mode and target, request counters), `/request_log` (body
+`{"since"?: I}`; JSON `{"next": N, "entries": [{"i", "t", "route", "code", "body"}, ...]}`: every request
+but `/request_log` itself, oldest first, the last `LOG_LEN`; `t` is the server's `time.monotonic()`,
+`body` the parsed JSON body when it was at most `LOG_BODY_BYTES`, else null), and with `debug`
 `/debug_fault` (`{"route": R, "mode": "delay"|"nan"|"malformed"|"none", "seconds": S, "count": N}`:
 the next N requests to R are delayed by S seconds, get a NaN force (`/getstate`) or a truncated JSON
 answer; "none" clears R's fault).
@@ -18,13 +21,12 @@ from __future__ import annotations
 
 import hmac
 import json
-import math
 import socket
 import sys
 import threading
 import time
 import urllib.parse
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Callable
 from http import HTTPStatus
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
@@ -36,10 +38,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from symmgrid_mjx.fake_robot.sim import BadRequest, FakeRobot, finite_number
-from symmgrid_mjx.hardware.client import TOKEN_HEADER
+from symmgrid_mjx.hardware.client import TOKEN_HEADER, json_float, show_value
 from symmgrid_mjx.robot import fr3, serl
 
 MAX_BODY = 64 * 1024
+LOG_LEN, LOG_BODY_BYTES = 20000, 4096  # request log: entries kept, largest body kept in an entry
 LINGER_S, LINGER_BYTES = 0.5, 4 * MAX_BODY  # lingering close after the reply (see FakeRobotServer)
 DEBUG_MODES = ("delay", "nan", "malformed", "none")
 
@@ -78,10 +81,16 @@ def _routes(srv: FakeRobotServer, debug: bool) -> dict[str, Callable[[Any], Repl
         return _text("Moved")
 
     def move_gripper(b: Any) -> Reply:
-        v = b.get("gripper_pos") if isinstance(b, dict) else None
-        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or not 0 <= v <= 255:
-            raise BadRequest('body must be {"gripper_pos": 0..255} (0 open, 255 closed)')
-        robot.set_gripper(fr3.FINGER_MAX * (1.0 - float(v) / 255.0))
+        if not isinstance(b, dict) or "gripper_pos" not in b:
+            raise BadRequest('body must be {"gripper_pos": N} (0 open .. 255 closed; clipped to 0..255)')
+        v = b["gripper_pos"]
+        f = json_float(v)
+        if f is None:
+            raise BadRequest(f"gripper_pos={show_value(v)} is not a finite number; allowed: a number, "
+                             "clipped to 0..255 (0 open, 255 closed)")
+        pos = max(0, min(255, int(f)))  # franka_server.py: np.clip(int(gripper_pos["gripper_pos"]), 0, 255)
+        # Robotiq's convention (robotiq_gripper_server.py: rPR 0 open, 255 closed).
+        robot.set_gripper(fr3.FINGER_MAX * (1.0 - pos / 255.0))
         return _text("Moved Gripper")
 
     def simple(fn: Callable[[], Any], text: str) -> Callable[[Any], Reply]:
@@ -94,6 +103,12 @@ def _routes(srv: FakeRobotServer, debug: bool) -> dict[str, Callable[[Any], Repl
         robot.update_params(b)
         return _text("Updated compliance parameters")
 
+    def request_log(b: Any) -> Reply:
+        since = 0 if b is None else b.get("since", 0) if isinstance(b, dict) else b
+        if isinstance(since, bool) or not isinstance(since, int) or since < 0:
+            raise BadRequest(f"since={show_value(since)} invalid; allowed: an integer >= 0")
+        return _json(srv.log_since(since))
+
     def getimage(b: Any) -> Reply:
         if not isinstance(b, dict) or not isinstance(b.get("camera"), str):
             raise BadRequest(f'body must be {{"camera": NAME}}; cameras: {", ".join(robot.cameras)}')
@@ -104,7 +119,7 @@ def _routes(srv: FakeRobotServer, debug: bool) -> dict[str, Callable[[Any], Repl
         w, h = b.get("width", size), b.get("height", size)
         for v, hi, name in ((w, 640, "width"), (h, 480, "height")):
             if isinstance(v, bool) or not isinstance(v, int) or not 8 <= v <= hi:
-                raise BadRequest(f"{name} must be an integer in [8, {hi}]")
+                raise BadRequest(f"{name}={show_value(v)} invalid; allowed: an integer in [8, {hi}]")
         try:
             rgb = robot.render(cam, w, h)
         except (RuntimeError, TimeoutError) as e:
@@ -119,7 +134,8 @@ def _routes(srv: FakeRobotServer, debug: bool) -> dict[str, Callable[[Any], Repl
         count = b.get("count", 1)
         bad_count = isinstance(count, bool) or not isinstance(count, int) or not 1 <= count <= 1000
         if not 0 <= secs <= 10 or bad_count:
-            raise BadRequest("seconds must be in [0, 10] and count an integer in [1, 1000]")
+            raise BadRequest(f"seconds={show_value(secs)}, count={show_value(count)} invalid; allowed: seconds in "
+                             "[0, 10], count an integer in [1, 1000]")
         srv.set_fault(b["route"], None if b["mode"] == "none" else {"mode": b["mode"], "seconds": secs,
                                                                      "count": count})
         return _text("Fault set")
@@ -133,15 +149,20 @@ def _routes(srv: FakeRobotServer, debug: bool) -> dict[str, Callable[[Any], Repl
         "get_gripper": one("gripper", "gripper_pos"),
         "pose": pose,
         "open_gripper": simple(lambda: robot.set_gripper(fr3.FINGER_MAX), "Opened"),
-        "close_gripper": simple(lambda: robot.set_gripper(0.0), "Closed"),
+        "close_gripper": simple(lambda: robot.set_gripper(0.0), "Closed"),  # stops on a held tool
         "move_gripper": move_gripper,
+        # SERL's Franka-hand gripper server does nothing on these (gripper_server.py's base class); the
+        # Robotiq server (re)activates the gripper. Ours is the Franka hand: accepted, no effect.
+        "activate_gripper": simple(lambda: None, "Activated"),
+        "reset_gripper": simple(lambda: None, "Reset"),
         "clearerr": simple(robot.clear_error, "Clear"),
-        "jointreset": simple(robot.joint_reset, "Reset"),
+        "jointreset": simple(robot.joint_reset, "Reset Joint"),
         "startimp": simple(lambda: robot.set_impedance(True), "Started impedance"),
         "stopimp": simple(lambda: robot.set_impedance(False), "Stopped impedance"),
         "update_param": update_param,
         "getimage": getimage,
         "status": lambda _b: _json(robot.status() | srv.request_stats()),
+        "request_log": request_log,
     }
     if debug:
         routes["debug_fault"] = debug_fault
@@ -184,24 +205,30 @@ class _Handler(BaseHTTPRequestHandler):
 
     def do_POST(self) -> None:
         self.close_connection = True
+        self._route: str | None = None
+        self._log_body: Any = None
         try:
-            self._reply(*self._handle())
+            reply = self._handle()
         except BadRequest as e:
-            self._reply(*_text(str(e).splitlines()[0][:300], e.code))
+            reply = _text(str(e).splitlines()[0][:500], e.code)
         except (TimeoutError, ConnectionError):
-            pass  # the client went away or stalled mid-body: nothing to answer
+            return  # the client went away or stalled mid-body: nothing to answer
         except Exception as e:  # noqa: BLE001 - a server bug: one line, no traceback
             print(f"fake-robot: internal error on {self.path[:80]!r}: {type(e).__name__}: {e}",
                   file=sys.stderr, flush=True)
-            self._reply(*_text(f"internal error: {type(e).__name__}", 500))
+            reply = _text(f"internal error: {type(e).__name__}", 500)
+        if self._route is not None and self._route != "request_log":
+            self.server.log_request_entry(self._route, reply[0], self._log_body)  # logged before the answer
+        self._reply(*reply)
 
     def _handle(self) -> Reply:
         srv = self.server
+        route = urllib.parse.urlsplit(self.path).path.strip("/")
+        self._route = route[:80]
         if srv.token is not None:
             got = self.headers.get(TOKEN_HEADER, "")
             if not hmac.compare_digest(got.encode("utf-8", "replace"), srv.token.encode()):
                 raise BadRequest(f"missing or wrong {TOKEN_HEADER} header", 401)
-        route = urllib.parse.urlsplit(self.path).path.strip("/")
         if self.headers.get("Transfer-Encoding"):
             raise BadRequest("chunked bodies are not supported; send Content-Length", 411)
         raw_len = self.headers.get("Content-Length", "0")
@@ -227,6 +254,12 @@ class _Handler(BaseHTTPRequestHandler):
                 raise
             except (ValueError, UnicodeDecodeError, RecursionError):
                 raise BadRequest("body is not valid JSON") from None
+            if len(data) <= LOG_BODY_BYTES:
+                try:
+                    json.dumps(body)  # kept only if `/request_log` can send it back
+                    self._log_body = body
+                except (ValueError, RecursionError):
+                    pass
         fault = srv.take_fault(route)
         if fault is not None:
             if fault["mode"] == "delay":
@@ -259,7 +292,20 @@ class FakeRobotServer(ThreadingHTTPServer):
         self._counts: Counter[str] = Counter()
         self._status_codes: Counter[int] = Counter()
         self._faults: dict[str, dict[str, Any]] = {}
+        self._log: deque[dict[str, Any]] = deque(maxlen=LOG_LEN)
+        self._log_next = 0
         self.routes = _routes(self, debug)
+
+    def log_request_entry(self, route: str, code: int, body: Any) -> None:
+        with self._lock:
+            self._log.append({"i": self._log_next, "t": time.monotonic(), "route": route, "code": code,
+                              "body": body})
+            self._log_next += 1
+
+    def log_since(self, since: int) -> dict[str, Any]:
+        """`/request_log`'s answer: the kept entries numbered `since` or later, and the next number."""
+        with self._lock:
+            return {"next": self._log_next, "entries": [e for e in self._log if e["i"] >= since]}
 
     def count_request(self, route: str) -> None:
         with self._lock:

@@ -1,18 +1,18 @@
 """`FakeRobot`: a CPU MuJoCo simulation of the FR3 in a registered task's scene, as the robot server sees it.
 
-Owns the simulated arm, gripper, impedance controller, watchdog and cameras. The scene, held tool and
+Owns the simulated arm, gripper, impedance controller and cameras. The scene, held tool and
 reset finger opening come from the task registry (`envs.registry.get_task`), so every simulated task
 can be served. Threads: "physics" steps `mj_step` in real time at `physics_dt` (5 ms) and runs the
 jitted JAX impedance law (`robot.controller.control`, one compile per distinct `ImpedanceParams`) on
 every substep; "render" owns the `mujoco.Renderer`s (GL contexts are per thread) and serves
 `render()`; "warm" compiles the other SERL parameter sets at start. Callers (the HTTP request threads)
-use the public methods, all serialised by one `RLock`. `state()` is one jitted readout (TCP
-quaternion, Jacobian, `J dq`, and the flange wrench through `envs.wrench.external_wrench`, as the MJX
-env computes it).
+use the public methods, all serialised by one `RLock`. `state()` is one jitted readout (Jacobian,
+`J dq`, and the flange wrench through `envs.wrench.external_wrench`, as the MJX env computes it) plus the
+TCP quaternion as SERL's server computes it (`quat_as_serl_server`).
 
-Watchdog: after the first `set_pose` following a reset event (`update_params`, `joint_reset`,
-`clear_error`, `set_impedance`), a gap of more than `watchdog_s` without `set_pose` sets the target to
-the measured pose (the arm holds) and counts a trip in `status()`.
+As on the real stack, the controller holds the last commanded pose for as long as no new one comes
+(SERL's franka_server only publishes equilibrium poses; the C++ controller keeps the last one). The
+gripper cannot close through a held tool: a finger target below the tool's grasp opening stops there.
 
 Cameras render with the GL backend `MUJOCO_GL` names, which must be set before `mujoco` is first
 imported (`symmgrid_mjx.fake_robot.main` does).
@@ -20,7 +20,6 @@ imported (`symmgrid_mjx.fake_robot.main` does).
 
 from __future__ import annotations
 
-import math
 import queue
 import threading
 import time
@@ -32,7 +31,7 @@ import mujoco
 import numpy as np
 
 from symmgrid_mjx.envs import assets, registry, wrench
-from symmgrid_mjx.hardware.client import impedance_from_serl, impedance_to_serl
+from symmgrid_mjx.hardware.client import impedance_from_serl, impedance_to_serl, json_float, show_value
 from symmgrid_mjx.robot import controller as ctl
 from symmgrid_mjx.robot import fr3, serl
 
@@ -52,43 +51,71 @@ class BadRequest(ValueError):
 
 
 def finite_number(v: Any, what: str) -> float:
-    """`v` as a float if it is a finite JSON number (not a bool), else BadRequest naming `what`."""
-    if isinstance(v, bool) or not isinstance(v, int | float):
-        raise BadRequest(f"{what} must be a number")
-    if not math.isfinite(v):
-        raise BadRequest(f"{what} must be finite")
-    return float(v)
+    """`v` as a float if it is a finite JSON number (not a bool; huge integers included), else BadRequest
+    naming `what`, the value and what is allowed."""
+    f = json_float(v)
+    if f is None:
+        raise BadRequest(f"{what}={show_value(v)} is not a finite number; allowed: finite JSON numbers")
+    return f
+
+
+def quat_as_serl_server(rot: np.ndarray) -> np.ndarray:
+    """Unit xyzw quaternion of a rotation matrix as SERL's franka_server reports it.
+
+    franka_server.py `_set_currpos`: `R.from_matrix(O_T_EE[:3, :3]).as_quat()` (SciPy, not canonical):
+    the pivot is the largest of the diagonal entries and the trace, which makes the largest-magnitude
+    component positive. No w >= 0 rule, so with the tool pointing down (rx near pi) x stays the largest
+    positive component and the sign does not flip from one reading to the next.
+    """
+    m = np.asarray(rot, np.float64).reshape(3, 3)
+    diag = np.diag(m)
+    trace = float(diag.sum())
+    q = np.empty(4)
+    choice = int(np.argmax([diag[0], diag[1], diag[2], trace]))
+    if choice != 3:
+        i = choice
+        j, k = (i + 1) % 3, (i + 2) % 3
+        q[i] = 1.0 - trace + 2.0 * m[i, i]
+        q[j] = m[j, i] + m[i, j]
+        q[k] = m[k, i] + m[i, k]
+        q[3] = m[k, j] - m[j, k]
+    else:
+        q[:3] = m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1]
+        q[3] = 1.0 + trace
+    return q / np.linalg.norm(q)
 
 
 def _make_readout(ids: assets.ModelIds, gravity: np.ndarray) -> Any:
     mass, com_local = ids.hand_subtree_mass, np.asarray(ids.hand_subtree_com_local, np.float32)
 
     @jax.jit
-    def readout(q, dq, tcp_rot, flange_rot, f_sensor, t_sensor):
-        """As envs/base.py: tcp quat (xyzw), J, vel = J dq, and the external wrench in the base frame."""
+    def readout(q, dq, flange_rot, f_sensor, t_sensor):
+        """As envs/base.py: J, vel = J dq, and the external wrench in the base frame."""
         jac = fr3.tcp_jacobian(q)
         force, torque = wrench.external_wrench(f_sensor, t_sensor, flange_rot, mass, com_local, gravity)
-        return serl.mat_to_quat_xyzw(tcp_rot), jac, jac @ dq, force, torque
+        return jac, jac @ dq, force, torque
 
     return readout
 
 
 class FakeRobot:
-    """The simulated arm, controller, gripper, watchdog and cameras of `task` (see the module doc).
+    """The simulated arm, controller, gripper and cameras of `task` (see the module doc).
 
     ValueError (one line, naming the simulated tasks) for a task the registry does not simulate.
     """
 
-    def __init__(self, task: str = "peg_insert", image_size: int = 128, watchdog_s: float = 0.5,
-                 physics_dt: float = 0.005) -> None:
+    def __init__(self, task: str = "peg_insert", image_size: int = 128, physics_dt: float = 0.005) -> None:
         rec = registry.get_task(task)
         self.task = rec.params
         m = assets.compile_scene(rec.task_cls.scene, rec.task_cls.tool)
         self.finger_reset = float(rec.task_cls(m, rec.params).finger_opening())
+        # A held tool (welded to the hand in the scene) stops the fingers at its grasp opening, as the
+        # real object does; without one the fingers close fully.
+        self.finger_min = self.finger_reset if rec.task_cls.tool is not None else 0.0
         m.opt.timestep = physics_dt
         self.m, self.d = m, mujoco.MjData(m)
         self.ids = assets.ModelIds.from_model(m)
-        self.dt, self.image_size, self.watchdog_s = physics_dt, image_size, watchdog_s
+        self.dt, self.image_size = physics_dt, image_size
         self.cameras = tuple(m.camera(i).name for i in range(m.ncam))
         self._readout = _make_readout(self.ids, np.array(m.opt.gravity))
 
@@ -103,11 +130,8 @@ class FakeRobot:
         self._hold_here()
         self._warm(self.params)  # compile the controller before the physics thread starts
 
-        # Watchdog and counters (under self.lock).
-        self.armed = False
+        # Counters (under self.lock).
         self.last_pose_t = 0.0
-        self.trips = 0
-        self.tripped = False
         self.lag_resets = 0
         self.sim_steps = 0
         self._joint_path: tuple[np.ndarray, np.ndarray, int, int] | None = None
@@ -183,10 +207,6 @@ class FakeRobot:
                 continue
             with self.lock:
                 self._substep()
-                if self.armed and now - self.last_pose_t > self.watchdog_s and self.mode == "impedance":
-                    self.target = self.measured_pose().astype(np.float32)  # hold where it is
-                    self.armed, self.tripped = False, True
-                    self.trips += 1
             next_t += self.dt
             if time.monotonic() - next_t > 0.1:  # fell behind (CPU contention): drop the backlog
                 next_t = time.monotonic()
@@ -256,21 +276,21 @@ class FakeRobot:
 
     # ------------------------------------------------------------------ state
     def state(self) -> dict[str, Any]:
-        """SERL's `/getstate` reading (JSON-ready lists; base frame, quaternion xyzw)."""
+        """SERL's `/getstate` reading (JSON-ready lists; base frame, quaternion xyzw as SERL's server)."""
         i = self.ids
         with self.lock:
             d = self.d
             q = d.qpos[i.arm_qpos].astype(np.float32)
             dq = d.qvel[i.arm_dof].astype(np.float32)
             tcp_pos = d.site_xpos[i.tcp_site].copy()
-            tcp_rot = d.site_xmat[i.tcp_site].reshape(3, 3).astype(np.float32)
+            tcp_rot = d.site_xmat[i.tcp_site].copy()
             fl_rot = d.site_xmat[i.flange_site].reshape(3, 3).astype(np.float32)
             f_s = d.sensordata[i.force_adr : i.force_adr + 3].astype(np.float32)
             t_s = d.sensordata[i.torque_adr : i.torque_adr + 3].astype(np.float32)
             grip = float(d.qpos[i.finger_qpos].sum() / (2 * fr3.FINGER_MAX))
-        quat, jac, vel, force, torque = self._readout(q, dq, tcp_rot, fl_rot, f_s, t_s)
+        jac, vel, force, torque = self._readout(q, dq, fl_rot, f_s, t_s)
         return {
-            "pose": [float(x) for x in tcp_pos.astype(np.float32)] + np.asarray(quat).tolist(),
+            "pose": [float(x) for x in tcp_pos.astype(np.float32)] + quat_as_serl_server(tcp_rot).tolist(),
             "vel": np.asarray(vel).tolist(),
             "force": np.asarray(force).tolist(),
             "torque": np.asarray(torque).tolist(),
@@ -281,7 +301,7 @@ class FakeRobot:
         }
 
     def status(self) -> dict[str, Any]:
-        """Controller mode and parameters (SERL names), target, watchdog, simulated time, cameras."""
+        """Controller mode and parameters (SERL names), target, gripper target, simulated time, cameras."""
         with self.lock:
             age = time.monotonic() - self.last_pose_t if self.last_pose_t else None
             return {
@@ -289,8 +309,9 @@ class FakeRobot:
                 "mode": self.mode,
                 "params": impedance_to_serl(self.params),
                 "target": [float(x) for x in self.target],
-                "watchdog": {"armed": self.armed, "tripped": self.tripped, "trips": self.trips,
-                             "timeout_s": self.watchdog_s, "last_pose_age_s": age},
+                "last_pose_age_s": age,
+                "finger_target": self.finger_target,
+                "finger_min": self.finger_min,
                 "sim_time_s": self.sim_steps * self.dt,
                 "lag_resets": self.lag_resets,
                 "cameras": list(self.cameras),
@@ -298,40 +319,33 @@ class FakeRobot:
 
     # ------------------------------------------------------------------ commands
     def set_pose(self, arr: Any) -> None:
-        """New equilibrium pose [x, y, z, qx, qy, qz, qw] (a JSON list); arms the watchdog."""
+        """New equilibrium pose [x, y, z, qx, qy, qz, qw] (a JSON list), held until the next one."""
         if not isinstance(arr, list) or len(arr) != 7:
             raise BadRequest('body must be {"arr": [x, y, z, qx, qy, qz, qw]} (7 numbers)')
-        v = np.array([finite_number(x, "arr entries") for x in arr])
+        v = np.array([finite_number(x, f"arr[{k}]") for k, x in enumerate(arr)])
         if np.any(v[:3] < WORKSPACE_LOW) or np.any(v[:3] > WORKSPACE_HIGH):
-            raise BadRequest(f"position {np.round(v[:3], 4).tolist()} outside the workspace "
-                             f"{list(WORKSPACE_LOW)}..{list(WORKSPACE_HIGH)}", 422)
+            raise BadRequest(f"position {np.round(v[:3], 4).tolist()} outside the workspace; allowed: "
+                             f"{list(WORKSPACE_LOW)}..{list(WORKSPACE_HIGH)} m", 422)
         n = float(np.linalg.norm(v[3:]))
         if not 0.5 < n < 2.0:
-            raise BadRequest(f"quaternion norm {n:.3g} is not ~1", 422)
+            raise BadRequest(f"quaternion norm {n:.3g} is not ~1; allowed: 0.5 < norm < 2", 422)
         v[3:] /= n
         with self.lock:
             self.target = v.astype(np.float32)
             self.last_pose_t = time.monotonic()
-            self.armed = True
-            self.tripped = False
-
-    def reset_event(self) -> None:
-        """A reset-phase request: the watchdog waits for the next episode's first `set_pose`."""
-        with self.lock:
-            self.armed = False
 
     def clear_error(self) -> None:
-        """SERL's `/clearerr`: a reset event that also clears the watchdog's tripped flag."""
-        with self.lock:
-            self.armed = self.tripped = False
+        """SERL's `/clearerr` (libfranka error recovery). The simulation has no reflex errors to clear."""
 
     def set_gripper(self, opening: float) -> None:
-        """Per-finger opening target (m), clipped to [0, FINGER_MAX]."""
+        """Per-finger opening target (m), clipped to [finger_min, FINGER_MAX] (a held tool stops the
+        fingers at its grasp opening)."""
         with self.lock:
-            self.finger_target = float(np.clip(opening, 0.0, fr3.FINGER_MAX))
+            self.finger_target = float(np.clip(opening, self.finger_min, fr3.FINGER_MAX))
 
     def update_params(self, body: Any) -> None:
-        """Apply SERL `/update_param` names (a partial update); compiles a new parameter set first."""
+        """Apply SERL `/update_param` names (a partial update, each value within the real controller's
+        range, `hardware.client.SERL_PARAM_RANGES`); compiles a new parameter set first."""
         if not isinstance(body, dict) or not body:
             raise BadRequest("body must be a non-empty JSON object of SERL controller parameters")
         with self.lock:
@@ -343,14 +357,17 @@ class FakeRobot:
         self._warm(new)  # compile outside the physics lock, then switch
         with self.lock:
             self.params = new
-            self.armed = False
 
     def joint_reset(self, timeout: float = 10.0) -> None:
-        """Move (kinematically, JOINT_RESET_S) to the task's reset joints; blocks until there."""
+        """Move (kinematically, JOINT_RESET_S) to the task's reset joints; blocks until there.
+
+        The controller restarts holding the pose reached; its parameters persist, as on SERL's stack
+        (the relaunched controller's dynamic_reconfigure server reads them back from the ROS parameter
+        server, which outlives it), and the gripper is not touched (franka_server.py `reset_joint`)."""
         with self.lock:
             q0 = self.d.qpos[self.ids.arm_qpos].copy()
             self._joint_path = (q0, self.q_reset.astype(np.float64), 0, int(JOINT_RESET_S / self.dt))
-            self.mode, self.armed = "joint", False
+            self.mode = "joint"
         t_end = time.monotonic() + timeout
         while time.monotonic() < t_end:
             with self.lock:
@@ -372,4 +389,3 @@ class FakeRobot:
             if on and self.mode != "impedance":
                 self._hold_here()
             self.mode = "impedance" if on else "off"
-            self.armed = False

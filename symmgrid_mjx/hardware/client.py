@@ -1,9 +1,10 @@
 """HTTP client for SERL's franka_server protocol (spec/SERL_INTERFACE.md §1): the stdlib and NumPy only.
 
-Owns: `FrankaClient` (one method per route the env needs, plus our fake server's `/getimage` and
-`/status`), `RobotState` (a validated `/getstate` reading), `RobotError` (one line naming the route and
-the cause), and the mapping between SERL's `/update_param` names and `robot.controller.ImpedanceParams`
-(shared with the fake server; it works on the dataclass's fields, so this module imports no JAX).
+Owns: `FrankaClient` (one method per route the env needs, plus our fake server's `/getimage`, `/status`
+and `/request_log`), `RobotState` (a validated `/getstate` reading), `RobotError` (one line naming the
+route and the cause), the mapping between SERL's `/update_param` names and `robot.controller.ImpedanceParams` with
+the real controller's allowed ranges (shared with the fake server; it works on the dataclass's fields, so
+this module imports no JAX), and the overflow-safe JSON number check `json_float`.
 Blocking calls in the caller's thread. Reads are retried a bounded number of times with exponential
 backoff; commands (`/pose`, gripper, resets, parameters) are never retried, and nothing non-finite is
 ever sent.
@@ -28,8 +29,9 @@ if TYPE_CHECKING:  # annotations only: robot.controller imports JAX
 TOKEN_HEADER = "X-Symmgrid-Token"
 READ_ROUTES = frozenset({
     "getstate", "getpos", "getpos_euler", "getvel", "getforce", "gettorque", "getq", "getdq",
-    "getjacobian", "get_gripper", "getimage", "status",
+    "getjacobian", "get_gripper", "getimage", "status", "request_log",
 })
+TOKEN_ENV = "SYMMGRID_ROBOT_TOKEN"  # environment variable read by deploy and fake-robot when --token is not given
 STATE_SHAPES: Mapping[str, tuple[int, ...]] = {
     "pose": (7,), "vel": (6,), "force": (3,), "torque": (3,), "q": (7,), "dq": (7,), "jacobian": (6, 7),
 }
@@ -86,6 +88,27 @@ class RobotState:
         return d | {"gripper_pos": float(self.gripper_pos)}
 
 
+def json_float(v: Any) -> float | None:
+    """`v` as a float if it is a JSON number (not a bool) that is finite as a float, else None.
+
+    Overflow-safe: a huge JSON integer (10**400) is None, not an OverflowError."""
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        return None
+    try:
+        f = float(v)
+    except OverflowError:
+        return None
+    return f if math.isfinite(f) else None
+
+
+def show_value(v: Any) -> str:
+    """A short one-line rendering of a JSON value for error messages (huge integers abbreviated)."""
+    if isinstance(v, int) and not isinstance(v, bool) and v.bit_length() > 64:
+        return f"{'-' if v < 0 else ''}<integer of ~{int(v.bit_length() * 0.30103) + 1} digits>"
+    text = json.dumps(v) if isinstance(v, str | list | dict) else repr(v)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
 def _finite_array(value: Any, shape: tuple[int, ...], what: str) -> np.ndarray:
     """`value` as a float64 array of `shape` with only finite entries, else ValueError (one line)."""
     try:
@@ -134,10 +157,29 @@ _SCALARS = {
     "joint1_nullspace_stiffness": "joint1_nullspace_stiffness",
 }
 _ALIASES = {"translational_ki": "translational_Ki", "rotational_ki": "rotational_Ki"}
-PARAM_LIMIT = 1e5  # any SERL parameter above this is refused as nonsense
+
+# Allowed range of every `/update_param` value: (min, max) of each `gen.add(...)` in
+# rail-berkeley/serl_franka_controllers cfg/compliance_param.cfg (1f140ef). The real dynamic_reconfigure
+# server clamps an out-of-range value silently; ours refuses it (4xx), so a mistake is seen, not hidden.
+_CLIP_RANGE = (0.0, 0.1)  # every translational_clip_* (m) and rotational_clip_* (rad)
+SERL_PARAM_RANGES: Mapping[str, tuple[float, float]] = {
+    "translational_stiffness": (0.0, 6000.0),
+    "translational_damping": (0.0, 400.0),
+    "rotational_stiffness": (0.0, 300.0),
+    "rotational_damping": (0.0, 30.0),
+    "nullspace_stiffness": (0.0, 100.0),
+    "joint1_nullspace_stiffness": (0.0, 100.0),
+    "translational_Ki": (0.0, 100.0),
+    "rotational_Ki": (0.0, 100.0),
+} | {f"{kind}_clip_{neg}{a}": _CLIP_RANGE for kind in ("translational", "rotational")
+     for neg in ("", "neg_") for a in _AXES}
+
+
+_ALLOWED_NAMES = ", ".join(_SCALARS) + ", {translational,rotational}_clip_{x,y,z,neg_x,neg_y,neg_z}"
 
 
 def serl_param_names() -> tuple[str, ...]:
+    """Every SERL `/update_param` name, scalars first, then the 12 per-axis clips."""
     clips = tuple(f"{kind}_clip_{neg}{a}" for kind in ("translational", "rotational")
                   for neg in ("", "neg_") for a in _AXES)
     return tuple(_SCALARS) + clips
@@ -154,16 +196,19 @@ def impedance_to_serl(p: ctl.ImpedanceParams) -> dict[str, float]:
 
 
 def check_serl_params(update: Mapping[str, Any]) -> None:
-    """ValueError (one line) on an unknown SERL parameter name or a value that is not a finite number
-    in [0, PARAM_LIMIT]."""
-    names = set(serl_param_names())
+    """ValueError (one line naming the parameter, its value and what is allowed) on an unknown SERL
+    parameter name, a value that is not a finite number, or one outside `SERL_PARAM_RANGES`."""
     for raw, v in update.items():
-        if _ALIASES.get(raw, raw) not in names:
-            raise ValueError(f"unknown parameter {raw!r}")
-        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-            raise ValueError(f"parameter {raw!r} must be a finite number")
-        if not 0.0 <= v <= PARAM_LIMIT:
-            raise ValueError(f"parameter {raw!r}={v} out of range [0, {PARAM_LIMIT:g}]")
+        key = _ALIASES.get(raw, raw)
+        if key not in SERL_PARAM_RANGES:
+            raise ValueError(f"unknown parameter {show_value(raw)}; allowed: {_ALLOWED_NAMES}")
+        lo, hi = SERL_PARAM_RANGES[key]
+        f = json_float(v)
+        if f is None:
+            raise ValueError(f"parameter {raw!r}={show_value(v)} is not a finite number; allowed: {lo:g}..{hi:g}")
+        if not lo <= f <= hi:
+            raise ValueError(f"parameter {raw!r}={f:g} out of range; allowed: {lo:g}..{hi:g} "
+                             "(serl_franka_controllers compliance_param.cfg)")
 
 
 def impedance_from_serl(update: Mapping[str, Any], base: ctl.ImpedanceParams) -> ctl.ImpedanceParams:
@@ -311,11 +356,18 @@ class FrankaClient:
         return img
 
     def status(self) -> dict[str, Any]:
-        """Our fake server's `/status` (watchdog, request counters)."""
+        """Our fake server's `/status` (controller mode and target, request counters)."""
         payload = self._json("status")
         if not isinstance(payload, dict):
             raise RobotError(self.url, "status", "expected a JSON object")
         return payload
+
+    def request_log(self, since: int = 0) -> list[dict[str, Any]]:
+        """Our fake server's request log from entry `since` on: `{"i", "t", "route", "code", "body"}` each."""
+        payload = self._json("request_log", {"since": int(since)})
+        if not isinstance(payload, dict) or not isinstance(payload.get("entries"), list):
+            raise RobotError(self.url, "request_log", "expected a JSON object with a list of entries")
+        return payload["entries"]
 
     # ------------------------------------------------------------------ commands (never retried)
     def send_pose(self, pose7: Any) -> str:
@@ -337,6 +389,12 @@ class FrankaClient:
         if isinstance(pos, bool) or not isinstance(pos, int | np.integer) or not 0 <= pos <= 255:
             raise RobotError(self.url, "move_gripper", f"refusing gripper_pos={pos!r}; allowed 0..255")
         return self._command("move_gripper", {"gripper_pos": int(pos)})
+
+    def activate_gripper(self) -> str:
+        return self._command("activate_gripper")
+
+    def reset_gripper(self) -> str:
+        return self._command("reset_gripper")
 
     def clear_error(self) -> str:
         return self._command("clearerr")

@@ -28,7 +28,7 @@ import numpy as np
 
 from symmgrid_mjx.argparsing import OneLineParser, exit_code
 from symmgrid_mjx.fileio import atomic_write_npz
-from symmgrid_mjx.hardware.client import URL_FORM, parse_robot_url
+from symmgrid_mjx.hardware.client import TOKEN_ENV, URL_FORM, parse_robot_url
 from symmgrid_mjx.robot import serl
 
 
@@ -120,7 +120,8 @@ def _main_deploy(argv: list[str] | None) -> int:
     ap.add_argument("--robot", required=True, help="robot server URL, e.g. http://127.0.0.1:5000/")
     ap.add_argument("--episodes", type=int, required=True, help="number of episodes (>= 1)")
     ap.add_argument("--out", default=None, help="JSONL index path (episodes go next to it as .npz)")
-    ap.add_argument("--token", default=os.environ.get("SYMMGRID_ROBOT_TOKEN"), help="X-Symmgrid-Token")
+    ap.add_argument("--token", default=os.environ.get(TOKEN_ENV) or None,
+                    help=f"X-Symmgrid-Token (default: ${TOKEN_ENV})")
     ap.add_argument("--task", default=None, help="robot env task (default: the checkpoint's)")
     ap.add_argument("--max-steps", type=int, default=None, help="episode limit (default: the task's)")
     ap.add_argument("--camera-ids", default=None, help="OpenCV devices NAME=ID,...; default: server images")
@@ -173,7 +174,7 @@ def _main_deploy(argv: list[str] | None) -> int:
               f"(checkpoint first, robot env second)", file=sys.stderr)
         return 2
 
-    # Compile the policy now: a first-step compile would stall the 10 Hz loop (and trip watchdogs).
+    # Compile the policy now: a first-step compile would stall the 10 Hz loop.
     policy({k: np.zeros(s, d) for k, (s, d) in policy.spec.obs_dict().items()})
 
     stop = {"requested": False}

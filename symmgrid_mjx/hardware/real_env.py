@@ -2,15 +2,18 @@
 
 Owns the robot-side episode loop: the observation dict the policy sees (`state` (19,) float32 from
 `serl.flat_state` relative to the pose measured at reset, one (128, 128, 3) uint8 RGB image per task
-camera), the action semantics (`serl.commanded_pose` + safety box, `serl.gripper_command`), 10 Hz
-pacing, SERL's reset (PRECISION params, move to the randomised reset pose, COMPLIANCE), the episode
-limit and the reward (`serl.pose_reward` for peg insertion). All pose math is `symmgrid_mjx.robot.serl`'s,
+camera), the action semantics (`serl.commanded_pose` + safety box, `serl.gripper_command` with SERL's
+binary gripper state), 10 Hz pacing of the whole loop (observation fetch and the caller's policy
+included), SERL's requests (`/clearerr` before every `/pose`), SERL's reset (COMPLIANCE params, the
+task's gripper state, PRECISION params, move to the randomised reset pose, COMPLIANCE, `/clearerr`), the
+episode limit and the reward (`serl.pose_reward` for peg insertion). All pose math is `symmgrid_mjx.robot.serl`'s,
 jitted once here; task configs are `serl.TASK_PARAMS`. A non-finite action is never sent: the env
 holds the measured pose and raises `NonFiniteActionError`.
 """
 
 from __future__ import annotations
 
+import collections
 import time
 from collections.abc import Callable, Mapping
 from typing import Any
@@ -31,7 +34,8 @@ _gripper_command = jax.jit(serl.gripper_command, static_argnums=1)
 _pose_reward = jax.jit(serl.pose_reward, static_argnums=1)
 _pose6_to_pose7 = jax.jit(serl.pose6_to_pose7)
 
-GRIPPER_OPEN_THRESHOLD = 0.85  # SERL: close only if the reading is above, open only if below
+OVERRUN_TOLERANCE_S = 0.005  # a step period (observation to observation) longer than 1/hz + this overran
+FETCH_HISTORY = 5  # the observation fetch is started the median of the last this many fetch times early
 
 
 class NonFiniteActionError(ValueError):
@@ -126,6 +130,11 @@ class RealFrankaEnv(gym.Env):
         self.overruns = 0
         self.nonfinite_actions = 0
         self._active = False
+        # SERL's `gripper_binary_state` (franka_env.py `__init__`: 0, open): what the last gripper command
+        # left; toggles are decided on it, not on the reading (whose units depend on the gripper).
+        self.gripper_closed = False
+        self._t_obs: float | None = None  # when the last observation (reset's or step's) was complete
+        self._fetch_times: collections.deque[float] = collections.deque(maxlen=FETCH_HISTORY)
         self._warm_up()
 
     # ------------------------------------------------------------------ helpers
@@ -133,7 +142,10 @@ class RealFrankaEnv(gym.Env):
         return env_spec_dict(self.task.name, self.image_size)
 
     def _warm_up(self) -> None:
-        """Compile the jitted SERL functions now, not inside the first 100 ms step."""
+        """Compile the jitted SERL functions and read each camera once now (a first frame can be slow),
+        not inside the first 100 ms step nor in the fetch time the pacing learns from."""
+        for cam in self.cameras.values():
+            process_frame(cam.read(), self.image_size)
         s = self.last_state
         _flat_state(_f32(s.pose), _f32(s.vel), _f32(s.force), _f32(s.torque), _f32(s.gripper_pos),
                     _f32(s.pose))
@@ -165,6 +177,36 @@ class RealFrankaEnv(gym.Env):
             return True
         return False
 
+    def _send_pose(self, pose7: np.ndarray) -> None:
+        """SERL's `_send_pos_command` (franka_env.py): `/clearerr`, then `/pose`, every time (this is how
+        SERL recovers from a reflex stop mid-episode)."""
+        self.client.clear_error()
+        self.client.send_pose(pose7)
+
+    def _gripper(self, cmd: int) -> bool:
+        """SERL's binary `_send_gripper_command` (franka_env.py): `cmd` < 0 closes only if the last command
+        left the gripper open, > 0 opens only if closed; after a command it blocks `gripper_sleep_s`
+        (SERL: 0.6 s). True if a command was sent."""
+        if cmd < 0 and not self.gripper_closed:
+            self.client.close_gripper()
+        elif cmd > 0 and self.gripper_closed:
+            self.client.open_gripper()
+        else:
+            return False
+        self.gripper_closed = cmd < 0
+        time.sleep(self.gripper_sleep_s)
+        return True
+
+    def _fetched(self, t_start: float) -> float:
+        """Book an observation fetch begun at `t_start` (monotonic) and just completed; its duration, s."""
+        self._t_obs = time.monotonic()
+        self._fetch_times.append(min(self._t_obs - t_start, self.period))
+        return self._t_obs - t_start
+
+    def fetch_estimate_s(self) -> float:
+        """The median of the recent observation fetch times (/getstate + cameras), s; 0 before any."""
+        return float(np.median(self._fetch_times)) if self._fetch_times else 0.0
+
     def _observe(self, state: RobotState) -> dict[str, np.ndarray]:
         assert self.reset_pose7 is not None
         s = _flat_state(_f32(state.pose), _f32(state.vel), _f32(state.force), _f32(state.torque),
@@ -182,7 +224,7 @@ class RealFrankaEnv(gym.Env):
     def hold(self) -> np.ndarray:
         """Command the measured pose (the arm stops where it is); the gripper is left unchanged."""
         state = self.client.get_state()
-        self.client.send_pose(state.pose)
+        self._send_pose(state.pose)
         self.last_state = state
         return state.pose
 
@@ -192,17 +234,20 @@ class RealFrankaEnv(gym.Env):
     ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         super().reset(seed=seed)
         c = self.client
-        c.clear_error()
+        c.update_param(self.compliance)  # FrankaEnv.reset: COMPLIANCE_PARAM first
+        # go_to_rest: peg/cable close on the held object (_send_gripper_command(-1)), bin opens (+1);
+        # SERL's binary state makes it a no-op once the gripper is where the task wants it.
+        self._gripper(-1 if self.task.gripper_closed else 1)
+        c.update_param(self.precision)  # FrankaEnv.go_to_rest: PRECISION_PARAM, then the joint reset
         if self.joint_reset_period and self.episodes % self.joint_reset_period == 0:
             c.joint_reset()
-        c.update_param(self.precision)
         target6 = self._sample_reset_pose6()
         target7 = np.asarray(_pose6_to_pose7(_f32(target6)), np.float64)
         deadline = time.monotonic() + self.reset_timeout_s
         settled, converged = 0, False
-        while time.monotonic() < deadline:  # keep commanding (feeds the server's watchdog)
+        while time.monotonic() < deadline:
             t0 = time.monotonic()
-            c.send_pose(target7)
+            self._send_pose(target7)
             self._sleep_until(t0 + self.period)
             st = c.get_state()
             pos_err = float(np.linalg.norm(st.pose[:3] - target7[:3]))
@@ -212,21 +257,31 @@ class RealFrankaEnv(gym.Env):
             if settled >= 3:
                 converged = True
                 break
-        c.update_param(self.compliance)
+        c.update_param(self.compliance)  # go_to_rest ends in COMPLIANCE_PARAM
+        c.clear_error()  # FrankaEnv.reset: self._recover()
+        t_fetch = time.monotonic()
         state = c.get_state()
         self.reset_pose7 = state.pose.copy()  # RelativeFrame origin: the pose measured at reset
+        obs = self._observe(state)
+        self._fetched(t_fetch)
         self.last_state = state
         self.steps = 0
         self.episodes += 1
         self._active = True
-        obs = self._observe(state)
         info = {"reset_target_pose": target7, "reset_pose": self.reset_pose7, "reset_converged": converged}
         return obs, info
 
     def step(self, action: Any) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
+        """SERL's FrankaEnv.step: the gripper command (blocking on a toggle), `/clearerr` + `/pose`, then
+        the observation. Paced so that observations come every 1/hz s from the previous one (reset's
+        or step's), the caller's policy time included: the fetch starts its estimated duration (the
+        median of the last FETCH_HISTORY) early, and a faster one waits for the period to end.
+        `info["step_s"]` is that period; a step longer than 1/hz + OVERRUN_TOLERANCE_S counts in
+        `overruns` (`info["overrun"]`), except one that waited for the gripper as SERL does."""
         if not self._active:
             raise RuntimeError("RealFrankaEnv.step called before reset() or after the episode ended")
         t0 = time.monotonic()
+        t_prev = self._t_obs if self._t_obs is not None else t0
         a = np.asarray(action, np.float64).reshape(-1)
         if a.shape != (self.task.action_dim,):
             raise ValueError(f"action shape {np.shape(action)}; expected ({self.task.action_dim},)")
@@ -237,39 +292,32 @@ class RealFrankaEnv(gym.Env):
         target = np.asarray(_commanded_pose(a32, _f32(cur.pose), self.task), np.float64)
         if not np.all(np.isfinite(target)):
             self._refuse(f"non-finite commanded pose at step {self.steps}")
-        self.client.send_pose(target)
-
         grip = int(_gripper_command(a32, self.task))
-        toggled = False
-        if grip < 0 and cur.gripper_pos > GRIPPER_OPEN_THRESHOLD:
-            self.client.close_gripper()
-            toggled = True
-        elif grip > 0 and cur.gripper_pos < GRIPPER_OPEN_THRESHOLD:
-            self.client.open_gripper()
-            toggled = True
-        if toggled:  # SERL blocks ~0.6 s for the fingers; keep commanding the pose meanwhile
-            t_end = time.monotonic() + self.gripper_sleep_s
-            while time.monotonic() < t_end:
-                self._sleep_until(min(t_end, time.monotonic() + self.period))
-                self.client.send_pose(target)
-            overrun = False
-        else:
-            overrun = not self._sleep_until(t0 + self.period)
-        self.overruns += int(overrun)
+        toggled = self._gripper(grip)  # SERL sends the gripper command before the pose
+        self._send_pose(target)
+        if not toggled:
+            self._sleep_until(t_prev + self.period - self.fetch_estimate_s())
 
+        t_fetch = time.monotonic()
         state = self.client.get_state()
+        obs = self._observe(state)
+        fetch_s = self._fetched(t_fetch)
+        if not toggled and self._sleep_until(t_prev + self.period):  # a fetch faster than estimated
+            self._t_obs = time.monotonic()  # never faster than 1/hz
+        step_s = self._t_obs - t_prev
+        overrun = not toggled and step_s > self.period + OVERRUN_TOLERANCE_S
+        self.overruns += int(overrun)
         self.last_state = state
         self.steps += 1
         reward = self._reward(state)
         success = reward >= 1.0
         if toggled:
             reward -= self.task.gripper_penalty
-        obs = self._observe(state)
         terminated = bool(success)
         truncated = (not terminated) and self.steps >= self.max_episode_steps
         self._active = not (terminated or truncated)
         info = {
-            "success": bool(success), "overrun": overrun, "step_s": time.monotonic() - t0,
+            "success": bool(success), "overrun": overrun, "step_s": step_s, "fetch_s": fetch_s,
             "commanded_pose": target, "gripper_cmd": grip, "gripper_toggled": toggled, "steps": self.steps,
         }
         return obs, reward, terminated, truncated, info

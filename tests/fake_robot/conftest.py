@@ -8,7 +8,8 @@ import pytest
 from symmgrid_mjx.fake_robot import FakeRobotProcess
 
 TOKEN = "test-token-123"
-HEADLESS = {"MUJOCO_GL": "osmesa", "PYOPENGL_PLATFORM": "osmesa", "JAX_PLATFORMS": "cpu"}
+HEADLESS = {"MUJOCO_GL": "osmesa", "PYOPENGL_PLATFORM": "osmesa", "JAX_PLATFORMS": "cpu",
+            "SYMMGRID_ROBOT_TOKEN": ""}  # a token in the caller's environment must not leak in
 
 
 @pytest.fixture(scope="module")

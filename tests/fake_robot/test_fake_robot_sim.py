@@ -1,5 +1,6 @@
-"""The fake robot's simulation in process: the shared flange-wrench readout (`envs.wrench`), every registered
-task served from its registry scene, and the one-line refusal of an unknown or unsimulated task."""
+"""The fake robot's simulation in process: the shared flange-wrench readout (`envs.wrench`), SERL's server
+quaternion convention, every registered task served from its registry scene (a held tool stops the
+fingers), and the one-line refusal of an unknown or unsimulated task."""
 
 from __future__ import annotations
 
@@ -10,11 +11,24 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from symmgrid_mjx.envs import assets, registry
 from symmgrid_mjx.envs.wrench import external_wrench
 from symmgrid_mjx.fake_robot import FakeRobot, main
+from symmgrid_mjx.fake_robot.sim import quat_as_serl_server
 from symmgrid_mjx.robot import fr3
+
+
+def test_quaternion_matches_scipy_from_matrix_as_serl_server_uses_it() -> None:
+    """franka_server.py `_set_currpos`: `R.from_matrix(O_T_EE[:3, :3]).as_quat()`, sign included."""
+    rots = Rotation.random(500, random_state=0)
+    tool_down = Rotation.from_euler("xyz", np.stack([np.full(50, 3.11), np.full(50, 0.0147),
+                                                     np.linspace(-0.55, 0.55, 50)], -1))
+    for r in (*rots, *tool_down, *Rotation.from_euler("xyz", [[np.pi, 0, 0], [-3.14, 0, 0.1]])):
+        m = r.as_matrix()
+        np.testing.assert_allclose(quat_as_serl_server(m), Rotation.from_matrix(m).as_quat(), atol=1e-12)
+    assert all(quat_as_serl_server(r.as_matrix())[0] > 0.9 for r in tool_down)  # x > 0: no flips near rx = pi
 
 
 def _previous_env_formula(rot, f_s, t_s, mass, com_local, g):
@@ -81,11 +95,17 @@ def test_every_registered_task_is_served() -> None:
             st = robot.status()
             assert st["task"] == name and st["sim_time_s"] > 0 and set(rec.params.cameras) <= set(st["cameras"])
             assert robot.render(rec.params.cameras[0], 32, 32).shape == (32, 32, 3)
+            # The held tool stops the fingers at its grasp opening (close_gripper's 0 included).
+            assert robot.finger_min == (pytest.approx(want_opening) if rec.task_cls.tool else 0.0)
+            robot.set_gripper(0.0)
+            assert robot.finger_target == pytest.approx(robot.finger_min)
+            robot.set_gripper(1.0)
+            assert robot.finger_target == fr3.FINGER_MAX
         finally:
             robot.stop()
 
 
-def test_unknown_or_unsimulated_task_is_one_line_exit_2(capsys) -> None:
+def test_unknown_or_unsimulated_task_is_one_line_exit_2(capsys, monkeypatch) -> None:
     with pytest.raises(ValueError, match="allowed: peg_insert, peg_reach"):
         FakeRobot("nope")
     for task, why in (("nope", "unknown or unsimulated task 'nope'"), ("cable_route", "not simulated yet")):
@@ -95,3 +115,6 @@ def test_unknown_or_unsimulated_task_is_one_line_exit_2(capsys) -> None:
         assert "allowed: peg_insert, peg_reach" in err
     assert main(["--port", "70000"]) == 2
     assert capsys.readouterr().err == "fake-robot: error: --port 70000 invalid; allowed: 0..65535\n"
+    monkeypatch.setenv("SYMMGRID_ROBOT_TOKEN", "  ")  # the token from the environment is checked as --token
+    assert main(["--port", "0", "--task", "nope"]) == 2
+    assert capsys.readouterr().err == "fake-robot: error: $SYMMGRID_ROBOT_TOKEN must be printable and not blank\n"

@@ -12,13 +12,14 @@ import numpy as np
 from symmgrid_mjx.fake_robot import FakeRobotProcess
 
 TOKEN = "test-token-123"
-HEADLESS = {"MUJOCO_GL": "osmesa", "PYOPENGL_PLATFORM": "osmesa", "JAX_PLATFORMS": "cpu"}
+HEADLESS = {"MUJOCO_GL": "osmesa", "PYOPENGL_PLATFORM": "osmesa", "JAX_PLATFORMS": "cpu",
+            "SYMMGRID_ROBOT_TOKEN": ""}  # a token in the caller's environment must not leak in
 
 
-def start_server(*args: str) -> FakeRobotProcess:
-    """`python -m symmgrid_mjx.fake_robot --port 0 ARGS` (headless, JAX on the CPU), once it is ready;
-    `.stderr_text()` has what it wrote to stderr."""
-    return FakeRobotProcess(*args, env=HEADLESS)
+def start_server(*args: str, env: dict[str, str] | None = None) -> FakeRobotProcess:
+    """`python -m symmgrid_mjx.fake_robot --port 0 ARGS` (headless, JAX on the CPU, `env` added), once it is
+    ready; `.stderr_text()` has what it wrote to stderr."""
+    return FakeRobotProcess(*args, env=HEADLESS | (env or {}))
 
 
 def free_port() -> int:

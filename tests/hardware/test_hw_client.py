@@ -11,6 +11,7 @@ from hw_testutil import TOKEN, free_port, start_server
 
 from symmgrid_mjx.fake_robot import FakeRobotProcess
 from symmgrid_mjx.hardware.client import (
+    SERL_PARAM_RANGES,
     URL_FORM,
     FrankaClient,
     RobotError,
@@ -25,7 +26,7 @@ from symmgrid_mjx.robot import controller as ctl
 
 @pytest.fixture(scope="module")
 def server():
-    srv = start_server("--debug", "--token", TOKEN)
+    srv = start_server("--debug", env={"SYMMGRID_ROBOT_TOKEN": TOKEN})  # the token from the environment
     yield srv
     code = srv.stop()
     assert "Traceback" not in srv.stderr_text()
@@ -72,9 +73,17 @@ def test_serl_parameter_names_round_trip_and_refusals() -> None:
     assert part.translational_clip_neg[1] == 0.004 and part.rotational_ki == 0.2
     assert part.translational_clip_neg[0] == ctl.COMPLIANCE.translational_clip_neg[0]
     for bad, why in (({"warp_drive": 1.0}, "unknown parameter"), ({"translational_stiffness": -5}, "out of range"),
-                     ({"rotational_damping": float("nan")}, "finite"), ({"nullspace_stiffness": True}, "finite")):
+                     ({"rotational_damping": float("nan")}, "finite"), ({"nullspace_stiffness": True}, "finite"),
+                     ({"nullspace_stiffness": 10**400}, r"=<integer of ~401 digits> is not a finite number"),
+                     ({"nullspace_stiffness": 1e5}, r"=100000 out of range; allowed: 0\.\.100 "),
+                     ({"translational_stiffness": 6000.5}, r"allowed: 0\.\.6000"),
+                     ({"rotational_clip_neg_z": 0.2}, r"allowed: 0\.\.0\.1 ")):
         with pytest.raises(ValueError, match=why):
             check_serl_params(bad)
+    # serl_franka_controllers cfg/compliance_param.cfg: every name has its range, the defaults inside.
+    assert set(SERL_PARAM_RANGES) == set(serl_param_names())
+    check_serl_params(impedance_to_serl(ctl.ImpedanceParams()) | {"translational_stiffness": 6000,
+                                                                   "rotational_Ki": 100})
     c = FrankaClient(f"http://127.0.0.1:{free_port()}/")
     with pytest.raises(RobotError, match="update_param: refusing to send: unknown parameter"):
         c.update_param({"warp_drive": 1.0})
@@ -91,6 +100,12 @@ def test_server_not_running_is_a_clear_error() -> None:
     with pytest.raises(RobotError, match="/pose: connection refused"):  # a command is tried once
         c.send_pose([0.5, 0, 0.3, 1, 0, 0, 0])
     assert c.requests_sent == 4
+
+
+def test_token_from_the_environment_is_required(server: FakeRobotProcess) -> None:
+    with pytest.raises(RobotError, match=r"/getstate: HTTP 401: missing or wrong X-Symmgrid-Token"):
+        FrankaClient(server.url, timeout=2.0).get_state()
+    assert FrankaClient(server.url, token=TOKEN, timeout=2.0).get_state().pose.shape == (7,)
 
 
 def test_slow_response_times_out_and_pose_is_never_retried(client: FrankaClient, server: FakeRobotProcess) -> None:

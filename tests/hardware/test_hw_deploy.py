@@ -99,8 +99,8 @@ def test_deploy_ctrl_c_holds_the_pose(server: FakeRobotProcess, runs, tmp_path) 
             return client.status()["requests"].get(route, 0)
 
         params0, deadline = count("update_param"), time.monotonic() + 90
-        while time.monotonic() < deadline and count("update_param") < params0 + 2:
-            time.sleep(0.1)  # reset: PRECISION, move, COMPLIANCE
+        while time.monotonic() < deadline and count("update_param") < params0 + 3:
+            time.sleep(0.1)  # reset: COMPLIANCE, PRECISION, move, COMPLIANCE
         poses0 = count("pose")
         while time.monotonic() < deadline and count("pose") < poses0 + 5:
             time.sleep(0.1)  # a few episode steps

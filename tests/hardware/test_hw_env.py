@@ -1,5 +1,6 @@
 """RealFrankaEnv on a fake-robot process: obs/action spec, sim/real parity, NaN action, crash mid-episode,
-SERL's image preprocessing and the binary gripper."""
+SERL's image preprocessing, SERL's step requests (`/clearerr` before `/pose`), the 10 Hz loop with the
+observation fetch and a policy's time inside it, and SERL's binary gripper."""
 
 from __future__ import annotations
 
@@ -16,7 +17,7 @@ from symmgrid_mjx import policy as pol
 from symmgrid_mjx.fake_robot import FakeRobotProcess
 from symmgrid_mjx.hardware.cameras import CameraError, OpenCVCamera, process_frame
 from symmgrid_mjx.hardware.client import FrankaClient, RobotError
-from symmgrid_mjx.hardware.real_env import NonFiniteActionError, RealFrankaEnv, env_spec_dict
+from symmgrid_mjx.hardware.real_env import OVERRUN_TOLERANCE_S, NonFiniteActionError, RealFrankaEnv, env_spec_dict
 from symmgrid_mjx.robot import serl
 
 TASK = serl.PEG_INSERT
@@ -60,7 +61,7 @@ def test_observation_and_action_spec_match_the_sim(env: RealFrankaEnv) -> None:
     for _ in range(3):  # pushing against the safety box's top: the command stays in the box
         obs, r, term, trunc, info = env.step(np.array([0.0, 0.0, -1.0, 0.0, 0.0, 0.0]))
         assert info["commanded_pose"][2] <= TASK.box_high[2] + 1e-6 and r == 0.0 and not (term or trunc)
-    assert 0.09 <= info["step_s"] < 0.5  # paced to the 10 Hz period
+    assert 0.095 <= info["step_s"] < 0.5  # paced to the 10 Hz period
     with pytest.raises(ValueError, match="action shape"):
         env.step(np.zeros(7))
 
@@ -130,24 +131,65 @@ def test_nan_action_is_never_sent(env: RealFrankaEnv) -> None:
     assert env.nonfinite_actions == 2
 
 
+def test_step_sends_clearerr_before_pose_as_serl(env: RealFrankaEnv) -> None:
+    """FrankaEnv.step: `_send_pos_command` posts /clearerr, then /pose; then /getstate (and the cameras)."""
+    env.reset(seed=4)
+    start = env.client.request_log()[-1]["i"] + 1
+    for _ in range(3):
+        _, _, _, _, info = env.step(np.array([0.2, -0.1, 0.0, 0.0, 0.0, 0.1]))
+    log = env.client.request_log(since=start)
+    assert [e["route"] for e in log] == ["clearerr", "pose", "getstate", "getimage", "getimage"] * 3
+    assert all(e["code"] == 200 for e in log)
+    np.testing.assert_allclose(log[-4]["body"]["arr"], info["commanded_pose"], atol=1e-9)
+
+
+def test_loop_holds_10_hz_with_the_observation_fetch_and_a_policy(env: RealFrankaEnv) -> None:
+    """The period from one observation to the next (what the policy loop runs at) is 1/hz with the
+    /getstate + camera fetch and 15 ms of policy inside it; `overruns` counts the steps over 1/hz + tol."""
+    obs, _ = env.reset(seed=5)
+    n0 = env.overruns
+    start = env.client.request_log()[-1]["i"] + 1
+    t_prev, periods, step_s = time.monotonic(), [], []
+    for _ in range(25):
+        time.sleep(0.015)  # the policy
+        obs, _, term, trunc, info = env.step(np.zeros(6))
+        t = time.monotonic()
+        periods.append(t - t_prev)
+        step_s.append(info["step_s"])
+        t_prev = t
+        assert not (term or trunc)
+    periods, step_s = np.array(periods[1:]), np.array(step_s)
+    assert abs(np.median(periods) - 0.1) < 0.006 and periods.mean() < 0.11, periods
+    np.testing.assert_allclose(periods, step_s[1:], atol=0.015)  # info["step_s"] is that period
+    assert env.overruns - n0 == int(np.sum(step_s > env.period + OVERRUN_TOLERANCE_S))  # counts real ones
+    poses = [e["t"] for e in env.client.request_log(since=start) if e["route"] == "pose"]
+    assert abs(np.median(np.diff(poses)) - 0.1) < 0.006  # the robot sees a command every 0.1 s
+
+
 def test_relocation_binary_gripper_semantics(server: FakeRobotProcess) -> None:
-    """7-D task: +-0.5 thresholds, a command only when the state changes, -0.1 per toggle."""
+    """7-D task: +-0.5 thresholds, a command only when SERL's binary state changes (open at start), -0.1
+    per toggle; the toggle blocks (no /pose meanwhile) and comes before the pose, as SERL's step."""
     client = FrankaClient(server.url, timeout=2.0)
     e = RealFrankaEnv(client, "object_relocation", reward_fn=lambda s: 0.0, gripper_sleep_s=0.4,
                       randomize_reset=False)
     e.reset(seed=0)
     n0 = client.status()["requests"]
-    _, r_open, _, _, i1 = e.step(np.array([0, 0, 0, 0, 0, 0, 0.9]))
-    _, r_keep, _, _, i2 = e.step(np.array([0, 0, 0, 0, 0, 0, 0.9]))
-    _, r_mid, _, _, _ = e.step(np.array([0, 0, 0, 0, 0, 0, -0.4]))
-    _, r_close, _, _, i4 = e.step(np.array([0, 0, 0, 0, 0, 0, -0.6]))
+    start = client.request_log()[-1]["i"] + 1
+    _, r_keep, _, _, i1 = e.step(np.array([0, 0, 0, 0, 0, 0, 0.9]))  # already open: nothing sent
+    _, r_close, _, _, i2 = e.step(np.array([0, 0, 0, 0, 0, 0, -0.6]))
+    _, r_mid, _, _, i3 = e.step(np.array([0, 0, 0, 0, 0, 0, -0.4]))
+    _, r_open, _, _, i4 = e.step(np.array([0, 0, 0, 0, 0, 0, 0.6]))
     n1 = client.status()["requests"]
-    assert i1["gripper_toggled"] and not i2["gripper_toggled"] and i4["gripper_toggled"]
-    assert (r_open, r_keep, r_mid, r_close) == pytest.approx((-0.1, 0.0, 0.0, -0.1))
+    assert not i1["gripper_toggled"] and i2["gripper_toggled"] and not i3["gripper_toggled"]
+    assert i4["gripper_toggled"] and not e.gripper_closed
+    assert (r_keep, r_close, r_mid, r_open) == pytest.approx((0.0, -0.1, 0.0, -0.1))
     assert n1.get("open_gripper", 0) - n0.get("open_gripper", 0) == 1
     assert n1.get("close_gripper", 0) - n0.get("close_gripper", 0) == 1
-    assert client.status()["watchdog"]["trips"] == 0 or not client.status()["watchdog"]["tripped"]
-    client.move_gripper(191)  # back to the peg grasp for the other tests
+    log = [x for x in client.request_log(since=start) if x["route"] in ("close_gripper", "clearerr", "pose")]
+    i = [x["route"] for x in log].index("close_gripper")
+    assert [x["route"] for x in log[i : i + 3]] == ["close_gripper", "clearerr", "pose"]
+    assert log[i + 1]["t"] - log[i]["t"] >= 0.4  # SERL sleeps after the gripper command
+    assert not i2["overrun"] and i2["step_s"] > 0.4  # a gripper wait is not an overrun
     client.joint_reset()
 
 
@@ -167,7 +209,7 @@ def test_server_killed_mid_episode() -> None:
         e.step(np.zeros(6))
         srv.kill()
         t0 = time.monotonic()
-        with pytest.raises(RobotError, match=r"/pose: connection refused"):
+        with pytest.raises(RobotError, match=r"/clearerr: connection refused"):  # SERL's step: clearerr first
             e.step(np.zeros(6))
         with pytest.raises(RobotError, match=r"/getstate: connection refused"):
             e.hold()
