@@ -23,12 +23,12 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 from _common import write_result  # noqa: E402
 
 
-def record(study_dir: Path, tag: str, study_argv: list[str]) -> Path:
+def record(study_dir: Path, tag: str, study_argv: list[str], out: Path | None = None) -> Path:
     res = json.loads((study_dir / "results.json").read_text())
     grid = [{"K": r["K"], "width": r["width"], "nauc": [p["nauc_standard"] for p in r["per_seed"]],
              "nauc_paper_form": [p["nauc_paper"] for p in r["per_seed"]],
              **{k: v for k, v in r.items() if k != "per_seed"}} for r in res["grid"]]
-    out = ROOT / "benchmarks" / "results" / f"prestudy_{res['task']}_{tag}.json"
+    out = out or ROOT / "benchmarks" / "results" / f"prestudy_{res['task']}_{tag}.json"
     write_result(out, "prestudy", {
         "study_command": "python -m symmgrid_mjx study " + shlex.join(study_argv), "task": res["task"],
         "regime": res["regime"], "runs": res["runs"], "runs_planned": res["runs_planned"],

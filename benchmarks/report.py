@@ -177,6 +177,37 @@ def peg_insert_study(d: Doc) -> Rows:
     return rows
 
 
+def _pm(r: Doc, key: str) -> str:
+    m, e = r.get(f"{key}_mean"), r.get(f"{key}_sem")
+    return "-" if m is None else f"{num(float(m))} +- {num(float(e or 0.0))}"
+
+
+def prestudy(d: Doc) -> Rows:
+    """One row per (K, W) of a pre-study, then the paper's figures beside ours."""
+    rows = []
+    for r in d.get("grid", []):
+        reached = f"{r.get('n_reached', 0)}/{r.get('n_seeds')}"
+        ratio = "baseline" if r["K"] == 1 else (
+            "-" if r.get("nauc_ratio") is None else
+            f"nAUC ratio vs K=1 {r['nauc_ratio']:.2f} [{r['nauc_ratio_lo']:.2f}, {r['nauc_ratio_hi']:.2f}]; paper form "
+            f"{num(r.get('nauc_paper_ratio'))}")
+        rows.append([d.get("regime"), r["K"], r["width"], f"{r.get('n_seeds')} seeds, {d.get('env_steps'):,} steps",
+                     f"{_pm(r, 'steps_to_threshold')} ({reached})", _pm(r, "robot_minutes_to_threshold"),
+                     _pm(r, "nauc_standard"), num(r.get("nauc_paper")), _pm(r, "final_success"), ratio])
+    paper = d.get("paper")
+    if isinstance(paper, list):  # the paper's SERL / SymmGrid figures and ratio beside ours (K=1 / K=paper's)
+        for c in paper:
+            ours = [v for k, v in c.items() if k.startswith("ours_K") and k != "ours_K1"]
+            rows.append(["paper vs ours", "-", "-", c["quantity"],
+                         f"paper {num(c.get('paper_serl'))} / {num(c.get('paper_symmgrid'))}",
+                         f"ratio {num(c.get('paper_ratio'))}",
+                         f"ours {num(c.get('ours_K1'))} / {num(ours[0] if ours else None)}",
+                         f"ratio {num(c.get('ours_ratio'))}", c.get("ours_note") or "-", "-"])
+    rows.append(["wall-clock", "-", "-", f"{d.get('runs')} runs", f"{num(d.get('wallclock_s'))} s (compile included)",
+                 "-", "-", "-", "-", "-"])
+    return rows
+
+
 # kind: (title, what one row measures, columns before the baseline column, renderer)
 KINDS: dict[str, tuple[str, str, str, Callable[[Doc], Rows]]] = {
     "env_throughput": ("Environment throughput", "One env-step = one 10 Hz policy step: 20 x 5 ms physics substeps "
@@ -209,6 +240,12 @@ KINDS: dict[str, tuple[str, str, str, Callable[[Doc], Rows]]] = {
                          "compile; nAUC over the span the JSON records.",
                          "K;seed;seed's device;env steps to 90%;wall-clock to 90% s;nAUC;final eval success",
                          peg_insert_study),
+    "prestudy": ("K x width pre-study (`python -m symmgrid_mjx study`)", "Eval success of the deterministic policy, "
+                 "50 episodes every 500 learner steps; mean +- SEM over seeds; robot minutes = env steps / 10 Hz + "
+                 "3.5 s per reset; nAUC standard = area / span per seed over env steps, paper form = the authors' "
+                 "script; ratio interval: 95% bootstrap over seeds. K = 1 is every width's baseline.",
+                 "regime;K;W m;runs;env steps to 90% (reached);robot min to 90%;nAUC;nAUC paper form;final success",
+                 prestudy),
     "robot_latency": ("Robot adapter latency", "Loopback round trips against `fake-robot`.",
                       "route;p50 ms;p95 ms;p99 ms;max ms", robot_latency),
 }

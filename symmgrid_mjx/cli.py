@@ -231,6 +231,13 @@ def cmd_study(args: argparse.Namespace) -> None:
     from symmgrid_mjx.training import config as tc
 
     _quiet_warp()
+    if args.num_processes > 1:  # before anything starts a JAX backend
+        if not args.coordinator or not 0 <= args.process_id < args.num_processes:
+            raise CliError(f"--num-processes {args.num_processes} needs --coordinator HOST:PORT and --process-id in "
+                           f"0..{args.num_processes - 1} (got {args.coordinator!r}, {args.process_id})")
+        jax.config.update("jax_cpu_collectives_implementation", "gloo")  # CPU hosts; GPUs use NCCL
+        jax.distributed.initialize(args.coordinator, args.num_processes, args.process_id)
+        jax.config.update("jax_default_device", jax.local_devices()[0])  # each host trains on its own devices
     platform = "gpu" if jax.default_backend() == "gpu" else "cpu"
     over = tc.overrides_from_args(args)
     try:
@@ -256,6 +263,8 @@ def cmd_study(args: argparse.Namespace) -> None:
     if cache:
         print(f"compilation cache: {cache} (--compile-cache off to disable)", flush=True)
     result = run_study(study, base, study_dir, resume=bool(args.resume), progress=args.progress)
+    if args.num_processes > 1:
+        jax.distributed.shutdown()
     print(json.dumps({k: result[k] for k in ("study_dir", "runs", "wallclock_s") if k in result}), flush=True)
 
 
@@ -306,6 +315,10 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--progress", default=True, action=argparse.BooleanOptionalAction, help="show the progress bar")
     st.add_argument("--compile-cache", default="auto", metavar="DIR|auto|off",
                     help=f"JAX persistent compilation cache (auto: {DEFAULT_COMPILE_CACHE} on CPU, off on GPU)")
+    st.add_argument("--num-processes", type=_positive_int("--num-processes"), default=1,
+                    help="hosts sharing the grid (jax.distributed; one command per host, one shared study dir)")
+    st.add_argument("--process-id", type=int, default=0, help="this host's index in 0..num_processes-1")
+    st.add_argument("--coordinator", default=None, metavar="HOST:PORT", help="process 0's address (jax.distributed)")
     add_config_args(st, exclude=STUDY_OWNED)
     st.set_defaults(fn=cmd_study)
 

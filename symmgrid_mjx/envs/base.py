@@ -212,7 +212,9 @@ class Env(BraxEnv):
         mjx_impl = config.impl if config.impl != "c" else ("warp" if config.camera_names else "jax")
 
         def put(mm: mujoco.MjModel) -> Any:
-            mx = mjx.put_model(mm, impl=mjx_impl)
+            # On this process's first device (MJX's default is the first global one, another host's under
+            # jax.distributed).
+            mx = mjx.put_model(mm, impl=mjx_impl, device=jax.local_devices()[0])
             return _mute_solver_limit_prints(mx) if mjx_impl == "warp" and not config.warn_solver_limits else mx
 
         self.mx = put(m)
@@ -230,7 +232,7 @@ class Env(BraxEnv):
                 naconmax=num_worlds * config.max_contacts_per_world,
                 njmax=config.max_constraints_per_world,
             )
-        self._data0 = mjx.make_data(m, impl=mjx_impl, **kw)
+        self._data0 = mjx.make_data(m, impl=mjx_impl, device=jax.local_devices()[0], **kw)
         self.cameras = config.camera_names
         # Nominal reset joint configuration (host, once): IK seed and nullspace target.
         p = self.params

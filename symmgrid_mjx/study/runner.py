@@ -101,32 +101,46 @@ def load_study(study_dir: str | Path) -> tuple[StudyConfig, TrainConfig, dict[st
 
 def run_study(study: StudyConfig, base: TrainConfig, study_dir: str | Path, *, resume: bool = False,
               log: Callable[[str], None] = print, progress: bool = True) -> dict[str, Any]:
-    """Train every program of `study` (skipping finished ones when resuming) and write the results."""
+    """Train every program of `study` (skipping finished ones when resuming) and write the results.
+
+    Under JAX's multi-process runtime (`jax.distributed.initialize`, one process per host; the CLI's
+    `--num-processes`), process p of P trains programs p, p + P, ... on its local devices, all in the one
+    study directory (a file system every host sees); once every process is done (a barrier over all
+    devices), process 0 writes the results. Each run is seeded, so the split does not change them."""
+    import jax
+
     from symmgrid_mjx.study import report
 
+    pid, nproc = jax.process_index(), jax.process_count()
     study_dir = Path(study_dir)
     state_path = study_dir / STUDY_FILE
     if not resume and state_path.exists():
         raise ValueError(f"--study-dir {str(study_dir)!r} is invalid: it already holds a study; allowed: a new "
                          f"directory, or --resume {str(study_dir)!r} to continue it")
+    if nproc > 1:  # every process has checked the directory before process 0 writes to it
+        _barrier("symmgrid_mjx_study_checked", 600)
     study_dir.mkdir(parents=True, exist_ok=True)
     state = json.loads(state_path.read_text()) if resume else {
         "study": study.to_dict(), "train": base.to_dict(), "wall_s": 0.0, "programs": {}}
-    _write_json(state_path, state)
+    if pid == 0:
+        _write_json(state_path, state)
     programs = study.programs()
+    mine = [i for i in range(len(programs)) if i % nproc == pid]
     steps_per_run = base.max_transitions()
-    done_runs = sum(study.real_runs(i) for i in range(len(programs)) if _done(study_dir, i))
-    bar = GridProgress(len(study.runs()) * steps_per_run, done_runs * steps_per_run, log, progress)
+    total = sum(study.real_runs(i) for i in mine)
+    done_runs = sum(study.real_runs(i) for i in mine if _done(study_dir, i))
+    bar = GridProgress(total * steps_per_run, done_runs * steps_per_run, log, progress)
     trainer = None
     t0, wall0 = time.perf_counter(), float(state["wall_s"])
+    where = f" (process {pid} of {nproc}: programs {mine})" if nproc > 1 else ""
     log(f"study: {len(study.runs())} runs ({len(study.K)} K x {len(study.width)} W x {study.seeds} seeds) in "
         f"{len(programs)} program(s) of {len(programs[0])}, regime {study.regime}, {base.run.env_steps} env steps "
-        f"each; {study_dir}")
+        f"each; {study_dir}{where}")
     try:
-        for i in range(len(programs)):
-            pdir = _program_dir(study_dir, i)
+        for i in mine:
             if _done(study_dir, i):
                 continue
+            pdir = _program_dir(study_dir, i)
             if pdir.exists():  # unfinished: restart it
                 shutil.rmtree(pdir)
             pdir.mkdir(parents=True)
@@ -140,19 +154,32 @@ def run_study(study: StudyConfig, base: TrainConfig, study_dir: str | Path, *, r
             summary = runner.run(cfg, progress_fn=bar, trainer=trainer)
             bar.finish_program()
             if not (study_dir / "demos.npz").is_file() and (pdir / "demos.npz").is_file():
-                shutil.copyfile(pdir / "demos.npz", study_dir / "demos.npz")
+                atomic_write(study_dir / "demos.npz", lambda tmp, src=pdir / "demos.npz": shutil.copyfile(src, tmp))
             _write_json(pdir / "done.json", {"wall_s": time.perf_counter() - tp, "runs": programs[i],
-                                             "real_runs": study.real_runs(i),
+                                             "real_runs": study.real_runs(i), "process": pid,
+                                             "trace_counts": dict(trainer.trace_counts),
                                              "startup": summary.get("startup", {})})
-            state["wall_s"] = wall0 + time.perf_counter() - t0
-            state["programs"][f"p{i:03d}"] = {"wall_s": time.perf_counter() - tp}
-            state["trace_counts"] = dict(trainer.trace_counts)  # of this process's one Trainer
-            _write_json(state_path, state)
+            if pid == 0:
+                state["wall_s"] = wall0 + time.perf_counter() - t0
+                state["programs"][f"p{i:03d}"] = {"wall_s": time.perf_counter() - tp}
+                state["trace_counts"] = dict(trainer.trace_counts)  # of this process's one Trainer
+                _write_json(state_path, state)
     finally:
         bar.close()
+    if nproc > 1:
+        _barrier("symmgrid_mjx_study_done", 7 * 24 * 3600)  # the others may still train for hours
+        for i in range(len(programs)):  # the other processes' programs, as they recorded them
+            if i not in mine and _done(study_dir, i):
+                state["programs"][f"p{i:03d}"] = {"wall_s": json.loads((_program_dir(study_dir, i) / "done.json")
+                                                                      .read_text())["wall_s"]}
     state["wall_s"] = wall0 + time.perf_counter() - t0
-    _write_json(state_path, state)
-    return report.write_results(study_dir)
+    result = {"study_dir": str(study_dir), "process": pid, "programs": mine}
+    if pid == 0:
+        _write_json(state_path, state)
+        result = report.write_results(study_dir)
+    if nproc > 1:
+        _barrier("symmgrid_mjx_study_results", 3600)  # every process leaves together
+    return result
 
 
 def _program_dir(study_dir: Path, i: int) -> Path:
@@ -161,3 +188,10 @@ def _program_dir(study_dir: Path, i: int) -> Path:
 
 def _done(study_dir: Path, i: int) -> bool:
     return (_program_dir(study_dir, i) / "done.json").is_file()
+
+
+def _barrier(name: str, timeout_s: int) -> None:
+    """Wait for every JAX process (the distributed runtime's coordination service; no device collective)."""
+    from orbax.checkpoint import multihost
+
+    multihost.get_barrier_sync_fn()(key=name, timeout_ms=timeout_s * 1000)

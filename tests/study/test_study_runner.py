@@ -84,3 +84,65 @@ def test_study_cli_errors_are_one_line_exit_2(argv, match, capsys):
     assert cli.main(["study", *argv]) == 2
     err = capsys.readouterr().err.strip()
     assert match in err and "\n" not in err and "Traceback" not in err
+
+
+def _tiny_argv(study_dir) -> list[str]:
+    from symmgrid_mjx.training.config import flag_of
+
+    argv = ["study", "--task", STUDY.task, "--K", "1,3", "--width", "0.05,0.1", "--seeds", "2", "--parallel-runs", "3",
+            "--study-dir", str(study_dir), "--no-progress", "--profile", "cpu"]
+    for path, v in TINY.items():
+        argv += [flag_of(path), ",".join(map(str, v)) if isinstance(v, tuple) else str(v)]
+    return argv
+
+
+@pytest.mark.slow
+def test_two_processes_split_the_grid_and_give_the_one_process_results(tiny_study, tmp_path):
+    """jax.distributed on CPU (gloo): two local processes, one per program, write what one process wrote."""
+    import os
+    import socket
+    import subprocess
+    import sys
+
+    _, _, result = tiny_study
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    d = tmp_path / "s"
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"} | {"XLA_FLAGS": os.environ.get("XLA_FLAGS", "")}
+    procs = [subprocess.Popen([sys.executable, "-m", "symmgrid_mjx", *_tiny_argv(d), "--num-processes", "2",
+                               "--process-id", str(i), "--coordinator", f"127.0.0.1:{port}", "--compile-cache", "off"],
+                              env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) for i in range(2)]
+    outs = [p.communicate(timeout=900)[0] for p in procs]
+    outs = [o[-3000:] for o in outs]
+    assert [p.returncode for p in procs] == [0, 0], outs
+    assert "process 0 of 2: programs [0]" in outs[0] and "process 1 of 2: programs [1]" in outs[1]
+    done = [json.loads((d / "programs" / f"p{i:03d}" / "done.json").read_text()) for i in range(2)]
+    assert [x["process"] for x in done] == [0, 1]
+    two = json.loads((d / "results.json").read_text())
+    assert [c["success"] for c in two["curves"]] == [c["success"] for c in result["curves"]]
+    assert [(r["K"], r["width"], r["nauc_standard_mean"]) for r in two["grid"]] == \
+        [(r["K"], r["width"], r["nauc_standard_mean"]) for r in result["grid"]]
+
+
+def test_the_benchmark_record_renders_in_results_md(tiny_study, tmp_path):
+    """benchmarks/prestudy.py's JSON (the fields the issue names) and its RESULTS.md section, from a study dir."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    sys.path.insert(0, str(root / "benchmarks"))
+    import prestudy
+
+    d, _, _ = tiny_study
+    out = prestudy.record(d, "cpu", ["--K", "1,3"], out=tmp_path / "results" / "prestudy_peg_reach_cpu.json")
+    doc = json.loads(out.read_text())
+    assert {"device", "regime", "runs", "env_steps", "wallclock_s"} <= set(doc) and doc["runs"] == 6
+    assert all(len(g["nauc"]) == 2 for g in doc["grid"])  # per (K, W): the per-seed nAUC
+    md = tmp_path / "RESULTS.md"
+    r = subprocess.run([sys.executable, str(root / "benchmarks" / "report.py"), "--results", str(out.parent),
+                        "--out", str(md)], capture_output=True, text=True, check=False)
+    assert r.returncode == 0, r.stderr
+    text = md.read_text()
+    assert "K x width pre-study" in text and text.count("| robot | 3 |") == 2 and "| robot | 1 |" in text
