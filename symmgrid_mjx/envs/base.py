@@ -191,15 +191,19 @@ class Env(BraxEnv):
         task_cls: type[Task],
         num_worlds: int = 1,
         render_devices: list[str] | None = None,
+        params: serl.TaskParams | None = None,
     ) -> None:
         """`num_worlds` worlds (per device); `render_devices` (Warp names, e.g. ["cuda:0", "cuda:1"]) makes
         one render context per device for a world batch sharded over devices. Under MJX-Warp the worlds
         share one contact buffer sized for `num_worlds`: vmapping the env over N worlds yourself (brax's
-        wrappers), pass `num_worlds=N`."""
+        wrappers), pass `num_worlds=N`. `params` replaces the task's SERL parameters (same task name; e.g.
+        another `gripper`)."""
         if not isinstance(num_worlds, int) or num_worlds < 1:
             raise _invalid("num_worlds", num_worlds, "a positive integer")
+        if params is not None and params.name != config.task:
+            raise _invalid("params.name", params.name, f"the config's task {config.task!r}")
         self.config = config
-        self.params = config.params
+        self.params = config.params if params is None else params
         self.num_worlds = num_worlds
         m = assets.compile_scene(task_cls.scene, task_cls.tool)
         m.opt.timestep = config.physics_dt
@@ -375,13 +379,18 @@ class Env(BraxEnv):
         return d, info
 
     def _wrench(self, d: mjx.Data) -> tuple[jnp.ndarray, jnp.ndarray]:
-        """External wrench on the hand in the base frame (`wrench.external_wrench`)."""
+        """SERL's `force`/`torque` (`K_F_ext_hat_K`: TCP frame, about the TCP; `wrench.external_wrench`)."""
         i = self.ids
         return wrench.external_wrench(
             d.sensordata[i.force_adr : i.force_adr + 3], d.sensordata[i.torque_adr : i.torque_adr + 3],
-            d.site_xmat[i.flange_site].reshape(3, 3), i.hand_subtree_mass, i.hand_subtree_com_local,
-            self.mj_model.opt.gravity,
+            d.site_xmat[i.flange_site].reshape(3, 3), d.site_xpos[i.flange_site],
+            d.site_xmat[i.tcp_site].reshape(3, 3), d.site_xpos[i.tcp_site],
+            i.hand_subtree_mass, i.hand_subtree_com_local, self.mj_model.opt.gravity,
         )
+
+    def _gripper_reading(self, d: mjx.Data) -> jnp.ndarray:
+        """`gripper_pose` in the units of the task's gripper (`serl.gripper_reading`)."""
+        return serl.gripper_reading(d.qpos[self.ids.finger_qpos].sum(), self.params.gripper, 2 * fr3.FINGER_MAX)
 
     def _tcp_vel(self, d: mjx.Data) -> jnp.ndarray:
         q, dq = self._arm(d)
@@ -406,8 +415,7 @@ class Env(BraxEnv):
         p = self.params
         tcp = self.tcp_pose7(d)
         force, torque = self._wrench(d)
-        opening = d.qpos[self.ids.finger_qpos].sum() / (2 * fr3.FINGER_MAX)
-        state = serl.flat_state(tcp, self._tcp_vel(d), force, torque, opening, info["reset_pose"])
+        state = serl.flat_state(tcp, self._tcp_vel(d), force, torque, self._gripper_reading(d), info["reset_pose"])
         obs = {"state": state}
         terms = self.task.reward(d, tcp, info)
         success = terms["success"]

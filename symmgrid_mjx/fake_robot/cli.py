@@ -1,7 +1,10 @@
 """`main(argv)`: the `fake-robot` command, a simulated FR3 behind SERL's franka_server HTTP API.
 
     python -m symmgrid_mjx fake-robot --task peg_insert [--host 127.0.0.1] [--port 5000]
-        [--token T] [--image-size 128] [--debug]
+        [--token T] [--image-size 128] [--gripper franka|robotiq] [--debug]
+
+`--gripper` (default: the task's `TaskParams.gripper`) sets what `gripper_pos` reads and what
+`/move_gripper` means, as SERL's server with that gripper (`serl.gripper_reading`).
 
 The token may instead come from the environment variable SYMMGRID_ROBOT_TOKEN (not visible in `ps`);
 `--token` wins, and an empty value means no token.
@@ -15,6 +18,7 @@ once requests are served; the HTTP server runs in the main thread.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import signal
 import sys
@@ -46,6 +50,7 @@ def _main(argv: list[str] | None) -> int:
     ap.add_argument("--token", default=None,
                     help=f"require this {TOKEN_HEADER} header (default: ${TOKEN_ENV} if set and non-empty)")
     ap.add_argument("--image-size", type=int, default=128, help="default /getimage size (square)")
+    ap.add_argument("--gripper", default=None, help="franka or robotiq (default: the task's TaskParams.gripper)")
     ap.add_argument("--debug", action="store_true", help="enable /debug_fault (fault injection, tests)")
     args = ap.parse_args(argv)
     if not 0 <= args.port <= 65535:
@@ -58,19 +63,24 @@ def _main(argv: list[str] | None) -> int:
     if args.token is not None and (not args.token.isprintable() or not args.token.strip()):
         ap.error(f"{token_src} must be printable and not blank")
 
+    from symmgrid_mjx.robot import serl
+
+    if args.gripper is not None and args.gripper not in serl.GRIPPERS:
+        ap.error(f"--gripper {args.gripper!r} invalid; allowed: {', '.join(serl.GRIPPERS)}")
     _default_gl_backend()
     from symmgrid_mjx.envs import registry
 
     try:
-        registry.get_task(args.task)
+        rec = registry.get_task(args.task)
     except ValueError as e:
         ap.error(f"--task: {str(e).splitlines()[0]}")
+    params = rec.params if args.gripper is None else dataclasses.replace(rec.params, gripper=args.gripper)
 
     from symmgrid_mjx.fake_robot.server import serve
     from symmgrid_mjx.fake_robot.sim import FakeRobot
 
     try:
-        robot = FakeRobot(args.task, image_size=args.image_size)
+        robot = FakeRobot(args.task, image_size=args.image_size, params=params)
     except (OSError, ValueError) as e:  # e.g. a scene file missing from the assets
         print(f"fake-robot: error: cannot build the {args.task} simulation: {str(e).splitlines()[0]}",
               file=sys.stderr)
@@ -90,7 +100,7 @@ def _main(argv: list[str] | None) -> int:
     robot.start()
     robot.warm_in_background()
     host, port = server.server_address[:2]
-    print(f"fake-robot ready on http://{host}:{port}/ task={args.task} "
+    print(f"fake-robot ready on http://{host}:{port}/ task={args.task} gripper={params.gripper} "
           f"token={'on' if args.token else 'off'} debug={'on' if args.debug else 'off'}", flush=True)
     try:
         server.serve_forever(poll_interval=0.2)

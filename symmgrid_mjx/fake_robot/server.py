@@ -80,17 +80,20 @@ def _routes(srv: FakeRobotServer, debug: bool) -> dict[str, Callable[[Any], Repl
         robot.set_pose(b["arr"])
         return _text("Moved")
 
+    gripper = robot.task.gripper
+    # What /move_gripper's 0..255 means for the configured gripper (serl.gripper_command_width).
+    move_units = "0 closed .. 255 = 0.1 m open" if gripper == "franka" else "0 open .. 255 closed"
+
     def move_gripper(b: Any) -> Reply:
         if not isinstance(b, dict) or "gripper_pos" not in b:
-            raise BadRequest('body must be {"gripper_pos": N} (0 open .. 255 closed; clipped to 0..255)')
+            raise BadRequest(f'body must be {{"gripper_pos": N}} ({move_units}; clipped to 0..255)')
         v = b["gripper_pos"]
         f = json_float(v)
         if f is None:
             raise BadRequest(f"gripper_pos={show_value(v)} is not a finite number; allowed: a number, "
-                             "clipped to 0..255 (0 open, 255 closed)")
+                             f"clipped to 0..255 ({move_units})")
         pos = max(0, min(255, int(f)))  # franka_server.py: np.clip(int(gripper_pos["gripper_pos"]), 0, 255)
-        # Robotiq's convention (robotiq_gripper_server.py: rPR 0 open, 255 closed).
-        robot.set_gripper(fr3.FINGER_MAX * (1.0 - pos / 255.0))
+        robot.set_gripper(serl.gripper_command_width(pos, gripper, 2 * fr3.FINGER_MAX) / 2)  # per finger
         return _text("Moved Gripper")
 
     def simple(fn: Callable[[], Any], text: str) -> Callable[[Any], Reply]:

@@ -7,8 +7,9 @@ jitted JAX impedance law (`robot.controller.control`, one compile per distinct `
 every substep; "render" owns the `mujoco.Renderer`s (GL contexts are per thread) and serves
 `render()`; "warm" compiles the other SERL parameter sets at start. Callers (the HTTP request threads)
 use the public methods, all serialised by one `RLock`. `state()` is one jitted readout (Jacobian,
-`J dq`, and the flange wrench through `envs.wrench.external_wrench`, as the MJX env computes it) plus the
-TCP quaternion as SERL's server computes it (`quat_as_serl_server`).
+`J dq`, the wrench as SERL sends it through `envs.wrench.external_wrench` and the gripper reading in the
+task's gripper units through `serl.gripper_reading`, as the MJX env computes them) plus the TCP quaternion
+as SERL's server computes it (`quat_as_serl_server`).
 
 As on the real stack, the controller holds the last commanded pose for as long as no new one comes
 (SERL's franka_server only publishes equilibrium poses; the C++ controller keeps the last one). The
@@ -85,15 +86,16 @@ def quat_as_serl_server(rot: np.ndarray) -> np.ndarray:
     return q / np.linalg.norm(q)
 
 
-def _make_readout(ids: assets.ModelIds, gravity: np.ndarray) -> Any:
+def _make_readout(ids: assets.ModelIds, gravity: np.ndarray, gripper: str) -> Any:
     mass, com_local = ids.hand_subtree_mass, np.asarray(ids.hand_subtree_com_local, np.float32)
 
     @jax.jit
-    def readout(q, dq, flange_rot, f_sensor, t_sensor):
-        """As envs/base.py: J, vel = J dq, and the external wrench in the base frame."""
+    def readout(q, dq, flange_rot, flange_pos, tcp_rot, tcp_pos, f_sensor, t_sensor, finger_sum):
+        """As envs/base.py: J, vel = J dq, the wrench as SERL sends it (TCP frame) and the gripper reading."""
         jac = fr3.tcp_jacobian(q)
-        force, torque = wrench.external_wrench(f_sensor, t_sensor, flange_rot, mass, com_local, gravity)
-        return jac, jac @ dq, force, torque
+        force, torque = wrench.external_wrench(f_sensor, t_sensor, flange_rot, flange_pos, tcp_rot, tcp_pos,
+                                               mass, com_local, gravity)
+        return jac, jac @ dq, force, torque, serl.gripper_reading(finger_sum, gripper, 2 * fr3.FINGER_MAX)
 
     return readout
 
@@ -101,12 +103,17 @@ def _make_readout(ids: assets.ModelIds, gravity: np.ndarray) -> Any:
 class FakeRobot:
     """The simulated arm, controller, gripper and cameras of `task` (see the module doc).
 
-    ValueError (one line, naming the simulated tasks) for a task the registry does not simulate.
+    ValueError (one line, naming the simulated tasks) for a task the registry does not simulate. `params`
+    replaces the task's SERL parameters (same name; e.g. another `gripper`, which sets the units of
+    `gripper_pos` and of `/move_gripper`).
     """
 
-    def __init__(self, task: str = "peg_insert", image_size: int = 128, physics_dt: float = 0.005) -> None:
+    def __init__(self, task: str = "peg_insert", image_size: int = 128, physics_dt: float = 0.005,
+                 params: serl.TaskParams | None = None) -> None:
         rec = registry.get_task(task)
-        self.task = rec.params
+        if params is not None and params.name != rec.name:
+            raise ValueError(f"params.name={params.name!r} is invalid; allowed: the task {rec.name!r}")
+        self.task = rec.params if params is None else params
         m = assets.compile_scene(rec.task_cls.scene, rec.task_cls.tool)
         self.finger_reset = float(rec.task_cls(m, rec.params).finger_opening())
         # A held tool (welded to the hand in the scene) stops the fingers at its grasp opening, as the
@@ -117,7 +124,7 @@ class FakeRobot:
         self.ids = assets.ModelIds.from_model(m)
         self.dt, self.image_size = physics_dt, image_size
         self.cameras = tuple(m.camera(i).name for i in range(m.ncam))
-        self._readout = _make_readout(self.ids, np.array(m.opt.gravity))
+        self._readout = _make_readout(self.ids, np.array(m.opt.gravity), self.task.gripper)
 
         reset7 = np.asarray(serl.pose6_to_pose7(jnp.asarray(self.task.reset_pose, jnp.float32)))
         self.q_reset = fr3.ik_pose7(reset7)
@@ -285,10 +292,14 @@ class FakeRobot:
             tcp_pos = d.site_xpos[i.tcp_site].copy()
             tcp_rot = d.site_xmat[i.tcp_site].copy()
             fl_rot = d.site_xmat[i.flange_site].reshape(3, 3).astype(np.float32)
+            fl_pos = d.site_xpos[i.flange_site].astype(np.float32)
             f_s = d.sensordata[i.force_adr : i.force_adr + 3].astype(np.float32)
             t_s = d.sensordata[i.torque_adr : i.torque_adr + 3].astype(np.float32)
-            grip = float(d.qpos[i.finger_qpos].sum() / (2 * fr3.FINGER_MAX))
-        jac, vel, force, torque = self._readout(q, dq, fl_rot, f_s, t_s)
+            finger_sum = np.float32(d.qpos[i.finger_qpos].sum())
+        jac, vel, force, torque, grip = self._readout(q, dq, fl_rot, fl_pos, tcp_rot.reshape(3, 3).astype(np.float32),
+                                                      tcp_pos.astype(np.float32), f_s, t_s, finger_sum)
+        # As the real servers: a Robotiq's gPO is an integer, the Franka hand's sum a float.
+        grip = int(grip) if self.task.gripper == "robotiq" else float(grip)
         return {
             "pose": [float(x) for x in tcp_pos.astype(np.float32)] + quat_as_serl_server(tcp_rot).tolist(),
             "vel": np.asarray(vel).tolist(),

@@ -66,6 +66,8 @@ class RealFrankaEnv(gym.Env):
     `OpenCVCamera` per entry of `camera_ids` (name -> cv2 device id), else the robot server's
     `/getimage` route (our fake robot). `reward_fn(state) -> float` is required for tasks whose SERL
     reward is a learned classifier (cable routing, relocation); peg insertion uses the pose reward.
+    `params` replaces the task's SERL parameters (same name; e.g. `gripper="robotiq"`); a gripper reading
+    outside the configured gripper's range (`serl.check_gripper_reading`) is refused with a ValueError.
     """
 
     metadata = {"render_modes": []}
@@ -89,8 +91,11 @@ class RealFrankaEnv(gym.Env):
         token: str | None = None,
         compliance: ctl.ImpedanceParams = ctl.COMPLIANCE,
         precision: ctl.ImpedanceParams = ctl.PRECISION,
+        params: serl.TaskParams | None = None,
     ) -> None:
-        self.task = serl.get_task_params(task)
+        self.task = serl.get_task_params(task) if params is None else params
+        if self.task.name != task:
+            raise ValueError(f"params.name={self.task.name!r} is invalid; allowed: the task {task!r}")
         if hz <= 0 or image_size < 8:
             raise ValueError(f"hz={hz!r} must be > 0 and image_size={image_size!r} >= 8")
         if reward_fn is None and task != "peg_insert":
@@ -124,6 +129,9 @@ class RealFrankaEnv(gym.Env):
         self.action_space = box(-1.0, 1.0, (self.task.action_dim,), np.float32)
 
         self.last_state: RobotState = self.client.get_state()  # fails fast, one line, if unreachable
+        # `gripper_pose` is the server's reading unscaled, as SERL's FrankaEnv passes it (metres for the
+        # Franka hand, 0..255 for a Robotiq): refuse one the configured gripper cannot give.
+        serl.check_gripper_reading(self.last_state.gripper_pos, self.task.gripper)
         self.reset_pose7: np.ndarray | None = None
         self.episodes = 0
         self.steps = 0
@@ -261,6 +269,7 @@ class RealFrankaEnv(gym.Env):
         c.clear_error()  # FrankaEnv.reset: self._recover()
         t_fetch = time.monotonic()
         state = c.get_state()
+        serl.check_gripper_reading(state.gripper_pos, self.task.gripper)
         self.reset_pose7 = state.pose.copy()  # RelativeFrame origin: the pose measured at reset
         obs = self._observe(state)
         self._fetched(t_fetch)

@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Mapping
+from typing import Any, Literal
 
 import jax.numpy as jnp
 
@@ -40,6 +41,10 @@ TCP_Y_INDEX = TCP_X_INDEX + 1
 EGOCENTRIC_PREFIX = "wrist"  # cameras on the arm; every other camera is fixed (exocentric)
 REWARD_THRESHOLD: tuple[float, ...] = (0.01, 0.01, 0.01, 0.2, 0.2, 0.2)
 CONTROL_HZ = 10.0
+# The gripper the robot server reports (franka_server.py `--gripper_type`); its reading is `gripper_pose`.
+GRIPPERS: tuple[str, ...] = ("franka", "robotiq")
+ROBOTIQ_CLOSED = 255  # a Robotiq's gPO: 0 open .. 255 closed
+FRANKA_MAX_WIDTH = 0.1  # m; franka_gripper_server.py `move`: "width in [0, 0.1]m"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,6 +65,12 @@ class TaskParams:
     reset_y_offsets: tuple[float, ...] = ()  # relocation: forward/backward reset on either tray
     gripper_penalty: float = 0.0
     max_episode_steps: int = 100
+    # What `gripper_pose` reads (`gripper_reading`); the FR3 twin carries the Franka hand.
+    gripper: Literal["franka", "robotiq"] = "franka"
+
+    def __post_init__(self) -> None:
+        if self.gripper not in GRIPPERS:
+            raise ValueError(f"gripper={self.gripper!r} is invalid; allowed: {', '.join(GRIPPERS)}")
 
     @property
     def action_dim(self) -> int:
@@ -143,6 +154,50 @@ def get_task_params(name: str) -> TaskParams:
     if name not in known:
         raise ValueError(f"unknown task {name!r}; allowed: {', '.join(sorted(known))}")
     return known[name]
+
+
+def gripper_reading(finger_sum: Any, gripper: str, max_width: float) -> jnp.ndarray:
+    """`gripper_pose` as a SERL server with `gripper` reports it, from the fingers' summed opening (m).
+
+    "franka": the finger-position sum in metres, as is (franka_gripper_server.py `_update_gripper`:
+    `self.gripper_pos = np.sum(msg.position)` of /franka_gripper/joint_states). "robotiq": the raw `gPO`
+    (robotiq_gripper_server.py `_update_gripper`: `self.gripper_pos = msg.gPO`, 0 open .. 255 closed as
+    `rPR` in `_generate_gripper_command`), an integer, mapped linearly from `max_width` (fully open, 0) to
+    closed (255). SERL's FrankaEnv puts either into the observation unscaled (franka_env.py `_update_currpos`).
+    """
+    s = jnp.asarray(finger_sum, jnp.float32)
+    if gripper == "franka":
+        return s
+    if gripper == "robotiq":
+        return jnp.clip(jnp.round(ROBOTIQ_CLOSED * (1.0 - s / max_width)), 0, ROBOTIQ_CLOSED)
+    raise ValueError(f"gripper={gripper!r} is invalid; allowed: {', '.join(GRIPPERS)}")
+
+
+def gripper_command_width(pos: int, gripper: str, max_width: float) -> float:
+    """The summed finger opening (m) `/move_gripper` with `pos` (0..255, clipped) asks of `gripper`.
+
+    "franka": franka_gripper_server.py `move`: `width = position / (255 * 10)` (255 is 0.1 m open),
+    capped at `max_width`; "robotiq": `rPR = position` (0 open .. 255 closed), the inverse of
+    `gripper_reading`'s map.
+    """
+    p = max(0, min(ROBOTIQ_CLOSED, int(pos)))
+    if gripper == "franka":
+        return min(p / (ROBOTIQ_CLOSED * 10), max_width)
+    if gripper == "robotiq":
+        return max_width * (1.0 - p / ROBOTIQ_CLOSED)
+    raise ValueError(f"gripper={gripper!r} is invalid; allowed: {', '.join(GRIPPERS)}")
+
+
+def check_gripper_reading(value: float, gripper: str) -> None:
+    """ValueError (one line) if a server's gripper reading cannot come from `gripper` (a Robotiq's
+    0..255 read as Franka metres, or a negative or over-range value)."""
+    if gripper not in GRIPPERS:
+        raise ValueError(f"gripper={gripper!r} is invalid; allowed: {', '.join(GRIPPERS)}")
+    hi = FRANKA_MAX_WIDTH if gripper == "franka" else float(ROBOTIQ_CLOSED)
+    if not 0.0 <= value <= hi:
+        unit = "m (finger-position sum)" if gripper == "franka" else "(Robotiq gPO)"
+        raise ValueError(f"gripper reading {value!r} is outside the {gripper} gripper's range 0..{hi:g} {unit}; "
+                         f"allowed grippers: {', '.join(GRIPPERS)} (TaskParams.gripper)")
 
 
 # ----------------------------------------------------------------------------------------------

@@ -14,6 +14,7 @@ from scipy.spatial.transform import Rotation as R
 from symmgrid_mjx.envs import EnvConfig, get_task, make_env
 from symmgrid_mjx.envs.experts import peg_insert_expert
 from symmgrid_mjx.envs.render import camera_clearance, render_features
+from symmgrid_mjx.envs.tasks.peg_insert import PEG_RADIUS
 from symmgrid_mjx.robot import fr3, serl
 
 NUM_WORLDS = 4  # matches conftest.NUM_WORLDS
@@ -80,8 +81,8 @@ def test_spec_matches_serl_layout(peg_env, peg_reset_state):
     assert obs["state"].shape == (NUM_WORLDS, 19) and obs["state"].dtype == jnp.float32
     for cam in ("wrist_1", "wrist_2"):
         assert obs[cam].shape == (NUM_WORLDS, 32, 32, 3) and obs[cam].dtype == jnp.uint8
-    # gripper_pose is the normalised opening: closed on the 2 cm peg = 0.02 / 0.08.
-    np.testing.assert_allclose(np.asarray(obs["state"][:, 0]), 0.25, atol=1e-3)
+    # gripper_pose is the Franka hand's finger-position sum (m): closed on the 2 cm peg = its width.
+    np.testing.assert_allclose(np.asarray(obs["state"][:, 0]), 2 * PEG_RADIUS, atol=1e-4)
     assert peg_reset_state.info["reset_pose"].shape == (NUM_WORLDS, 7)
 
 

@@ -54,7 +54,7 @@ def test_getstate_shapes_and_kinematics(client: FrankaClient) -> None:
     shapes = {k: getattr(s, k).shape for k in ("pose", "vel", "force", "torque", "q", "dq", "jacobian")}
     assert shapes == {"pose": (7,), "vel": (6,), "force": (3,), "torque": (3,), "q": (7,), "dq": (7,),
                       "jacobian": (6, 7)}
-    assert isinstance(s.gripper_pos, float) and 0.0 <= s.gripper_pos <= 1.0
+    assert isinstance(s.gripper_pos, float) and 0.0 <= s.gripper_pos <= 2 * fr3.FINGER_MAX  # metres
     # pose is the TCP (xyzw), consistent with the analytic FK the controller uses; vel = J dq.
     p, r = fr3.tcp_fk(jnp.asarray(s.q, jnp.float32))
     np.testing.assert_allclose(s.pose[:3], np.asarray(p), atol=2e-4)
@@ -104,15 +104,20 @@ def test_gripper_routes_move_the_fingers(client: FrankaClient, server: FakeRobot
     client.close_gripper()
     time.sleep(0.6)
     g_closed = client.get_gripper()
-    assert g_open > 0.85 > g0
-    assert abs(g_closed - g0) < 0.01  # the fingers stop on the peg, as the simulation holds it
-    # SERL clips move_gripper to 0..255 (franka_server.py) instead of refusing.
-    assert _raw(server.port, "move_gripper", b'{"gripper_pos": -40}') == (200, b"Moved Gripper\n")
+    # The Franka hand's finger-position sum in metres (franka_gripper_server.py).
+    assert g0 == pytest.approx(0.02, abs=1e-4) and g_open > 0.075
+    assert abs(g_closed - g0) < 1e-3  # the fingers stop on the peg, as the simulation holds it
+    # SERL clips move_gripper to 0..255 (franka_server.py) instead of refusing; for the Franka hand
+    # width = pos / 2550 m (franka_gripper_server.py `move`): 0 closed, 255 open (0.1 m, capped at 0.08).
+    assert _raw(server.port, "move_gripper", b'{"gripper_pos": 300.7}') == (200, b"Moved Gripper\n")
     time.sleep(0.6)
-    assert client.get_gripper() > 0.85  # 0: open
-    assert _raw(server.port, "move_gripper", b'{"gripper_pos": 300.7}')[0] == 200
+    assert client.get_gripper() > 0.075  # 255: open
+    assert _raw(server.port, "move_gripper", b'{"gripper_pos": 102}')[0] == 200
     time.sleep(0.6)
-    assert abs(client.get_gripper() - g0) < 0.01  # 255: closed, stopped by the peg
+    assert client.get_gripper() == pytest.approx(0.04, abs=1e-3)  # 102 / 2550 = 0.04 m
+    assert _raw(server.port, "move_gripper", b'{"gripper_pos": -40}')[0] == 200
+    time.sleep(0.6)
+    assert abs(client.get_gripper() - g0) < 1e-3  # 0: closed, stopped by the peg
     st = client.status()
     assert st["finger_target"] == pytest.approx(st["finger_min"])
     for body in (b'{"gripper_pos": ' + b"9" * 400 + b"}", b'{"gripper_pos": 1e999}', b'{"gripper_pos": "x"}',
@@ -122,7 +127,7 @@ def test_gripper_routes_move_the_fingers(client: FrankaClient, server: FakeRobot
     with pytest.raises(RobotError, match="move_gripper.*0..255"):
         client.move_gripper(300)  # the client refuses before sending
     assert client.activate_gripper() == "Activated" and client.reset_gripper() == "Reset"  # SERL's routes
-    assert abs(client.get_gripper() - g0) < 0.01  # the Franka hand's server does nothing on these
+    assert abs(client.get_gripper() - g0) < 1e-3  # the Franka hand's server does nothing on these
 
 
 def test_update_param_maps_serl_names(client: FrankaClient, server: FakeRobotProcess) -> None:

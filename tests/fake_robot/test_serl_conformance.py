@@ -26,7 +26,6 @@ from scipy.spatial.transform import Rotation
 from symmgrid_mjx.fake_robot import FakeRobotProcess
 from symmgrid_mjx.hardware.client import FrankaClient
 from symmgrid_mjx.hardware.real_env import RealFrankaEnv
-from symmgrid_mjx.robot import fr3
 
 HEADLESS = {"MUJOCO_GL": "osmesa", "PYOPENGL_PLATFORM": "osmesa", "JAX_PLATFORMS": "cpu", "SYMMGRID_ROBOT_TOKEN": ""}
 
@@ -298,7 +297,7 @@ def test_serl_frankaenv_reset_and_10_steps_are_served(server: FakeRobotProcess) 
     # The reset got there, and the gripper still holds the peg as the simulation does.
     reset_reading = np.array(env.readings[n_reset_readings - 1]["pose"])
     assert np.linalg.norm(reset_reading[:3] - env.reset_goal[:3]) < 0.02
-    assert abs(env.readings[-1]["gripper_pos"] - g0) < 0.01
+    assert abs(env.readings[-1]["gripper_pos"] - g0) < 1e-3
     assert all(int(k) < 500 for k in client.status()["status_codes"])
 
 
@@ -330,5 +329,5 @@ def test_real_env_reset_and_steps_follow_serl_sequence(server: FakeRobotProcess)
             assert {k: e["body"][k] for k in ref} == pytest.approx(ref)
     assert [e["route"] for e in step_log] == ["clearerr", "pose", "getstate", "getimage", "getimage"] * 3
     # The reset closed the gripper on the peg again.
-    assert abs(env.last_state.gripper_pos - client.status()["finger_min"] / fr3.FINGER_MAX) < 0.01
+    assert abs(env.last_state.gripper_pos - 2 * client.status()["finger_min"]) < 1e-3  # metres, both fingers
     env.close()

@@ -217,3 +217,22 @@ def test_server_killed_mid_episode() -> None:
     finally:
         srv.stop()
 
+
+
+def test_gripper_reading_is_the_configured_grippers_and_a_mismatch_is_refused() -> None:
+    """A Robotiq server (`--gripper robotiq`) reports gPO 0..255: the env configured for it passes the raw
+    value into `gripper_pose` as SERL's FrankaEnv does; the Franka-hand default refuses it in one line."""
+    import dataclasses
+
+    srv = start_server("--gripper", "robotiq")
+    try:
+        client = FrankaClient(srv.url, timeout=5.0)
+        with pytest.raises(ValueError, match=r"^gripper reading 191.0 is outside the franka gripper's range"):
+            RealFrankaEnv(client, "peg_insert")
+        e = RealFrankaEnv(client, "peg_insert", params=dataclasses.replace(TASK, gripper="robotiq"),
+                          randomize_reset=False)
+        obs, _ = e.reset(seed=0)
+        assert obs["state"][serl.STATE_SLICES["gripper_pose"]] == pytest.approx([191.0])  # on the 2 cm peg
+        e.close()
+    finally:
+        assert srv.stop() == 0

@@ -1,5 +1,7 @@
 """SERL pose math against SciPy's Rotation, which SERL itself uses."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation as R
@@ -75,3 +77,24 @@ def test_pose_reward_on_and_off_target():
 def test_unknown_task_error_names_value():
     with pytest.raises(ValueError, match="unknown task 'pegg'.*peg_insert"):
         serl.get_task_params("pegg")
+
+
+def test_gripper_reading_in_the_configured_grippers_units() -> None:
+    """franka: the finger-position sum in metres (franka_gripper_server.py); robotiq: gPO 0 open..255 closed."""
+    assert serl.PEG_INSERT.gripper == "franka"
+    w = 0.08
+    np.testing.assert_allclose(serl.gripper_reading(0.02, "franka", w), 0.02, atol=1e-7)  # on the 2 cm peg
+    got = [float(serl.gripper_reading(s, "robotiq", w)) for s in (0.08, 0.04, 0.02, 0.0, -0.001, 0.09)]
+    assert got == [0.0, 128.0, 191.0, 255.0, 255.0, 0.0]  # round(255 * (1 - s / w)), clipped
+    # /move_gripper's 0..255: Franka width = pos / 2550 m (capped), Robotiq rPR = pos; clipped to 0..255.
+    assert serl.gripper_command_width(102, "franka", w) == pytest.approx(0.04)
+    assert serl.gripper_command_width(300, "franka", w) == w and serl.gripper_command_width(-5, "franka", w) == 0
+    assert serl.gripper_command_width(0, "robotiq", w) == w and serl.gripper_command_width(255, "robotiq", w) == 0
+    serl.check_gripper_reading(0.02, "franka")
+    serl.check_gripper_reading(191.0, "robotiq")
+    with pytest.raises(ValueError, match=r"191.0 is outside the franka gripper's range 0..0.1 m"):
+        serl.check_gripper_reading(191.0, "franka")
+    with pytest.raises(ValueError, match="gripper='panda' is invalid; allowed: franka, robotiq"):
+        dataclasses.replace(serl.PEG_INSERT, gripper="panda")
+    with pytest.raises(ValueError, match="allowed: franka, robotiq"):
+        serl.gripper_reading(0.0, "panda", w)
