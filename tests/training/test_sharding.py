@@ -24,5 +24,7 @@ def test_seed_sharding_over_4_devices_matches_one_device(multi_seed_trainer, sha
     assert out["n_devices"] == 4
     assert len(out["4"]["devices"]) == 4 and len(out["1"]["devices"]) == 1
 
-    np.testing.assert_allclose(out["4"]["state"], out["1"]["state"], atol=1e-4)
+    # rtol for the wrench entries (N, N m: a difference of the F/T reading and the hand's weight, so float
+    # summation order across the two layouts shows at ~1e-3 relative); positions stay within 1e-4
+    np.testing.assert_allclose(out["4"]["state"], out["1"]["state"], atol=1e-4, rtol=1e-3)
     np.testing.assert_allclose(out["4"]["critic"], out["1"]["critic"], rtol=1e-3, atol=1e-3)
