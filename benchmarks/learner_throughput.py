@@ -222,6 +222,25 @@ def make_buffers(res: int, k: int, worlds: int, lane: int) -> tuple[Any, Any]:
     return spec, state
 
 
+def _timed_calls(step: Any, agent: Any, args: tuple, calls: int, warmup: int) -> tuple[Any, float, float]:
+    """jit(step(agent, *args, key)) donating the agent: (agent, compile s, seconds of `calls` timed calls after
+    `warmup` untimed ones), each call with a fresh key."""
+    jstep = jax.jit(step, donate_argnums=0)
+    key = jax.random.PRNGKey(1)
+    t = time.perf_counter()
+    compiled = jstep.lower(agent, *args, key).compile()
+    compile_s = time.perf_counter() - t
+    for i in range(warmup):
+        agent, info = compiled(agent, *args, jax.random.fold_in(key, i))
+    _block(agent)
+    keys = [jax.random.fold_in(key, 1000 + i) for i in range(calls)]
+    t = time.perf_counter()
+    for kk in keys:
+        agent, info = compiled(agent, *args, kk)
+    _block((agent, info))
+    return agent, compile_s, time.perf_counter() - t
+
+
 def bench_sampling(
     agent: RLPDAgent, res: int, batch: int, u: int, k: int, calls: int, warmup: int, worlds: int, lane: int
 ) -> dict[str, float]:
@@ -232,20 +251,7 @@ def bench_sampling(
         batches = jax.vmap(lambda kk: _buffer.sample_mixed(spec, online, spec, demo, kk, batch))(keys)
         return update(a, batches)
 
-    jstep = jax.jit(step, donate_argnums=0)
-    key = jax.random.PRNGKey(1)
-    t = time.perf_counter()
-    compiled = jstep.lower(agent, state, state, key).compile()
-    compile_s = time.perf_counter() - t
-    for i in range(warmup):
-        agent, info = compiled(agent, state, state, jax.random.fold_in(key, i))
-    _block(agent)
-    keys = [jax.random.fold_in(key, 1000 + i) for i in range(calls)]
-    t = time.perf_counter()
-    for kk in keys:
-        agent, info = compiled(agent, state, state, kk)
-    _block((agent, info))
-    dt = time.perf_counter() - t
+    agent, compile_s, dt = _timed_calls(step, agent, (state, state), calls, warmup)
     return {"compile_s": compile_s, "timed_s": dt, "critic_updates": calls * u,
             "updates_per_s": calls * u / dt,
             "actor_updates_per_s": calls * u / agent.config.critic_actor_ratio / dt,
@@ -270,19 +276,7 @@ def bench_grid(cfg: AgentConfig, res: int, batch: int, u: int, ks: list[int], ru
     def step(a: RLPDAgent, on: Any, g: Any, key: jax.Array) -> tuple[RLPDAgent, Any]:
         return jax.vmap(one)(a, on, g, jax.random.split(key, runs))
 
-    jstep = jax.jit(step, donate_argnums=0)
-    key = jax.random.PRNGKey(1)
-    t = time.perf_counter()
-    compiled = jstep.lower(agents, online, grid, key).compile()
-    compile_s = time.perf_counter() - t
-    for i in range(warmup):
-        agents, info = compiled(agents, online, grid, jax.random.fold_in(key, i))
-    _block(agents)
-    t = time.perf_counter()
-    for i in range(calls):
-        agents, info = compiled(agents, online, grid, jax.random.fold_in(key, 1000 + i))
-    _block((agents, info))
-    dt = time.perf_counter() - t
+    agents, compile_s, dt = _timed_calls(step, agents, (online, grid), calls, warmup)
     return {"compile_s": compile_s, "timed_s": dt, "critic_updates": calls * u * runs, "runs": runs,
             "grid_K": [ks[i % len(ks)] for i in range(runs)], "updates_per_s": calls * u * runs / dt,
             "updates_per_s_per_run": calls * u / dt, "buffer_real_transitions_per_run": spec.capacity}

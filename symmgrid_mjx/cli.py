@@ -204,21 +204,13 @@ def cmd_train(args: argparse.Namespace) -> None:
 STUDY_OWNED = frozenset({"symmetry.K", "symmetry.width", "run.num_seeds", "run.run_dir"})  # the study's own flags
 
 
-def _int_list(name: str):
-    def parse(v: str) -> tuple[int, ...]:
+def _number_list(name: str, typ: type, allowed: str):
+    """Parser of a comma-separated list of `typ` values (empty items skipped) for flag `name`."""
+    def parse(v: str) -> tuple:
         try:
-            return tuple(int(x) for x in v.split(",") if x.strip())
+            return tuple(typ(x) for x in v.split(",") if x.strip())
         except ValueError:
-            raise argparse.ArgumentTypeError(f"{name}={v!r} is invalid; allowed: comma-separated integers") from None
-    return parse
-
-
-def _float_list(name: str):
-    def parse(v: str) -> tuple[float, ...]:
-        try:
-            return tuple(float(x) for x in v.split(",") if x.strip())
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name}={v!r} is invalid; allowed: comma-separated numbers") from None
+            raise argparse.ArgumentTypeError(f"{name}={v!r} is invalid; allowed: comma-separated {allowed}") from None
     return parse
 
 
@@ -301,8 +293,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.set_defaults(fn=cmd_train)
 
     st = sub.add_parser("study", help="the K x width pre-study: a grid of runs in one program, a table and a heatmap")
-    st.add_argument("--K", type=_int_list("--K"), default=None, metavar="K1,K2,...", help="default 1,3,9,27")
-    st.add_argument("--width", type=_float_list("--width"), default=None, metavar="W1,W2,...",
+    st.add_argument("--K", type=_number_list("--K", int, "integers"), default=None, metavar="K1,K2,...",
+                    help="default 1,3,9,27")
+    st.add_argument("--width", type=_number_list("--width", float, "numbers"), default=None, metavar="W1,W2,...",
                     help="workspace widths in m, default 0.1,0.175,0.3")
     st.add_argument("--seeds", type=int, default=None, help="seeds per (K, W), default 5")
     st.add_argument("--regime", default="robot", choices=["robot", "throughput"],
