@@ -16,6 +16,18 @@ jitted step loop, compile excluded). 0.02 x 5 is an extra stress setting beyond 
 
     timeout 360 python benchmarks/physics_stability.py --device-tag cpu
 Writes benchmarks/results/physics_stability_<device-tag>.json (atomically) and physics_stability.png.
+
+`--task cable_route` checks the cable-routing scene the same way (`run_cable_setting`; default settings
+1 ms x 100 (the reference), 5, 2 and 10 ms): the cable expert until the cable is seated in the clip, 20
+more expert steps (pressing at the box floor), then zero actions. Per setting: success and steps to
+success; the cable's path (its axis' nodes, base frame) and its shape (nodes in the TCP frame) as RMS /
+max against the reference; link-length error; penetration of the cable's contacts, the contacts per
+world (MuJoCo C's collision on the recorded states; under Warp also the env's own buffer at each step's
+last substep); the cable's energy (kinetic, bending springs; in the hold and against the reference); the
+press force. `--impl c` runs the physics through MuJoCo C (fast on a CPU host).
+
+    timeout 900 python benchmarks/physics_stability.py --task cable_route --impl c --device-tag cpu
+Writes <results-dir>/physics_stability_cable_<device-tag>.json (no plot).
 """
 
 from __future__ import annotations
@@ -35,6 +47,7 @@ from _common import atomic_write_bytes, header
 
 RESULTS = Path(__file__).resolve().parent / "results"
 DEFAULT_SETTINGS = "0.002x50,0.005x20,0.01x10,0.02x5"
+CABLE_SETTINGS = "0.001x100,0.005x20,0.002x50,0.01x10"
 
 
 
@@ -50,14 +63,16 @@ def _parse_settings(text: str) -> list[tuple[float, int]]:
     return out
 
 
-def run_setting(dt: float, substeps: int, worlds: int, steps: int, seed: int, press: int) -> dict[str, Any]:
+def run_setting(dt: float, substeps: int, worlds: int, steps: int, seed: int, press: int,
+                impl: str = "warp") -> dict[str, Any]:
     """Roll out expert-then-hold for one setting; per-step host arrays plus timing."""
     from symmgrid_mjx.envs import EnvConfig, make_env
     from symmgrid_mjx.envs.experts import peg_insert_expert
     from symmgrid_mjx.envs.tasks.peg_insert import HOLE_DEPTH
 
     t0 = time.perf_counter()
-    env = make_env(EnvConfig(task="peg_insert", cameras=(), physics_dt=dt, substeps=substeps), num_worlds=worlds)
+    env = make_env(EnvConfig(task="peg_insert", cameras=(), physics_dt=dt, substeps=substeps, impl=impl),
+                   num_worlds=worlds)
     reset = jax.jit(jax.vmap(env.reset))
     expert = jax.vmap(lambda info, k: peg_insert_expert(info, k))
 
@@ -99,6 +114,187 @@ def run_setting(dt: float, substeps: int, worlds: int, steps: int, seed: int, pr
     arr["compile_s"] = compile_s
     arr["env_steps_per_s"] = worlds * (steps - 1) / t_loop
     return arr
+
+
+def run_cable_setting(dt: float, substeps: int, worlds: int, steps: int, seed: int, press: int,
+                      impl: str) -> dict[str, Any]:
+    """The cable expert until seated, `press` more expert steps, then zero actions; per-step host arrays."""
+    from symmgrid_mjx.envs import EnvConfig, make_env
+    from symmgrid_mjx.envs.experts import cable_route_expert
+    from symmgrid_mjx.envs.tasks import cable_route as cr
+
+    t0 = time.perf_counter()
+    env = make_env(EnvConfig(task="cable_route", cameras=(), physics_dt=dt, substeps=substeps, impl=impl),
+                   num_worlds=worlds)
+    reset = jax.jit(jax.vmap(env.reset))
+    expert = jax.vmap(lambda info, k: cable_route_expert(info, k))
+    nodes_fn = jax.vmap(env.task.cable_nodes)
+    warp_data = impl == "warp"
+
+    @jax.jit
+    def step(state: Any, held: jnp.ndarray, key: jax.Array) -> tuple[Any, jnp.ndarray, Any]:
+        a = expert(state.info, jax.random.split(key, worlds))
+        a = jnp.where(held[:, None], 0.0, a)
+        state = jax.vmap(env.step)(state, a)
+        impl_d = state.pipeline_state._impl
+        con = (impl_d.nacon, impl_d.contact__worldid) if warp_data else ()
+        return state, nodes_fn(state.pipeline_state), con
+
+    s = reset(jax.random.split(jax.random.PRNGKey(seed), worlds))
+    held = np.zeros(worlds, bool)
+    first = np.full(worlds, -1)
+    rec: dict[str, list[np.ndarray]] = {k: [] for k in ("nodes", "tcp", "qpos", "qvel", "force", "success", "held",
+                                                        "pressing", "inserting", "warp_contacts")}
+    key = jax.random.PRNGKey(seed + 1)
+    compile_s, t_loop = 0.0, 0.0
+    for t in range(steps):
+        key, k = jax.random.split(key)
+        ts = time.perf_counter()
+        s, nodes, con = step(s, jnp.asarray(held), k)
+        st = np.asarray(s.obs["state"])
+        if t == 0:
+            compile_s = time.perf_counter() - t0
+        else:
+            t_loop += time.perf_counter() - ts
+        succ = np.asarray(s.metrics["success"]) > 0
+        rec["nodes"].append(np.asarray(nodes))
+        rec["tcp"].append(np.asarray(s.info["tcp_pose"]))
+        rec["qpos"].append(np.asarray(s.pipeline_state.qpos, np.float64))
+        rec["qvel"].append(np.asarray(s.pipeline_state.qvel, np.float64))
+        rec["force"].append(np.linalg.norm(st[:, 1:4], axis=1))
+        rec["success"].append(succ)
+        rec["held"].append(held.copy())
+        rec["pressing"].append((first > 0) & ~held)
+        x = np.asarray(s.info["cable_at_clip"])  # on the lips or between them, not yet seated
+        rec["inserting"].append((first < 0) & ~succ & (np.abs(x[:, 0]) < cr.SLOT_HALF_WIDTH)
+                                & (x[:, 2] < cr.LIP_TOP + cr.CABLE_RADIUS + 5e-4))
+        if warp_data:
+            n = int(np.asarray(con[0]).ravel()[0])
+            rec["warp_contacts"].append(np.bincount(np.asarray(con[1])[:n], minlength=worlds)[:worlds])
+        first[(first < 0) & succ] = t + 1
+        held = held | ((first > 0) & (t + 1 - first >= press))
+    arr: dict[str, Any] = {k: np.stack(v) for k, v in rec.items() if v}
+    arr.update(first=first, compile_s=compile_s, env_steps_per_s=worlds * (steps - 1) / t_loop)
+    arr.update(_cable_host_metrics(env, arr))
+    return arr
+
+
+def _cable_host_metrics(env: Any, a: dict[str, Any]) -> dict[str, np.ndarray]:
+    """MuJoCo C on the recorded states (steps, worlds): the cable's deepest contact penetration (m), the
+    contacts per world, the cable's kinetic, bending-spring and gravity energy (J)."""
+    import mujoco
+
+    m = env.mj_model
+    d = mujoco.MjData(m)
+    cable_geoms = {g for g in range(m.ngeom) if m.geom(g).name.startswith("tool/")}
+    bodies = [b for b in range(m.nbody) if m.body(b).name.startswith("tool/")]
+    springs = [j for j in range(m.njnt) if m.joint(j).name.startswith("tool/bend")]
+    g = -float(m.opt.gravity[2])
+    steps, worlds = a["qpos"].shape[:2]
+    out = {k: np.zeros((steps, worlds)) for k in ("penetration", "contacts", "kinetic", "spring", "gravity")}
+    vel = np.zeros(6)
+    for t in range(steps):
+        for w in range(worlds):
+            d.qpos[:], d.qvel[:] = a["qpos"][t, w], a["qvel"][t, w]
+            mujoco.mj_forward(m, d)
+            out["contacts"][t, w] = d.ncon
+            dist = [c.dist for c in d.contact[: d.ncon] if c.geom1 in cable_geoms or c.geom2 in cable_geoms]
+            out["penetration"][t, w] = max(0.0, -min(dist)) if dist else 0.0
+            ke = pe = 0.0
+            for b in bodies:
+                mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_BODY, b, vel, 0)
+                om, v = vel[:3], vel[3:] + np.cross(vel[:3], d.xipos[b] - d.xpos[b])
+                rot = d.ximat[b].reshape(3, 3)
+                ke += 0.5 * m.body_mass[b] * v @ v + 0.5 * om @ (rot @ np.diag(m.body_inertia[b]) @ rot.T) @ om
+                pe += m.body_mass[b] * g * d.xipos[b, 2]
+            out["kinetic"][t, w], out["gravity"][t, w] = ke, pe
+            out["spring"][t, w] = sum(0.5 * m.jnt_stiffness[j] * d.qpos[m.jnt_qposadr[j]] ** 2 for j in springs)
+    return out
+
+
+def summarize_cable(dt: float, n: int, a: dict[str, Any], ref: dict[str, Any] | None) -> dict[str, Any]:
+    first, hold, press = a["first"], a["held"], a["pressing"]
+    ok = first > 0
+    links = np.linalg.norm(np.diff(a["nodes"], axis=2), axis=-1)[..., 1:]  # (steps, worlds, links)
+    pen = a["penetration"]
+
+    def stat(x: np.ndarray, fn: Any, scale: float = 1.0) -> float | None:
+        return float(fn(x) * scale) if x.size else None
+
+    row: dict[str, Any] = {
+        "physics_dt": dt, "substeps": n,
+        "success_rate": float(ok.mean()),
+        "steps_to_success": [int(x) for x in first],
+        "mean_steps_to_success": float(first[ok].mean()) if ok.any() else None,
+        "link_length_err_max_um": float(np.abs(links - links[0, 0, 0]).max() * 1e6),
+        "penetration_max_mm": float(pen.max() * 1e3),
+        "penetration_mean_in_contact_mm": stat(pen[pen > 0], np.mean, 1e3),
+        "penetration_hold_max_mm": stat(pen[hold], np.max, 1e3),
+        "contacts_per_world_max_c": int(a["contacts"].max()),
+        "contacts_per_world_mean_c": float(a["contacts"].mean()),
+        "contacts_per_world_max_warp": int(a["warp_contacts"].max()) if "warp_contacts" in a else None,
+        "cable_kinetic_max_uJ": float(a["kinetic"].max() * 1e6),
+        "cable_kinetic_hold_max_uJ": stat(a["kinetic"][hold], np.max, 1e6),
+        "cable_kinetic_last_max_uJ": float(a["kinetic"][-1].max() * 1e6),
+        "cable_spring_hold_mean_uJ": stat(a["spring"][hold], np.mean, 1e6),
+        "force_insert_max_N": stat(a["force"][a["inserting"]], np.max),
+        "insert_steps_sampled": int(a["inserting"].sum()),
+        "force_press_max_N": stat(a["force"][press], np.max),
+        "any_nan": bool(~np.isfinite(a["qpos"]).all() or ~np.isfinite(a["nodes"]).all()),
+        "env_steps_per_s": a["env_steps_per_s"],
+        "compile_s": a["compile_s"],
+    }
+    if ref is not None:
+        dn = np.sqrt(((a["nodes"] - ref["nodes"]) ** 2).sum(-1))
+        row["cable_rms_vs_ref_mm"] = float(np.sqrt((dn**2).mean()) * 1e3)
+        row["cable_max_vs_ref_mm"] = float(dn.max() * 1e3)
+        ds = ((_in_tcp_frame(a) - _in_tcp_frame(ref)) ** 2).sum(-1)
+        row["cable_shape_rms_vs_ref_mm"] = float(np.sqrt(ds.mean()) * 1e3)
+        row["cable_spring_vs_ref_uJ_mean_abs"] = float(np.abs(a["spring"] - ref["spring"]).mean() * 1e6)
+        # The cable's own energy (kinetic + bending; gravity just follows the arm's pose) against the reference's.
+        e, e_ref = a["kinetic"] + a["spring"], ref["kinetic"] + ref["spring"]
+        row["cable_energy_vs_ref_uJ_mean_abs"] = float(np.abs(e - e_ref).mean() * 1e6)
+        row["cable_energy_vs_ref_uJ_max_abs"] = float(np.abs(e - e_ref).max() * 1e6)
+        row["tcp_rms_vs_ref_mm"] = float(np.sqrt(((a["tcp"][..., :3] - ref["tcp"][..., :3]) ** 2).sum(-1).mean()) * 1e3)
+    return row
+
+
+def _in_tcp_frame(a: dict[str, Any]) -> np.ndarray:
+    """The cable's nodes in the TCP frame (steps, worlds, nodes, 3): its shape, the arm's motion taken out."""
+    from scipy.spatial.transform import Rotation
+
+    tcp = a["tcp"]
+    rot = Rotation.from_quat(tcp[..., 3:].reshape(-1, 4)).as_matrix().reshape(tcp.shape[:-1] + (3, 3))
+    return np.einsum("swji,swnj->swni", rot, a["nodes"] - tcp[..., None, :3])
+
+
+def main_cable(args: argparse.Namespace, settings: list[tuple[float, int]], tag: str, results: Path) -> None:
+    out = results / f"physics_stability_cable_{tag}.json"
+    runs: list[dict[str, Any]] = []
+    rows: list[dict[str, Any]] = []
+    t_start = time.perf_counter()
+    for dt, n in settings:
+        a = run_cable_setting(dt, n, args.worlds, args.steps, args.seed, args.press_steps, args.impl)
+        runs.append(a)
+        rows.append(summarize_cable(dt, n, a, runs[0] if runs[0] is not a else None))
+        print(rows[-1], flush=True)
+        doc = {
+            **header("physics_stability"),
+            "task": "cable_route",
+            "impl": args.impl,
+            "worlds": args.worlds,
+            "steps": args.steps,
+            "seed": args.seed,
+            "reference": f"{settings[0][0]}x{settings[0][1]}",
+            "protocol": ("vmap(Env.step), no auto-reset; cable expert until the cable is seated, then "
+                         f"{args.press_steps} more expert steps (press: at the box floor), then zero actions "
+                         "(hold); the cable = its axis' nodes (TCP, each link's root, the free end); penetration, "
+                         "contacts and energies from MuJoCo C on the states recorded at each policy step; insert = "
+                         "steps with the cable on or between the lips before it is seated (force = |state[1:4]|)"),
+            "rows": rows,
+        }
+        atomic_write_bytes(out, json.dumps(doc, indent=1).encode())
+    print(f"wrote {out}; total {time.perf_counter() - t_start:.1f} s", flush=True)
 
 
 def summarize(dt: float, n: int, a: dict[str, Any], ref: dict[str, Any] | None, window: int) -> dict[str, Any]:
@@ -176,14 +372,18 @@ def _plot(settings: list[tuple[float, int]], runs: list[dict[str, Any]], path: P
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--settings", default=DEFAULT_SETTINGS,
-                    help="comma-separated DTxSUBSTEPS; the first is the reference")
+    ap.add_argument("--task", default="peg_insert", choices=("peg_insert", "cable_route"))
+    ap.add_argument("--impl", default="warp", choices=("warp", "c"), help="EnvConfig.impl of the physics")
+    ap.add_argument("--settings", default=None,
+                    help=f"comma-separated DTxSUBSTEPS; the first is the reference (default {DEFAULT_SETTINGS}; "
+                         f"cable_route: {CABLE_SETTINGS})")
     ap.add_argument("--worlds", type=int, default=4)
     ap.add_argument("--steps", type=int, default=100, help="policy steps per setting")
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--jitter-window", type=int, default=10)
     ap.add_argument("--press-steps", type=int, default=20, help="expert steps after success before the hold")
     ap.add_argument("--device-tag", default=None, help="file suffix; default from the JAX device")
+    ap.add_argument("--results-dir", default=str(RESULTS), help="where the JSON (and the peg plot) go")
     args = ap.parse_args()
     try:
         import warp as wp
@@ -191,22 +391,27 @@ def main() -> None:
         wp.config.quiet = True
     except ImportError:
         pass
-    settings = _parse_settings(args.settings)
+    cable = args.task == "cable_route"
+    settings = _parse_settings(args.settings or (CABLE_SETTINGS if cable else DEFAULT_SETTINGS))
     tag = args.device_tag or jax.devices()[0].platform
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    out = RESULTS / f"physics_stability_{tag}.json"
+    results = Path(args.results_dir)
+    results.mkdir(parents=True, exist_ok=True)
+    if cable:
+        main_cable(args, settings, tag, results)
+        return
+    out = results / f"physics_stability_{tag}.json"
     runs: list[dict[str, Any]] = []
     rows: list[dict[str, Any]] = []
     t_start = time.perf_counter()
     for dt, n in settings:
-        a = run_setting(dt, n, args.worlds, args.steps, args.seed, args.press_steps)
+        a = run_setting(dt, n, args.worlds, args.steps, args.seed, args.press_steps, args.impl)
         runs.append(a)
         rows.append(summarize(dt, n, a, runs[0] if runs[0] is not a else None, args.jitter_window))
         print(rows[-1], flush=True)
         doc = {
             **header("physics_stability"),
             "task": "peg_insert",
-            "impl": "mjx-warp",
+            "impl": "mjx-warp" if args.impl == "warp" else "mujoco-c",
             "worlds": args.worlds,
             "steps": args.steps,
             "seed": args.seed,
@@ -220,7 +425,7 @@ def main() -> None:
             "rows": rows,
         }
         atomic_write_bytes(out, json.dumps(doc, indent=1).encode())
-    _plot(settings, runs, RESULTS / "physics_stability.png")
+    _plot(settings, runs, results / "physics_stability.png")
     print(f"wrote {out}; total {time.perf_counter() - t_start:.1f} s", flush=True)
 
 

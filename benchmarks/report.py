@@ -208,6 +208,40 @@ def prestudy(d: Doc) -> Rows:
     return rows
 
 
+def controller_rate(d: Doc) -> Rows:
+    """The 5 ms controller against SERL's 1 kHz on the same scripted motions."""
+    rows = []
+    for name, m in d.get("scripts", {}).items():
+        succ = (f"{num(m.get('success_rate_5ms'))} / {num(m.get('success_rate_1ms'))}"
+                if "success_rate_5ms" in m else "-")
+        after = (f"; after touchdown {num(m['force_diff_rms_N_after_touchdown'])} / "
+                 f"{num(m['force_diff_max_N_after_touchdown'])}" if "force_diff_rms_N_after_touchdown" in m else "")
+        rows.append([name, d.get("steps", {}).get(name, "-"),
+                     f"{num(m.get('tcp_diff_rms_mm'))} / {num(m.get('tcp_diff_max_mm'))}",
+                     f"{num(m.get('force_diff_rms_N'))} / {num(m.get('force_diff_max_N'))}{after}", succ,
+                     f"{num(m.get('policy_steps_per_s_5ms'))} / {num(m.get('policy_steps_per_s_1ms'))}",
+                     d.get("reference", "1 ms")])
+    return rows
+
+
+def reward_classifier(d: Doc) -> Rows:
+    """The classifier against the privileged success: every state, then positives + near misses only."""
+    h, w = d.get("held_out", {}), d.get("wallclock", {})
+    rows = []
+    for name, m in (("all states", d), ("positives + near misses", d.get("near_miss", {}))):
+        c = m.get("confusion", m)
+        first = name == "all states"
+        states = sum(int(c.get(k, 0)) for k in ("tp", "fp", "fn", "tn"))
+        held = f"{num(h.get('val_precision'))} / {num(h.get('val_recall'))} ({h.get('val_states')} frames)"
+        stages = " / ".join(num(w.get(k)) for k in ("collect_s", "train_s", "eval_s"))
+        rows.append([d.get("task"), f"{d.get('image_size')}^2 {'+'.join(d.get('cameras', []))}", name,
+                     f"{d.get('episodes'):,} ({num(states)})", f"{m.get('precision', float('nan')):.4f}",
+                     f"{m.get('recall', float('nan')):.4f}",
+                     f"{c.get('tp')}/{c.get('fp')}/{c.get('fn')}/{c.get('tn')}", held if first else "-",
+                     stages if first else "-", "privileged success (truth)"])
+    return rows
+
+
 # kind: (title, what one row measures, columns before the baseline column, renderer)
 KINDS: dict[str, tuple[str, str, str, Callable[[Doc], Rows]]] = {
     "env_throughput": ("Environment throughput", "One env-step = one 10 Hz policy step: 20 x 5 ms physics substeps "
@@ -246,6 +280,15 @@ KINDS: dict[str, tuple[str, str, str, Callable[[Doc], Rows]]] = {
                  "script; ratio interval: 95% bootstrap over seeds. K = 1 is every width's baseline.",
                  "regime;K;W m;runs;env steps to 90% (reached);robot min to 90%;nAUC;nAUC paper form;final success",
                  prestudy),
+    "controller_rate": ("Controller rate: 5 ms x 20 against SERL's 1 kHz", "The same seeded resets and scripted "
+                        "actions at both rates (`impl=c`, COMPLIANCE); differences of the 5 ms run from the 1 ms "
+                        "run at each policy step.", "script;policy steps;TCP diff RMS / max mm;force diff RMS / max N;"
+                        "expert success 5 / 1 ms;policy steps/s 5 / 1 ms", controller_rate),
+    "reward_classifier": ("Reward classifier (`python -m symmgrid_mjx classifier`)", "Precision and recall of "
+                          "sigmoid(logit) >= 0.5 against the privileged success on every state of fresh episodes "
+                          "(scripted expert + per-world action noise; targets 0.99 / 0.95); near misses: negatives "
+                          "within 3 cm of the goal.", "task;images;subset;episodes (states);precision;recall;"
+                          "TP/FP/FN/TN;held-out precision / recall;collect / train / eval s", reward_classifier),
     "robot_latency": ("Robot adapter latency", "Loopback round trips against `fake-robot`.",
                       "route;p50 ms;p95 ms;p99 ms;max ms", robot_latency),
 }

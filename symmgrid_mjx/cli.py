@@ -1,4 +1,4 @@
-"""Command line: `python -m symmgrid_mjx {train,study,demos,rollout,fake-robot,deploy} ...`.
+"""Command line: `python -m symmgrid_mjx {train,study,classifier,demos,rollout,fake-robot,deploy} ...`.
 
 Owns argument parsing and the one-line error contract: bad input exits 2 with `error: ...` naming
 the bad value and what is allowed, never a traceback. Each subcommand hands off to one library call.
@@ -260,6 +260,66 @@ def cmd_study(args: argparse.Namespace) -> None:
     print(json.dumps({k: result[k] for k in ("study_dir", "runs", "wallclock_s") if k in result}), flush=True)
 
 
+def _platform_default_size() -> int:
+    """The training profile's image size on this backend (128 on a GPU, 32 on a CPU)."""
+    import jax
+
+    from symmgrid_mjx.training.config import PROFILES
+
+    return PROFILES["gpu" if jax.default_backend() == "gpu" else "cpu"]["env.image_size"]
+
+
+def cmd_classifier(args: argparse.Namespace) -> None:
+    """`classifier collect|train|eval`: the learned reward (see `training/classifier.py`)."""
+    import json
+
+    from symmgrid_mjx import reward as rw
+
+    _quiet_warp()
+    if args.action == "collect" and args.robot:
+        from symmgrid_mjx.hardware.client import FrankaClient
+        from symmgrid_mjx.hardware.collect import record_frames
+        from symmgrid_mjx.hardware.real_env import RealFrankaEnv
+        from symmgrid_mjx.training.classifier import classifier_cameras
+
+        if args.label is None:
+            raise CliError("--robot needs --label success|failure (the label of every frame this command records)")
+        size = args.image_size or 128
+        env = RealFrankaEnv(FrankaClient(args.robot, token=args.token), args.task, image_size=size,
+                            max_episode_steps=args.frames + 1, reward_fn=lambda _obs: 0.0)  # never ends early
+        res = record_frames(env, args.frames, args.label, classifier_cameras(args.task), args.out)
+    elif args.action == "collect":
+        from symmgrid_mjx.training import classifier as tcl
+
+        cfg = tcl.CollectConfig(task=args.task, image_size=args.image_size or _platform_default_size(),
+                                per_class=args.per_class, num_worlds=args.worlds, seed=args.seed)
+        from symmgrid_mjx.envs import get_task
+
+        get_task(cfg.task)  # unknown task: one line before any compile
+        res = tcl.collect(cfg, args.out)
+    elif args.action == "train":
+        import dataclasses
+
+        from symmgrid_mjx.agents.classifier import ClassifierConfig
+        from symmgrid_mjx.training import classifier as tcl
+
+        base = ClassifierConfig()
+        net = dataclasses.replace(base.network, encoder=args.encoder, conv_trunk=args.conv_trunk)
+        cfg = tcl.TrainClassifierConfig(classifier=dataclasses.replace(base, network=net), steps=args.steps,
+                                        batch_size=args.batch_size, val_fraction=args.val_fraction, seed=args.seed)
+        res = tcl.train(cfg, args.data, args.out)
+    else:
+        from symmgrid_mjx.training import classifier as tcl
+
+        clf = rw.load_classifier(args.classifier)
+        res = tcl.evaluate(clf, episodes=args.episodes, num_worlds=args.worlds, seed=args.seed, out=args.out)
+        if args.out:
+            from symmgrid_mjx.fileio import atomic_write
+
+            atomic_write(Path(args.out) / "eval.json", lambda tmp: Path(tmp).write_text(json.dumps(res, indent=1)))
+    print(json.dumps(res, default=str), flush=True)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = OneLineParser(prog="python -m symmgrid_mjx", description="SymmGrid RLPD on MJX FR3 tasks")
     sub = p.add_subparsers(dest="command", required=True)
@@ -314,6 +374,39 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--coordinator", default=None, metavar="HOST:PORT", help="process 0's address (jax.distributed)")
     add_config_args(st, exclude=STUDY_OWNED)
     st.set_defaults(fn=cmd_study)
+
+    cl = sub.add_parser("classifier", help="the learned reward: collect labelled frames, train, evaluate")
+    csub = cl.add_subparsers(dest="action", required=True)
+    cc = csub.add_parser("collect", help="labelled frames of the task's classifier cameras (sim, or --robot)")
+    cc.add_argument("--task", default="peg_insert", help="task name (see envs.registry)")
+    cc.add_argument("--out", required=True, help="dataset folder (appended to if it exists)")
+    cc.add_argument("--per-class", type=_positive_int("--per-class"), default=1000,
+                    help="sim: positives, and as many negatives (half near misses)")
+    cc.add_argument("--worlds", type=_positive_int("--worlds"), default=32, help="sim: batched worlds")
+    cc.add_argument("--image-size", type=_positive_int("--image-size"), default=None,
+                    help="default: the training profile's (128 on a GPU, 32 on a CPU; 128 on the robot)")
+    cc.add_argument("--seed", type=int, default=0)
+    cc.add_argument("--robot", default=None, metavar="URL", help="record from a SERL robot server instead")
+    cc.add_argument("--label", default=None, choices=["success", "failure"], help="robot: every frame's label")
+    cc.add_argument("--frames", type=_positive_int("--frames"), default=200, help="robot: frames to record (10 Hz)")
+    cc.add_argument("--token", default=os.environ.get("SYMMGRID_ROBOT_TOKEN") or None,
+                    help="robot: X-Symmgrid-Token (default: $SYMMGRID_ROBOT_TOKEN)")
+    ct = csub.add_parser("train", help="train the binary classifier on a collected dataset")
+    ct.add_argument("--data", required=True, help="dataset folder from `classifier collect`")
+    ct.add_argument("--out", required=True, help="classifier folder to write")
+    ct.add_argument("--steps", type=_positive_int("--steps"), default=2000)
+    ct.add_argument("--batch-size", type=_positive_int("--batch-size"), default=64)
+    ct.add_argument("--val-fraction", type=float, default=0.2, help="held-out share of each class")
+    ct.add_argument("--encoder", default="conv", choices=["conv", "resnet10"])
+    ct.add_argument("--conv-trunk", default="default", choices=["default", "patch4"])
+    ct.add_argument("--seed", type=int, default=0)
+    ce = csub.add_parser("eval", help="precision, recall and confusion against the privileged success")
+    ce.add_argument("--classifier", required=True, help="classifier folder from `classifier train`")
+    ce.add_argument("--episodes", type=_positive_int("--episodes"), default=1000)
+    ce.add_argument("--worlds", type=_positive_int("--worlds"), default=50)
+    ce.add_argument("--seed", type=int, default=1)
+    ce.add_argument("--out", default=None, help="folder for eval.json and errors.png (false positives/negatives)")
+    cl.set_defaults(fn=cmd_classifier)
 
     fr = sub.add_parser("fake-robot", help="serve SERL's robot HTTP API from a CPU MuJoCo twin", add_help=False)
     fr.set_defaults(fn=None, hw="fake_robot")

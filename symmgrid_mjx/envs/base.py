@@ -26,6 +26,7 @@ from __future__ import annotations
 import atexit
 import copy
 import dataclasses
+from collections.abc import Callable
 from typing import Any
 
 import jax
@@ -287,18 +288,20 @@ class Env(BraxEnv):
         return jnp.concatenate([d.site_xpos[self.ids.tcp_site], serl.mat_to_quat_xyzw(rot)])
 
     def _sample_reset_pose6(self, rng: jax.Array) -> jnp.ndarray:
+        """The reset goal as the robot gets it (RealFrankaEnv.reset draws the same): SERL's goal
+        (`serl.reset_pose6`: tray `params.task_id`, a random one when None; xy +-random_xy and the target's
+        Euler angles with rz +-random_rz when randomised) with the Euler angles of the orientation SERL's
+        `euler_2_quat` commands (`serl.serl_reset_pose6`: ry's sign flipped), so `pose6_to_pose7` of it is
+        the rotation of `serl.serl_reset_pose7`."""
         p = self.params
-        pose = jnp.asarray(p.reset_pose, jnp.float32)
-        if not self.config.randomize_reset:
-            return pose
         k1, k2, k3 = jax.random.split(rng, 3)
+        randomize = self.config.randomize_reset
+        tray = jax.random.randint(k3, (), 0, p.num_trays) if p.task_id is None and randomize and p.num_trays else None
+        if not (randomize and p.random_reset):
+            return serl.serl_reset_pose6(serl.reset_pose6(p, tray))
         dxy = jax.random.uniform(k1, (2,), minval=-p.random_xy, maxval=p.random_xy)
         drz = jax.random.uniform(k2, (), minval=-p.random_rz, maxval=p.random_rz)
-        if len(p.reset_y_offsets) > 1:  # relocation: forward or backward tray
-            offs = jnp.asarray(p.reset_y_offsets)
-            dy = offs[jax.random.randint(k3, (), 0, len(offs))] - offs[0]
-            dxy = dxy.at[1].add(dy)
-        return pose.at[:2].add(dxy).at[5].add(drz)
+        return serl.serl_reset_pose6(serl.reset_pose6(p, tray, dxy, drz))
 
     def nominal_reset_data(self) -> mujoco.MjData:
         """Host MjData at the nominal reset: the arm at `q_reset`, fingers and objects as a reset sets them."""
@@ -331,7 +334,8 @@ class Env(BraxEnv):
         tcp = self.tcp_pose7(d)
         info = {
             "reset_pose": tcp,  # RelativeFrame origin: the pose measured at reset
-            "controller": ctl.init_state(tcp[:3], tcp[3:]),
+            # Started here: equilibrium = this pose, nullspace target = these joints (SERL's starting()).
+            "controller": ctl.init_state(tcp[:3], tcp[3:], self._arm(d)[0], self.impedance),
             "step_count": jnp.zeros((), jnp.int32),  # policy steps since the reset ("steps" is brax's)
             "gripper_cmd": jnp.ones((), jnp.float32) * self.task.finger_opening(),
             "reset_step": jnp.ones((), jnp.float32),
@@ -348,20 +352,34 @@ class Env(BraxEnv):
         # A state at time 0 comes straight from a reset: start the controller, gripper and step count as a
         # reset does, also where a wrapper restored the reset state but not the info (brax's AutoResetWrapper).
         fresh = d.time == 0
-        cs0 = jax.tree.map(lambda a, b: jnp.where(fresh, a, b), ctl.init_state(tcp[:3], tcp[3:]), info["controller"])
+        cs_start = ctl.init_state(tcp[:3], tcp[3:], self._arm(d)[0], self.impedance)
+        cs0 = jax.tree.map(lambda a, b: jnp.where(fresh, a, b), cs_start, info["controller"])
+        cs0 = ctl.new_pose(cs0)  # each policy step publishes a new equilibrium pose: SERL zeroes the error sum
         grip0 = jnp.where(fresh, jnp.asarray(self.task.finger_opening(), jnp.float32), info["gripper_cmd"])
         target = serl.commanded_pose(action, tcp, p)
         grip = serl.gripper_command(action, p)
         opening = jnp.where(grip < 0, 0.0, jnp.where(grip > 0, fr3.FINGER_MAX, grip0))
-        q_ns = jnp.asarray(self.q_reset)
         dt = self.config.physics_dt
         gi = self.ids.gripper_actuator
+        m = self.mj_model
+        jnt = m.dof_jntid[self.ids.arm_dof]
+        body = m.jnt_bodyid[jnt]
+        jnt_axis, jnt_pos = jnp.asarray(m.jnt_axis[jnt], jnp.float32), jnp.asarray(m.jnt_pos[jnt], jnp.float32)
+        sub_mass, g_vec = jnp.asarray(m.body_subtreemass[body], jnp.float32), jnp.asarray(m.opt.gravity, jnp.float32)
+
+        def gravity(d):
+            # qfrc_bias's gravity part (the robot compensates it; the controller adds the rest, Coriolis), from
+            # the same forward pass as qfrc_bias: joint axes and anchors from their bodies' frames.
+            xmat = d.xmat[body].reshape(-1, 3, 3)
+            axis = (xmat * jnt_axis[:, None, :]).sum(-1)
+            anchor = d.xpos[body] + (xmat * jnt_pos[:, None, :]).sum(-1)
+            return ctl.subtree_gravity(axis, anchor, d.subtree_com[body], sub_mass, g_vec)
 
         def substep(step, carry):
             d, cs = carry
             q, dq = self._arm(d)
             tau, cs = ctl.control(
-                self.impedance, cs, target[:3], target[3:], q, dq, d.qfrc_bias[self.ids.arm_dof], dt, q_ns
+                self.impedance, cs, target[:3], target[3:], q, dq, d.qfrc_bias[self.ids.arm_dof], dt, gravity(d)
             )
             ctrl = d.ctrl.at[:7].set(tau).at[gi].set(opening)
             return step(d.replace(ctrl=ctrl)), cs
@@ -463,11 +481,23 @@ class Env(BraxEnv):
             return self._state(d, info, state.metrics)
 
 
-class BatchedEnv:
-    """N worlds in lockstep with delayed auto-reset; `reset`/`step` are jitted, donated, pure."""
+RewardFn = Callable[[dict[str, jax.Array]], jax.Array]  # {camera: (N, H, W, 3) uint8} -> (N,) success in {0, 1}
 
-    def __init__(self, env: Env) -> None:
+
+class BatchedEnv:
+    """N worlds in lockstep with delayed auto-reset; `reset`/`step` are jitted, donated, pure.
+
+    `reward_fn` (e.g. a learned image classifier, `symmgrid_mjx.reward.classifier_success`) replaces the
+    task's privileged success in the reward and the termination, as SERL's classifier wrapper does on the
+    robot: it sees each world's rendered images after the step, inside the same jitted program. The
+    privileged success stays in `metrics["success"]`, so evaluation and logs can tell a reward hack."""
+
+    def __init__(self, env: Env, reward_fn: RewardFn | None = None) -> None:
+        if reward_fn is not None and not env.cameras:
+            raise ValueError("reward_fn (an image reward) is invalid for an env without cameras; allowed: cameras "
+                             "the classifier reads")
         self.env = env
+        self.reward_fn = reward_fn
         self.num_worlds = env.num_worlds
         self.trace_count = 0
         self.reset = jax.jit(self._reset)
@@ -476,7 +506,19 @@ class BatchedEnv:
     def _with_images(self, state: State) -> State:
         d, images, culled = self.env.render_batch_culled(state.pipeline_state)
         metrics = {**state.metrics, "render_culled": jnp.broadcast_to(culled.astype(jnp.float32), state.reward.shape)}
-        return state.replace(pipeline_state=d, obs={**state.obs, **images}, metrics=metrics)
+        state = state.replace(pipeline_state=d, obs={**state.obs, **images}, metrics=metrics)
+        return state if self.reward_fn is None else self._image_reward(state, images)
+
+    def _image_reward(self, state: State, images: dict[str, jax.Array]) -> State:
+        """The reward's success term and the termination from `reward_fn(images)` instead of the privileged
+        success (the task's other reward terms are kept); the time limit truncates as before."""
+        hit = self.reward_fn(images).astype(jnp.float32)
+        fresh = state.info["reset_step"] > 0
+        timeout = state.info["step_count"] >= self.env.params.max_episode_steps
+        truncated = jnp.where(fresh, 0.0, (timeout & (hit < 1)).astype(jnp.float32))
+        reward = jnp.where(fresh, 0.0, state.reward - state.metrics["success"] + hit)
+        done = jnp.where(fresh, 0.0, jnp.maximum(hit, truncated))
+        return state.replace(reward=reward, done=done, info={**state.info, "truncation": truncated})
 
     def reset_worlds(self, keys: jax.Array) -> State:
         """Pure: reset every world with its own key (num_worlds keys)."""

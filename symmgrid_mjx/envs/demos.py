@@ -42,9 +42,10 @@ def expert_rollout(
     (the delayed auto-reset restarts a world after its end; those steps are never read). Returns, with
     T = max_episode_steps and N = `record` worlds (the first ones; default all): `obs` {key: (T + 1, N, ...)}
     (index 0 the reset observation, t + 1 the one after step t), `actions` (T, N, A), `rewards`, `dones`,
-    `success` (T, N), `ends` (N,) the step index at which each world's episode ended, and `reset_pose`
-    (N, 7). All worlds are stepped; `record` only bounds the buffers (a big eval env at 128^2 would
-    otherwise hold GBs of frames)."""
+    `success` (T, N; the privileged success), `terminated` (T, N; an end by the reward's success, not the time
+    limit: the same unless `batched` has an image reward), `ends` (N,) the step index at which each world's
+    episode ended, and `reset_pose` (N, 7). All worlds are stepped; `record` only bounds the buffers (a big
+    eval env at 128^2 would otherwise hold GBs of frames)."""
     rec = get_task(batched.env.config.task)
     horizon, n_all = rec.params.max_episode_steps, batched.num_worlds
     n = n_all if record is None else max(1, min(int(record), n_all))
@@ -59,6 +60,7 @@ def expert_rollout(
         "rewards": jnp.zeros((horizon, n), jnp.float32),
         "dones": jnp.zeros((horizon, n), bool),
         "success": jnp.zeros((horizon, n), bool),
+        "terminated": jnp.zeros((horizon, n), bool),
     }
 
     def cond(carry):
@@ -74,7 +76,8 @@ def expert_rollout(
              "actions": b["actions"].at[t].set(a[:n].astype(jnp.float32)),
              "rewards": b["rewards"].at[t].set(st.reward[:n].astype(jnp.float32)),
              "dones": b["dones"].at[t].set(done),
-             "success": b["success"].at[t].set(st.metrics["success"][:n] > 0)}
+             "success": b["success"].at[t].set(st.metrics["success"][:n] > 0),
+             "terminated": b["terminated"].at[t].set(done & (st.info["truncation"][:n] == 0))}
         ends = jnp.where(done & ~ended, t, ends)
         return t + 1, st, ended | done, ends, b
 
@@ -95,7 +98,7 @@ def rollout_episodes(rollout: dict[str, Any]) -> tuple[list[Episode], list[bool]
             "next_observations": {k: v[1:] for k, v in frames.items()},
             "actions": np.asarray(r["actions"][:t, w], np.float32),
             "rewards": np.asarray(r["rewards"][:t, w], np.float32),
-            "masks": np.where(r["success"][:t, w], 0.0, 1.0).astype(np.float32),  # time-limit ends bootstrap
+            "masks": np.where(r["terminated"][:t, w], 0.0, 1.0).astype(np.float32),  # time-limit ends bootstrap
             "dones": np.asarray(r["dones"][:t, w], bool),
             "reset_pose": np.tile(np.asarray(r["reset_pose"][w], np.float32), (t, 1)),
         })

@@ -55,3 +55,36 @@ def peg_reach_expert(info: dict[str, Any], rng: jax.Array, noise: float = 0.0) -
     if noise > 0:
         a = jnp.clip(a + noise * jax.random.normal(rng, a.shape), -1.0, 1.0)
     return a[: task.action_dim]
+
+
+def cable_route_expert(info: dict[str, Any], rng: jax.Array, noise: float = 0.0) -> jnp.ndarray:
+    """Carry the cable over the clip at the target yaw, line the cable up with the slot, then press it in.
+
+    Far from the clip it servos the TCP to SERL's target position (hovering above it); near it, it servos
+    the cable itself: the lateral offset of the cable in the clip (`cable_at_clip`, clip frame) is
+    removed by moving the TCP across the slot, and once it is lined up it presses down to the box floor.
+    """
+    from symmgrid_mjx.envs.tasks import cable_route as cr
+
+    task = serl.CABLE_ROUTE
+    tcp = info["tcp_pose"]
+    target = info["target_pose"]
+    x = info["cable_at_clip"]  # clip frame: x across the slot, y along it, z up from the seat
+    rot_c = info["clip_rot"]
+    across, along = rot_c[:, 0], rot_c[:, 1]
+    e = target[:3] - tcp[:3]
+    rot_err = fr3.rot_error(serl.quat_xyzw_to_mat(tcp[3:]), serl.quat_xyzw_to_mat(target[3:]))
+    near = (jnp.abs(jnp.dot(e, across)) < 0.01) & (jnp.abs(jnp.dot(e, along)) < 0.01)
+    # Across the slot: the cable's own offset once near (the nut's pull bends it a little), else the target's.
+    e_across = jnp.where(near, -x[0], jnp.dot(e, across))
+    aligned = near & (jnp.abs(x[0]) < 0.0015) & (jnp.abs(jnp.dot(e, along)) < 0.003) & (jnp.abs(rot_err[2]) < 0.05)
+    entering = near & (jnp.abs(x[0]) < cr.SLOT_HALF_WIDTH) & (x[2] < cr.LIP_TOP + 0.002)
+    hover = target[2] + 0.015
+    z_goal = jnp.where(aligned | entering, target[2] - 0.005, hover)
+    dpos = across * e_across + along * jnp.dot(e, along)
+    dpos = dpos.at[2].set(z_goal - tcp[2])
+    a_base = jnp.clip(jnp.concatenate([dpos / task.action_scale[0], rot_err / task.action_scale[1]]), -1.0, 1.0)
+    a = _to_policy_action(a_base, tcp)
+    if noise > 0:
+        a = jnp.clip(a + noise * jax.random.normal(rng, a.shape), -1.0, 1.0)
+    return a[: task.action_dim]

@@ -40,7 +40,8 @@ WORKSPACE_LOW = (-1.0, -1.0, -0.2)  # set_pose targets outside this box (m, base
 WORKSPACE_HIGH = (1.0, 1.0, 1.3)
 JOINT_RESET_S = 1.0
 
-_control = jax.jit(ctl.control, static_argnums=(0, 7))  # one compile per distinct ImpedanceParams
+# One compile per distinct ImpedanceParams; args (params, cs, target pos, target quat, q, dq, qfrc_bias, dt, gravity).
+_control = jax.jit(ctl.control, static_argnums=(0, 7))
 
 
 class BadRequest(ValueError):
@@ -171,12 +172,14 @@ class FakeRobot:
         """Target = measured pose and a fresh controller state (as starting SERL's controller does)."""
         p = self.measured_pose().astype(np.float32)
         self.target = p
-        self.cs = ctl.init_state(p[:3], p[3:])
+        self._pose_seen = p  # the equilibrium pose the controller's error sum belongs to
+        q = self.d.qpos[self.ids.arm_qpos].astype(np.float32)  # SERL's nullspace target: the joints at start
+        self.cs = ctl.init_state(p[:3], p[3:], q, self.params)
 
     def _warm(self, params: ctl.ImpedanceParams) -> None:
         z7 = np.zeros(7, np.float32)
         t = self.target
-        tau, _ = _control(params, self.cs, t[:3], t[3:], self.q_reset, z7, z7, self.dt, self.q_reset)
+        tau, _ = _control(params, self.cs, t[:3], t[3:], self.q_reset, z7, z7, self.dt, z7)
         jax.block_until_ready(tau)
 
     def _substep(self) -> None:
@@ -196,8 +199,14 @@ class FakeRobot:
             return
         if self.mode == "impedance":
             t = self.target
+            if t is not self._pose_seen:  # a new /pose message: SERL zeroes the error sum (cpp:278)
+                self.cs, self._pose_seen = ctl.new_pose(self.cs), t
+            jnt = self.m.dof_jntid[i.arm_dof]
+            body = self.m.jnt_bodyid[jnt]
+            grav = ctl.subtree_gravity(d.xaxis[jnt], d.xanchor[jnt], d.subtree_com[body],
+                                       self.m.body_subtreemass[body], self.m.opt.gravity)  # qfrc_bias's gravity part
             tau, self.cs = _control(self.params, self.cs, t[:3], t[3:], q, dq, bias.astype(np.float32),
-                                    self.dt, self.q_reset)
+                                    self.dt, grav.astype(np.float32))
             d.ctrl[:7] = np.asarray(tau)
         else:  # impedance stopped: gravity-compensated and lightly damped, like the robot's own mode
             d.ctrl[:7] = bias - 2.0 * dq
@@ -276,7 +285,7 @@ class FakeRobot:
                 with self.lock:
                     cs, target = self.cs, self.target
                 z7 = np.zeros(7, np.float32)
-                _control(p, cs, target[:3], target[3:], self.q_reset, z7, z7, self.dt, self.q_reset)
+                _control(p, cs, target[:3], target[3:], self.q_reset, z7, z7, self.dt, z7)  # gravity: zeros
         t = threading.Thread(target=work, name="warm", daemon=True)
         self._threads.append(t)
         t.start()

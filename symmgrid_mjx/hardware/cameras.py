@@ -1,10 +1,10 @@
 """Camera sources for the robot env and SERL's image preprocessing.
 
-Owns: `process_frame` (SERL's crop `[:, 80:560]` of a 640x480 frame, i.e. the centred square, resize to
-128x128 with cv2's default interpolation, BGR -> RGB), `OpenCVCamera` (one `cv2.VideoCapture` per
-device id, e.g. a RealSense's colour stream) and `RobotImageCamera` (our fake server's `/getimage`
-route, so the whole stack runs without hardware). Every source returns raw BGR frames; the env
-processes them.
+Owns: `process_frame` (SERL's crop `[:, 80:560]` of a 640x480 frame, i.e. the centred square, or none for
+the relocation's front camera, resize to 128x128 with cv2's default interpolation, BGR -> RGB),
+`OpenCVCamera` (one `cv2.VideoCapture` per device id, e.g. a RealSense's colour stream) and
+`RobotImageCamera` (our fake server's `/getimage` route, so the whole stack runs without hardware). Every
+source returns raw BGR frames; the env processes them.
 """
 
 from __future__ import annotations
@@ -31,15 +31,17 @@ class CameraSource(Protocol):
     def close(self) -> None: ...
 
 
-def process_frame(bgr: np.ndarray, size: int = 128) -> np.ndarray:
-    """SERL's preprocessing: centred square crop (= `[:, 80:560]` for 640x480), resize, BGR -> RGB."""
+def process_frame(bgr: np.ndarray, size: int = 128, crop: bool = True) -> np.ndarray:
+    """SERL's preprocessing: centred square crop (= `[:, 80:560]` for 640x480; franka_env.py:240-247), resize,
+    BGR -> RGB. `crop=False`: the whole frame resized (SERL's relocation front camera,
+    franka_bin_relocation.py:82-88, squashes 640x480 to the square)."""
     if bgr.ndim != 3 or bgr.shape[2] != 3 or bgr.dtype != np.uint8:
         raise CameraError(f"frame has shape {bgr.shape} / {bgr.dtype}; expected (H, W, 3) uint8")
     h, w = bgr.shape[:2]
-    if w > h:
+    if crop and w > h:
         x0 = (w - h) // 2
         bgr = bgr[:, x0 : x0 + h]
-    elif h > w:
+    elif crop and h > w:
         y0 = (h - w) // 2
         bgr = bgr[y0 : y0 + w]
     if bgr.shape[:2] != (size, size):

@@ -130,6 +130,10 @@ def _main_deploy(argv: list[str] | None) -> int:
     ap.add_argument("--timeout", type=float, default=1.0, help="per-request timeout, s")
     ap.add_argument("--seed", type=int, default=0, help="reset randomisation seed")
     ap.add_argument("--no-randomize-reset", action="store_true")
+    ap.add_argument("--classifier", default=None, metavar="DIR",
+                    help="reward classifier folder (`classifier train`): SERL's image reward on the robot's images")
+    ap.add_argument("--task-params", default=None, metavar="JSON",
+                    help="task parameters file (serl.load_task_params: a preset plus your target/reset poses)")
     args = ap.parse_args(argv)
     try:
         parse_robot_url(args.robot)
@@ -185,11 +189,24 @@ def _main_deploy(argv: list[str] | None) -> int:
         print("deploy: Ctrl-C: stopping after this step (the arm will hold its pose)",
               file=sys.stderr, flush=True)
 
+    reward_fn = None
+    if args.classifier is not None:
+        from symmgrid_mjx.reward import RewardClassifier, load_classifier
+
+        try:
+            clf = load_classifier(args.classifier)
+            clf.spec.check_compatible(task, args.image_size, tuple(serl.get_task_params(task).cameras),
+                                      repr(args.classifier))
+        except (OSError, ValueError) as e:
+            print(f"deploy: error: {str(e).splitlines()[0]}", file=sys.stderr)
+            return 2
+        reward_fn = RewardClassifier(clf)
     signal.signal(signal.SIGINT, _on_sigint)
     client = FrankaClient(args.robot, token=args.token, timeout=args.timeout)
     try:
         env = RealFrankaEnv(client, task, camera_ids=camera_ids, image_size=args.image_size,
-                            max_episode_steps=args.max_steps, randomize_reset=not args.no_randomize_reset)
+                            max_episode_steps=args.max_steps, randomize_reset=not args.no_randomize_reset,
+                            reward_fn=reward_fn, params_file=args.task_params)
     except (RobotError, ValueError, RuntimeError) as e:
         print(f"deploy: error: {e}", file=sys.stderr)
         return 1

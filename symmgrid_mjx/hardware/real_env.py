@@ -4,16 +4,21 @@ Owns the robot-side episode loop: the observation dict the policy sees (`state` 
 `serl.flat_state` relative to the pose measured at reset, one (128, 128, 3) uint8 RGB image per task
 camera), the action semantics (`serl.commanded_pose` + safety box, `serl.gripper_command` with SERL's
 binary gripper state), 10 Hz pacing of the whole loop (observation fetch and the caller's policy
-included), SERL's requests (`/clearerr` before every `/pose`), SERL's reset (COMPLIANCE params, the
-task's gripper state, PRECISION params, move to the randomised reset pose, COMPLIANCE, `/clearerr`), the
-episode limit and the reward (`serl.pose_reward` for peg insertion). All pose math is `symmgrid_mjx.robot.serl`'s,
-jitted once here; task configs are `serl.TASK_PARAMS`. A non-finite action is never sent: the env
-holds the measured pose and raises `NonFiniteActionError`.
+included), SERL's requests (`/clearerr` before every `/pose`), SERL's reset request for request
+(`RealFrankaEnv.reset`: the task's COMPLIANCE / PRECISION parameters, gripper, lift, interpolated move to
+the reset goal with SERL's `euler_2_quat` orientation, a joint reset every 200 resets), the episode limit
+and the reward (`serl.pose_reward` for peg insertion). All pose math is `symmgrid_mjx.robot.serl`'s, jitted
+once here; task configs are `serl.TASK_PARAMS` (or a preset / JSON file: `serl.load_task_params`). A
+non-finite action is never sent: the env holds the measured pose and raises `NonFiniteActionError`.
+
+SERL citations are rail-berkeley/serl cd5f7e7, serl_robot_infra/franka_env/envs/: franka_env.py,
+peg_env/franka_peg_insert.py, cable_env/franka_cable_route.py, bin_relocation_env/franka_bin_relocation.py.
 """
 
 from __future__ import annotations
 
 import collections
+import os
 import time
 from collections.abc import Callable, Mapping
 from typing import Any
@@ -23,7 +28,7 @@ import jax
 import numpy as np
 
 from symmgrid_mjx.hardware.cameras import CameraSource, OpenCVCamera, RobotImageCamera, process_frame
-from symmgrid_mjx.hardware.client import FrankaClient, RobotError, RobotState
+from symmgrid_mjx.hardware.client import FrankaClient, RobotError, RobotState, check_serl_params, impedance_to_serl
 from symmgrid_mjx.robot import controller as ctl
 from symmgrid_mjx.robot import serl
 
@@ -32,10 +37,19 @@ _flat_state = jax.jit(serl.flat_state)
 _commanded_pose = jax.jit(serl.commanded_pose, static_argnums=2)
 _gripper_command = jax.jit(serl.gripper_command, static_argnums=1)
 _pose_reward = jax.jit(serl.pose_reward, static_argnums=1)
-_pose6_to_pose7 = jax.jit(serl.pose6_to_pose7)
+_reset_pose6 = jax.jit(serl.reset_pose6, static_argnums=0)
+_serl_reset_pose7 = jax.jit(serl.serl_reset_pose7)
 
 OVERRUN_TOLERANCE_S = 0.005  # a step period (observation to observation) longer than 1/hz + this overran
 FETCH_HISTORY = 5  # the observation fetch is started the median of the last this many fetch times early
+# SERL's reset timing (the waypoint count is int(timeout * hz), each followed by 1/hz s).
+JOINT_RESET_CYCLE = 200  # franka_env.py:106 `self.joint_reset_cycle = 200`
+LIFT_S = 1.0  # franka_peg_insert.py:30 (and cable, bin) `interpolate_move(reset_pose, timeout=1)`
+RESET_MOVE_S = 1.5  # franka_env.py:314, 317 `interpolate_move(reset_pose, timeout=1.5)`
+HOLD_S = 0.5  # franka_peg_insert.py:24 `time.sleep(0.5)` after commanding the measured pose
+PRECISION_S = 0.5  # franka_env.py:295 after /update_param PRECISION_PARAM
+JOINT_RESET_S = 0.5  # franka_env.py:301 after /jointreset
+RESET_OPTIONS = ("task_id", "joint_reset")
 
 
 class NonFiniteActionError(ValueError):
@@ -55,8 +69,22 @@ def _f32(x: Any) -> np.ndarray:
 
 
 def _rot_angle(q1: np.ndarray, q2: np.ndarray) -> float:
-    """Angle (rad) between two unit xyzw quaternions."""
+    """Angle (rad) between two xyzw quaternions."""
+    q1, q2 = q1 / np.linalg.norm(q1), q2 / np.linalg.norm(q2)
     return float(2.0 * np.arccos(np.clip(abs(np.dot(q1, q2)), 0.0, 1.0)))
+
+
+def _param_body(value: Mapping[str, float] | ctl.ImpedanceParams | None, default: serl.ParamSet,
+                what: str) -> dict[str, float]:
+    """The `/update_param` body: the task's SERL dict (`default`), or `value` (SERL names, or all of an
+    ImpedanceParams' fields); ValueError (one line) for a name or value SERL's controller refuses."""
+    body = dict(default) if value is None else (
+        impedance_to_serl(value) if isinstance(value, ctl.ImpedanceParams) else dict(value))
+    try:
+        check_serl_params(body)
+    except ValueError as e:
+        raise ValueError(f"{what}: {e}") from None
+    return body
 
 
 class RealFrankaEnv(gym.Env):
@@ -64,10 +92,16 @@ class RealFrankaEnv(gym.Env):
 
     `robot`: a FrankaClient or its URL. Cameras: `cameras` (name -> CameraSource) if given, else one
     `OpenCVCamera` per entry of `camera_ids` (name -> cv2 device id), else the robot server's
-    `/getimage` route (our fake robot). `reward_fn(state) -> float` is required for tasks whose SERL
-    reward is a learned classifier (cable routing, relocation); peg insertion uses the pose reward.
-    `params` replaces the task's SERL parameters (same name; e.g. `gripper="robotiq"`); a gripper reading
-    outside the configured gripper's range (`serl.check_gripper_reading`) is refused with a ValueError.
+    `/getimage` route (our fake robot). `reward_fn(obs) -> float` (the observation dict, images included;
+    e.g. `reward.RewardClassifier`) is required for tasks whose SERL reward is a learned classifier (cable
+    routing, relocation); peg insertion uses the pose reward unless one is given.
+    `params` replaces the task's SERL parameters (same name; e.g. `gripper="robotiq"`, or
+    `serl.get_task_params(task, "fractalserl")`); `params_file` loads them from JSON (`serl.load_task_params`:
+    a user's recorded target and reset poses on top of a preset). A gripper reading outside the configured
+    gripper's range (`serl.check_gripper_reading`) is refused with a ValueError. `compliance` / `precision`
+    replace the task's COMPLIANCE_PARAM / PRECISION_PARAM (SERL names or an ImpedanceParams). Resets joint-reset
+    every `joint_reset_period`-th time (SERL: 200; 0 never). `sleep` does SERL's fixed waits (the reset's
+    and the gripper's); tests may pass a faster one: the requests stay the same.
     """
 
     metadata = {"render_modes": []}
@@ -83,34 +117,46 @@ class RealFrankaEnv(gym.Env):
         hz: float = serl.CONTROL_HZ,
         max_episode_steps: int | None = None,
         randomize_reset: bool = True,
-        reset_timeout_s: float = 5.0,
-        reset_tolerance: tuple[float, float] = (0.002, 0.02),
+        reset_tolerance: tuple[float, float] = (0.02, 0.1),
         gripper_sleep_s: float = 0.6,
-        joint_reset_period: int = 0,
-        reward_fn: Callable[[RobotState], float] | None = None,
+        joint_reset_period: int = JOINT_RESET_CYCLE,
+        reward_fn: Callable[[dict[str, np.ndarray]], float] | None = None,
         token: str | None = None,
-        compliance: ctl.ImpedanceParams = ctl.COMPLIANCE,
-        precision: ctl.ImpedanceParams = ctl.PRECISION,
+        compliance: Mapping[str, float] | ctl.ImpedanceParams | None = None,
+        precision: Mapping[str, float] | ctl.ImpedanceParams | None = None,
         params: serl.TaskParams | None = None,
+        params_file: str | os.PathLike | None = None,
+        sleep: Callable[[float], None] = time.sleep,
     ) -> None:
+        if params is not None and params_file is not None:
+            raise ValueError(f"params and params_file={str(params_file)!r} are both given; allowed: one of them")
+        if params_file is not None:
+            params = serl.load_task_params(params_file)
         self.task = serl.get_task_params(task) if params is None else params
         if self.task.name != task:
             raise ValueError(f"params.name={self.task.name!r} is invalid; allowed: the task {task!r}")
         if hz <= 0 or image_size < 8:
             raise ValueError(f"hz={hz!r} must be > 0 and image_size={image_size!r} >= 8")
+        if isinstance(joint_reset_period, bool) or not isinstance(joint_reset_period, int) or joint_reset_period < 0:
+            raise ValueError(f"joint_reset_period={joint_reset_period!r} is invalid; allowed: an integer >= 0 "
+                             f"(0: never; SERL: {JOINT_RESET_CYCLE})")
         if reward_fn is None and task != "peg_insert":
             raise ValueError(f"task {task!r} has a learned-classifier reward in SERL; pass reward_fn")
+        self.compliance = _param_body(compliance, self.task.compliance_param, "compliance")
+        self.precision = _param_body(precision, self.task.precision_param, "precision")
         self.client = robot if isinstance(robot, FrankaClient) else FrankaClient(robot, token=token)
         self.image_size = image_size
+        self.hz = float(hz)
         self.period = 1.0 / hz
         self.max_episode_steps = max_episode_steps or self.task.max_episode_steps
         self.randomize_reset = randomize_reset
-        self.reset_timeout_s = reset_timeout_s
         self.reset_tolerance = reset_tolerance
         self.gripper_sleep_s = gripper_sleep_s
         self.joint_reset_period = joint_reset_period
+        self.cycle_count = 0  # SERL's reset counter (franka_env.py:155, 327-330)
+        self.task_id: int | None = self.task.task_id  # the relocation's tray (franka_bin_relocation.py:23)
         self.reward_fn = reward_fn
-        self.compliance, self.precision = compliance, precision
+        self._sleep = sleep
 
         names = self.task.cameras
         if cameras is not None:
@@ -152,8 +198,8 @@ class RealFrankaEnv(gym.Env):
     def _warm_up(self) -> None:
         """Compile the jitted SERL functions and read each camera once now (a first frame can be slow),
         not inside the first 100 ms step nor in the fetch time the pacing learns from."""
-        for cam in self.cameras.values():
-            process_frame(cam.read(), self.image_size)
+        for name, cam in self.cameras.items():
+            process_frame(cam.read(), self.image_size, crop=name not in self.task.uncropped_cameras)
         s = self.last_state
         _flat_state(_f32(s.pose), _f32(s.vel), _f32(s.force), _f32(s.torque), _f32(s.gripper_pos),
                     _f32(s.pose))
@@ -161,21 +207,31 @@ class RealFrankaEnv(gym.Env):
         _commanded_pose(a, _f32(s.pose), self.task)
         _gripper_command(a, self.task)
         _pose_reward(_f32(s.pose), self.task)
-        _pose6_to_pose7(_f32(self.task.reset_pose))
+        _serl_reset_pose7(_reset_pose6(self.task, 0))
+        _reset_pose6(self.task, 0, _f32(np.zeros(2)), np.float32(0.0))
 
-    def _sample_reset_pose6(self) -> np.ndarray:
-        """As the sim's `Env._sample_reset_pose6`: xy +-random_xy, rz +-random_rz, relocation tray."""
-        p = self.task
-        pose = np.asarray(p.reset_pose, np.float64)
-        if not self.randomize_reset:
-            return pose
-        rng = self.np_random
-        pose[:2] += rng.uniform(-p.random_xy, p.random_xy, 2)
-        pose[5] += rng.uniform(-p.random_rz, p.random_rz)
-        if len(p.reset_y_offsets) > 1:
-            offs = p.reset_y_offsets
-            pose[1] += offs[int(rng.integers(len(offs)))] - offs[0]
-        return pose
+    def _reset_goal6(self) -> tuple[np.ndarray, int]:
+        """SERL's reset goal (config Euler angles) and its tray, drawn as the sim's `Env._sample_reset_pose6`
+        draws them: `serl.reset_pose6` on tray `task_id` (None: a random tray), randomised (xy +-random_xy,
+        the target's Euler angles with rz +-random_rz; franka_env.py:304-313) where the task is (RANDOM_RESET)."""
+        p, rng = self.task, self.np_random
+        tray = self.task_id
+        if tray is None:
+            tray = int(rng.integers(p.num_trays)) if self.randomize_reset and p.num_trays else 0
+        if not (self.randomize_reset and p.random_reset):
+            return np.asarray(_reset_pose6(p, tray), np.float64), tray
+        dxy = rng.uniform(-p.random_xy, p.random_xy, 2)
+        drz = rng.uniform(-p.random_rz, p.random_rz)
+        return np.asarray(_reset_pose6(p, tray, _f32(dxy), np.float32(drz)), np.float64), tray
+
+    def set_task_id(self, task_id: int | None) -> None:
+        """SERL's `FrankaBinRelocation.set_task_id` (franka_bin_relocation.py:125-126): the tray the next
+        resets go to (0 forward, 1 backward; None: a random one each reset, not SERL's)."""
+        n = max(self.task.num_trays, 1)
+        if task_id is not None and (isinstance(task_id, bool) or not isinstance(task_id, int | np.integer)
+                                    or not 0 <= task_id < n):
+            raise ValueError(f"task_id={task_id!r} is invalid for {self.task.name}; allowed: None or 0..{n - 1}")
+        self.task_id = None if task_id is None else int(task_id)
 
     def _sleep_until(self, t_end: float) -> bool:
         """Sleep to `t_end` (monotonic); False if it had already passed (an overrun)."""
@@ -186,15 +242,25 @@ class RealFrankaEnv(gym.Env):
         return False
 
     def _send_pose(self, pose7: np.ndarray) -> None:
-        """SERL's `_send_pos_command` (franka_env.py): `/clearerr`, then `/pose`, every time (this is how
-        SERL recovers from a reflex stop mid-episode)."""
+        """SERL's `_send_pos_command` (franka_env.py:381-386): `/clearerr`, then `/pose` with the values as
+        float32, every time (this is how SERL recovers from a reflex stop mid-episode)."""
         self.client.clear_error()
-        self.client.send_pose(pose7)
+        self.client.send_pose(np.asarray(pose7, np.float32))
+
+    def _interpolate_move(self, goal7: np.ndarray, timeout: float) -> RobotState:
+        """SERL's `interpolate_move` (franka_env.py:277-285): `/getstate`, then `int(timeout * hz)` poses
+        linearly from the reading to `goal7` (all 7 values, the quaternion too, not normalised), each sent
+        as `_send_pose` and followed by 1/hz s; then `/getstate`, which is returned."""
+        start = self.client.get_state().pose
+        for p in np.linspace(start, np.asarray(goal7, np.float64), int(timeout * self.hz)):
+            self._send_pose(p)
+            self._sleep(1.0 / self.hz)
+        return self.client.get_state()
 
     def _gripper(self, cmd: int) -> bool:
         """SERL's binary `_send_gripper_command` (franka_env.py): `cmd` < 0 closes only if the last command
         left the gripper open, > 0 opens only if closed; after a command it blocks `gripper_sleep_s`
-        (SERL: 0.6 s). True if a command was sent."""
+        (SERL: 0.6 s, franka_env.py:396, 404). True if a command was sent."""
         if cmd < 0 and not self.gripper_closed:
             self.client.close_gripper()
         elif cmd > 0 and self.gripper_closed:
@@ -202,7 +268,7 @@ class RealFrankaEnv(gym.Env):
         else:
             return False
         self.gripper_closed = cmd < 0
-        time.sleep(self.gripper_sleep_s)
+        self._sleep(self.gripper_sleep_s)
         return True
 
     def _fetched(self, t_start: float) -> float:
@@ -221,12 +287,15 @@ class RealFrankaEnv(gym.Env):
                         _f32(state.gripper_pos), _f32(self.reset_pose7))
         obs = {"state": np.asarray(s, np.float32)}
         for name, cam in self.cameras.items():
-            obs[name] = process_frame(cam.read(), self.image_size)
+            crop = name not in self.task.uncropped_cameras  # franka_bin_relocation.py:82-88: front uncropped
+            obs[name] = process_frame(cam.read(), self.image_size, crop=crop)
         return obs
 
-    def _reward(self, state: RobotState) -> float:
+    def _reward(self, state: RobotState, obs: dict[str, np.ndarray]) -> float:
+        """SERL's success reward: `reward_fn(obs)` (its classifier wrapper's `reward_func(obs)`, e.g.
+        `reward.RewardClassifier`, the very function training runs in the sim) or else the pose reward."""
         if self.reward_fn is not None:
-            return float(self.reward_fn(state))
+            return float(self.reward_fn(obs))
         return float(_pose_reward(_f32(state.pose), self.task))
 
     def hold(self) -> np.ndarray:
@@ -240,32 +309,60 @@ class RealFrankaEnv(gym.Env):
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        """SERL's reset, request for request: FrankaEnv.reset (franka_env.py:322-339) through the task's
+        `go_to_rest` (franka_peg_insert.py:16-33; cable, bin alike) and FrankaEnv.go_to_rest (l.287-320):
+
+        1. `/update_param` COMPLIANCE (l.323); count the reset, a joint reset every `joint_reset_period`-th
+           (l.327-330);
+        2. the task's gripper command (peg, cable close on the held object, bin opens; SERL's binary state
+           sends it only on a change, then waits 0.6 s), `/getstate`, hold it (`/clearerr` + `/pose`), 0.5 s;
+        3. `/getstate`, lift `reset_lift` m (peg 0.10, cable and bin 0.05) in 10 poses over 1 s;
+        4. `/update_param` PRECISION, 0.5 s; a joint reset if due (`/jointreset`, 0.5 s);
+        5. 15 poses over 1.5 s to the reset goal (`serl.reset_pose6`, randomised as the task is; its
+           orientation from `serl.serl_reset_quat`, SERL's `euler_2_quat` quirk: ry's sign flips as the robot
+           reads it, the sim's reset does the same);
+        6. `/update_param` COMPLIANCE, `/clearerr`, `/getstate`: the observation and RelativeFrame's origin.
+
+        No wait for convergence (SERL has none; the arm may still be settling, on the fake robot ~1.3 cm and
+        up to ~0.09 rad off): `info["reset_error"]` is the observed pose's (m, rad) from the goal,
+        `info["reset_converged"]` whether both are under `reset_tolerance`; `info["task_id"]` the tray used.
+        Options: "task_id" (the relocation's tray, kept for later resets as SERL's `set_task_id`),
+        "joint_reset" (True: joint-reset now, as SERL's `reset(joint_reset=True)`).
+        """
         super().reset(seed=seed)
+        opts = dict(options or {})
+        bad = [k for k in opts if k not in RESET_OPTIONS]
+        if bad:
+            raise ValueError(f"reset option {bad[0]!r} is invalid; allowed: {', '.join(RESET_OPTIONS)}")
+        if "task_id" in opts:
+            self.set_task_id(opts["task_id"])
+        joint_reset = opts.get("joint_reset", False)
+        if not isinstance(joint_reset, bool | np.bool_):
+            raise ValueError(f"joint_reset={joint_reset!r} is invalid; allowed: True, False")
         c = self.client
-        c.update_param(self.compliance)  # FrankaEnv.reset: COMPLIANCE_PARAM first
-        # go_to_rest: peg/cable close on the held object (_send_gripper_command(-1)), bin opens (+1);
-        # SERL's binary state makes it a no-op once the gripper is where the task wants it.
-        self._gripper(-1 if self.task.gripper_closed else 1)
-        c.update_param(self.precision)  # FrankaEnv.go_to_rest: PRECISION_PARAM, then the joint reset
-        if self.joint_reset_period and self.episodes % self.joint_reset_period == 0:
+        c.update_param(self.compliance)
+        self.cycle_count += 1
+        if self.joint_reset_period and self.cycle_count % self.joint_reset_period == 0:
+            self.cycle_count = 0
+            joint_reset = True
+        # The task's go_to_rest: gripper, hold the measured pose, lift clear of the slot / tray.
+        if self.task.reset_gripper_cmd:
+            self._gripper(self.task.reset_gripper_cmd)
+        self._send_pose(c.get_state().pose)
+        self._sleep(HOLD_S)
+        lift = c.get_state().pose.copy()
+        lift[2] += self.task.reset_lift
+        self._interpolate_move(lift, LIFT_S)
+        # FrankaEnv.go_to_rest: PRECISION, the joint reset, the move to the reset goal, COMPLIANCE.
+        c.update_param(self.precision)
+        self._sleep(PRECISION_S)
+        if joint_reset:
             c.joint_reset()
-        target6 = self._sample_reset_pose6()
-        target7 = np.asarray(_pose6_to_pose7(_f32(target6)), np.float64)
-        deadline = time.monotonic() + self.reset_timeout_s
-        settled, converged = 0, False
-        while time.monotonic() < deadline:
-            t0 = time.monotonic()
-            self._send_pose(target7)
-            self._sleep_until(t0 + self.period)
-            st = c.get_state()
-            pos_err = float(np.linalg.norm(st.pose[:3] - target7[:3]))
-            rot_err = _rot_angle(st.pose[3:], target7[3:])
-            ok = pos_err < self.reset_tolerance[0] and rot_err < self.reset_tolerance[1]
-            settled = settled + 1 if ok else 0
-            if settled >= 3:
-                converged = True
-                break
-        c.update_param(self.compliance)  # go_to_rest ends in COMPLIANCE_PARAM
+            self._sleep(JOINT_RESET_S)
+        target6, tray = self._reset_goal6()
+        target7 = np.asarray(_serl_reset_pose7(_f32(target6)), np.float64)
+        self._interpolate_move(target7, RESET_MOVE_S)
+        c.update_param(self.compliance)
         c.clear_error()  # FrankaEnv.reset: self._recover()
         t_fetch = time.monotonic()
         state = c.get_state()
@@ -277,7 +374,12 @@ class RealFrankaEnv(gym.Env):
         self.steps = 0
         self.episodes += 1
         self._active = True
-        info = {"reset_target_pose": target7, "reset_pose": self.reset_pose7, "reset_converged": converged}
+        err = (float(np.linalg.norm(state.pose[:3] - target7[:3])), _rot_angle(state.pose[3:], target7[3:]))
+        info = {
+            "reset_target_pose": target7, "reset_target_pose6": target6, "reset_pose": self.reset_pose7,
+            "reset_error": err, "task_id": tray, "joint_reset": bool(joint_reset),
+            "reset_converged": err[0] < self.reset_tolerance[0] and err[1] < self.reset_tolerance[1],
+        }
         return obs, info
 
     def step(self, action: Any) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
@@ -318,7 +420,7 @@ class RealFrankaEnv(gym.Env):
         self.overruns += int(overrun)
         self.last_state = state
         self.steps += 1
-        reward = self._reward(state)
+        reward = self._reward(state, obs)
         success = reward >= 1.0
         if toggled:
             reward -= self.task.gripper_penalty

@@ -25,9 +25,11 @@ from typing import Any
 
 from symmgrid_mjx.agents import AgentConfig
 from symmgrid_mjx.envs import EnvConfig
+from symmgrid_mjx.reward import REWARDS
 from symmgrid_mjx.symmetry import SymmetryConfig
 
 CAPACITY_UNITS = ("real", "virtual")
+MASKS = ("serl", "bootstrap_timeouts")
 OUT_OF_BOX = ("keep", "resample")  # of SymmetryConfig's: what training can use
 PROFILE_NAMES = ("auto", "gpu", "cpu", "none")
 
@@ -55,6 +57,14 @@ class RunConfig:
     iters_per_call: int = 8  # iterations per jitted call
     checkpoint_every: int = 16384
     run_dir: str = ""  # "" -> runs/<task>_K<K>_W<width>_s<seed> (a free name)
+    # What rewards and ends an episode: the task's privileged success, or a learned image classifier (the folder
+    # `classifier train` wrote, in `classifier`) applied on the device inside the env step, as SERL's on the robot.
+    reward: str = "privileged"
+    classifier: str = ""
+    # The bootstrap mask: "serl" = 1 - done, the time limit included, as SERL's actors store it (franka_env.py
+    # `step`: done = path length >= max or reward; async_*_drq.py: masks = 1.0 - done); "bootstrap_timeouts" =
+    # 1 - terminated (a time-limit end keeps bootstrapping, the textbook form). Demos are stored alike.
+    masks: str = "serl"
     # The rows of the batch axis as (K, width, seed), when they differ in K or W (a study's grid; K <= symmetry.K);
     # empty: the num_seeds seeds seed, seed+1, ... of symmetry.K and symmetry.width. K and W are data: one program.
     runs: tuple[tuple[int, float, int], ...] = ()
@@ -71,6 +81,13 @@ class RunConfig:
                 raise bad(name, "a positive integer")
         if not isinstance(self.seed, int) or self.seed < 0:
             raise bad("seed", "a non-negative integer")
+        if self.reward not in REWARDS:
+            raise bad("reward", ", ".join(REWARDS))
+        if (self.reward == "classifier") != bool(self.classifier):
+            raise ValueError(f"reward={self.reward!r} with classifier={self.classifier!r} is invalid; allowed: "
+                             "--reward classifier --classifier DIR, or neither")
+        if self.masks not in MASKS:
+            raise bad("masks", ", ".join(MASKS))
         if self.capacity_unit not in CAPACITY_UNITS:
             raise bad("capacity_unit", ", ".join(CAPACITY_UNITS))
         if self.profile not in PROFILE_NAMES:

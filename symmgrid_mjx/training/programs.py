@@ -30,6 +30,7 @@ import numpy as np
 from flax import struct
 
 from symmgrid_mjx import policy as pol
+from symmgrid_mjx import reward as rw
 from symmgrid_mjx.agents import rlpd
 from symmgrid_mjx.buffer import replay
 from symmgrid_mjx.envs import BatchedEnv, make_env
@@ -90,12 +91,13 @@ def make_setup(cfg: TrainConfig) -> Setup:
                              "--cameras ''")
         render_devices = [f"cuda:{d.local_hardware_id}" for d in devices]
     per_dev = run.num_seeds // len(devices)
+    reward_fn = image_reward(cfg)  # a missing or mismatched classifier fails before any compile
     env = make_env(cfg.env, run.num_worlds * per_dev, render_devices=render_devices)
-    batched = BatchedEnv(env)
+    batched = BatchedEnv(env, reward_fn)
     # Evaluation gets its own env where its episodes exceed the training worlds, so they run in one round.
     eval_worlds = eval_world_count(cfg)
     eval_batched = batched if eval_worlds == run.num_worlds else BatchedEnv(
-        make_env(cfg.env, eval_worlds * per_dev, render_devices=render_devices))
+        make_env(cfg.env, eval_worlds * per_dev, render_devices=render_devices), reward_fn)
     layout = TransitionLayout.create(ego_keys=tuple(cameras), exo={})
     shapes = {c: (cfg.env.image_size, cfg.env.image_size, 3) for c in cameras}
     action_dim = cfg.agent.network.action_dim
@@ -109,6 +111,16 @@ def make_setup(cfg: TrainConfig) -> Setup:
     lowering = "patches" if per_dev > 1 else "xla"
     agent_cfg = dataclasses.replace(cfg.agent, network=dataclasses.replace(cfg.agent.network, conv_lowering=lowering))
     return Setup(cfg, env, batched, online, demo, agent_cfg, tuple(cameras), per_dev, eval_batched, eval_worlds)
+
+
+def image_reward(cfg: TrainConfig) -> Any:
+    """`run.reward`'s image reward for `BatchedEnv` (None: the task's privileged one): the classifier in
+    `run.classifier`, checked against the run's task, image size and cameras, applied on the device."""
+    if cfg.run.reward != "classifier":
+        return None
+    clf = rw.load_classifier(cfg.run.classifier)
+    clf.spec.check_compatible(cfg.task, cfg.env.image_size, tuple(cfg.env.camera_names), repr(cfg.run.classifier))
+    return lambda images: rw.classifier_success(clf, images)
 
 
 def online_capacities(cfg: TrainConfig) -> list[int]:
@@ -177,9 +189,9 @@ def init_state(setup: Setup, rows: Rows) -> TrainState:
 
 
 def _sample_updates(setup: Setup, online: replay.ReplayState, demo: replay.ReplayState, grid: GridParams,
-                    key: jax.Array):
-    """(U, B) batches for one run, each half online, half demos, the run's symmetry applied to both."""
-    u, b = setup.cfg.run.updates_per_iter, setup.cfg.run.batch_size
+                    key: jax.Array, u: int):
+    """(u, B) batches for one run, each half online, half demos, the run's symmetry applied to both."""
+    b = setup.cfg.run.batch_size
     ko, kd = jax.random.split(key)
     on = replay.sample(setup.online_spec, online, ko, u * (b // 2), grid=grid)
     de = replay.sample(setup.demo_spec, demo, kd, u * (b // 2), grid=grid)
@@ -190,9 +202,19 @@ def _sample_updates(setup: Setup, online: replay.ReplayState, demo: replay.Repla
 def seed_updates(setup: Setup, agents: rlpd.RLPDAgent, online: replay.ReplayState, demo: replay.ReplayState,
                  grid: GridParams, keys: jax.Array) -> tuple[rlpd.RLPDAgent, dict[str, Any]]:
     """`updates_per_iter` critic updates per run (leading axis S everywhere but the shared `demo`), on fresh
-    50/50 batches."""
-    batches = jax.vmap(lambda o, g, k: _sample_updates(setup, o, demo, g, k))(online, grid, keys)
-    return jax.vmap(rlpd.update)(agents, batches)
+    50/50 batches, in rounds of `critic_actor_ratio` (each round's batches sampled just before it, so the
+    sampled images in memory are one round's, not the whole iteration's: 56 updates of 20 runs at 128^2 would
+    otherwise hold 65 GB)."""
+    ratio = setup.agent_cfg.critic_actor_ratio
+    rounds = setup.cfg.run.updates_per_iter // ratio
+    round_keys = jnp.moveaxis(jax.vmap(lambda k: jax.random.split(k, rounds))(keys), 1, 0)  # (rounds, S, 2)
+
+    def one_round(ag: rlpd.RLPDAgent, k: jax.Array):
+        batches = jax.vmap(lambda o, g, kk: _sample_updates(setup, o, demo, g, kk, ratio))(online, grid, k)
+        return jax.vmap(rlpd.update)(ag, batches)
+
+    agents, info = rlpd.scan_loop(one_round, agents, round_keys, rounds, setup.agent_cfg)
+    return agents, jax.tree.map(lambda v: jnp.mean(v, axis=0), info)
 
 
 def collect_step(setup: Setup, ts: TrainState, learn: bool) -> tuple[TrainState, dict[str, Any]]:
@@ -207,16 +229,20 @@ def collect_step(setup: Setup, ts: TrainState, learn: bool) -> tuple[TrainState,
     else:
         actions = jax.vmap(lambda k: jax.random.uniform(k, (n, a_dim), minval=-1.0, maxval=1.0))(k_act)
     new = setup.batched.step_worlds(ts.env, flat_worlds(actions), world_keys(setup, k_env))
-    success = by_seed(new.metrics["success"], s)
+    success = by_seed(new.metrics["success"], s)  # privileged
+    dones = by_seed(new.done, s) > 0
+    terminated = dones & (by_seed(new.info["truncation"], s) == 0)  # the reward's success (privileged or image)
     transition = {
         "observations": obs, "actions": actions, "rewards": by_seed(new.reward, s),
-        "masks": 1.0 - success,  # success terminates; the time limit keeps bootstrapping
-        "dones": by_seed(new.done, s) > 0, "next_observations": by_seed(new.obs, s),
+        "masks": 1.0 - (dones if setup.cfg.run.masks == "serl" else terminated).astype(jnp.float32),
+        "dones": dones, "next_observations": by_seed(new.obs, s),
         "reset_pose": by_seed(ts.env.info["reset_pose"], s), "valid": by_seed(new.info["reset_step"], s) == 0,
     }
     online = jax.vmap(lambda st, tr: replay.insert(setup.online_spec, st, tr))(ts.online, transition)
     ts = ts.replace(env=new, online=online, rng=rng, env_steps=ts.env_steps + n)
-    return ts, {"done": by_seed(new.done, s), "success": success}
+    # A false positive: the reward's success where the privileged one says no (0 under the privileged reward).
+    return ts, {"done": by_seed(new.done, s), "success": success,
+                "false_positive": (terminated & (success < 1)).astype(jnp.float32)}
 
 
 def train_iter(setup: Setup, ts: TrainState, learn: bool) -> tuple[TrainState, dict[str, Any]]:
@@ -361,6 +387,8 @@ class Trainer:
 
     def insert_demos(self, demo: replay.ReplayState, episodes: list[dict[str, Any]]) -> replay.ReplayState:
         """The episodes loaded into the shared demo buffer (replicated over the devices when sharded)."""
+        if self.setup.cfg.run.masks == "serl":  # demo files store 1 - terminated; SERL's demos 1 - done
+            episodes = [dict(e, masks=1.0 - np.asarray(e["dones"], np.float32)) for e in episodes]
         demo = replay.insert_episodes(self.setup.demo_spec, demo, episodes)
         if self._mesh is not None:
             from jax.sharding import NamedSharding, PartitionSpec

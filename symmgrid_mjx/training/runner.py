@@ -134,7 +134,8 @@ def run(cfg: TrainConfig, *, resume: bool = False, progress_fn: ProgressFn | Non
     rows_kws = [dict(seed=sd) if not r.runs else dict(run=i, K=k, width=w, seed=sd)
                 for i, (k, w, sd) in enumerate(cfg.rows())]
     seeds = [sd for _, _, sd in cfg.rows()]
-    host = {"wall_s": 0.0, "episodes": [0] * len(seeds), "recent": [[] for _ in seeds]}
+    host = {"wall_s": 0.0, "episodes": [0] * len(seeds), "recent": [[] for _ in seeds],
+            "false_positives": [0] * len(seeds)}
     if resume:
         if ckpt.latest_checkpoint(run_dir) is None:
             raise ValueError(f"--resume {str(run_dir)!r} is invalid: it has no checkpoint yet; allowed: a run "
@@ -151,6 +152,7 @@ def run(cfg: TrainConfig, *, resume: bool = False, progress_fn: ProgressFn | Non
                          "many env steps")
     recent = [mt.RunningMean(TRAIN_WINDOW, values) for values in host["recent"]]
     episodes = list(host["episodes"])
+    false_positives = list(host["false_positives"])  # steps the reward called a success the privileged one denies
     random_phase = [0, 0]  # (successes, episodes) while acting uniformly at random (before learning starts)
     steps = int(ts.env_steps[0])
     next_eval, next_ckpt = steps, steps + r.checkpoint_every
@@ -164,7 +166,8 @@ def run(cfg: TrainConfig, *, resume: bool = False, progress_fn: ProgressFn | Non
     def save() -> None:
         state = {"agent": ts.agent, "rng": ts.rng, "env_steps": ts.env_steps, "updates": ts.updates}
         meta = {"wall_s": wall, "task": cfg.task, "K": cfg.symmetry.K, "width": cfg.symmetry.width, "seeds": seeds,
-                "runs": [list(x) for x in cfg.rows()], "episodes": episodes, "recent": [rm.values for rm in recent]}
+                "runs": [list(x) for x in cfg.rows()], "episodes": episodes, "recent": [rm.values for rm in recent],
+                "false_positives": false_positives}
         ckpt.save_checkpoint(run_dir, int(ts.env_steps[0]), state, policy=_seed_slice(ts.agent, 0).policy_params(),
                              spec=spec, metadata=meta)
 
@@ -207,6 +210,7 @@ def run(cfg: TrainConfig, *, resume: bool = False, progress_fn: ProgressFn | Non
         rows = []
         for i in range(len(seeds)):
             done, succ = np.asarray(info["done"][i]), np.asarray(info["success"][i])
+            false_positives[i] += int(np.asarray(info["false_positive"][i]).sum())
             ended = done > 0
             if ended.any():
                 recent[i].add(*succ[ended].tolist())
@@ -216,8 +220,10 @@ def run(cfg: TrainConfig, *, resume: bool = False, progress_fn: ProgressFn | Non
                     random_phase[1] += int(ended.sum())
             row = {**rows_kws[i], "env_steps": int(ts.env_steps[i]), "updates": int(ts.updates[i]), "wall_s": wall,
                    "robot_minutes": int(ts.env_steps[i]) / 10.0 / 60.0, "episodes": episodes[i],
-                   "train_success": recent[i].value if len(recent[i]) else 0.0}
-            row.update({k: float(np.mean(v[i])) for k, v in info.items() if k not in ("done", "success", "reward")})
+                   "train_success": recent[i].value if len(recent[i]) else 0.0,
+                   "false_positives": false_positives[i]}
+            row.update({k: float(np.mean(v[i])) for k, v in info.items()
+                        if k not in ("done", "success", "false_positive")})
             rows.append(row)
         report(Progress("train", int(ts.env_steps[0]), rows))
         if int(ts.env_steps[0]) >= next_ckpt:
@@ -225,7 +231,8 @@ def run(cfg: TrainConfig, *, resume: bool = False, progress_fn: ProgressFn | Non
             next_ckpt += r.checkpoint_every
     save()
     summary.update(startup=startup, run_dir=str(run_dir), trace_counts=dict(trainer.trace_counts), episodes=episodes,
-                   clock=clock, train_success=[rm.value if len(rm) else 0.0 for rm in recent],
+                   clock=clock, false_positives=false_positives,
+                   train_success=[rm.value if len(rm) else 0.0 for rm in recent],
                    random_policy_success=random_phase[0] / random_phase[1] if random_phase[1] else None,
                    random_policy_episodes=random_phase[1])
     return summary

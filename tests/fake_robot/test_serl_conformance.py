@@ -302,14 +302,17 @@ def test_serl_frankaenv_reset_and_10_steps_are_served(server: FakeRobotProcess) 
 
 
 def test_real_env_reset_and_steps_follow_serl_sequence(server: FakeRobotProcess) -> None:
-    """Our reset makes SERL's requests in SERL's order, short of what it does not implement: the hold and
-    0.1 m lift before PRECISION, and the 15-point interpolation (it commands the goal until it settles).
-    Its steps are SERL's: /clearerr, /pose, /getstate (then the cameras, served by the fake robot)."""
+    """Our reset makes SERL's requests in SERL's order with SERL's bodies and waits: the routes of the SERL
+    replay above (then the cameras, served by the fake robot), COMPLIANCE / PRECISION as config.py has them,
+    the 10-pose lift and the 15-pose move linear in all 7 values, the goal's quaternion `euler_2_quat`'s.
+    Its steps are SERL's: /clearerr, /pose, /getstate (then the cameras)."""
     client = FrankaClient(server.url, timeout=5.0)
     client.open_gripper()  # a previous client's gripper state, which the reset must not keep
-    env = RealFrankaEnv(client, "peg_insert")
+    env = RealFrankaEnv(client, "peg_insert")  # SERL's timing: 1.5 s / 15 poses, 0.6 + 0.5 + 1 + 0.5 s waits
     start = client.request_log()[-1]["i"] + 1
-    env.reset(seed=0)
+    t0 = time.monotonic()
+    _, info = env.reset(seed=0)
+    reset_s = time.monotonic() - t0
     mid = client.request_log()[-1]["i"] + 1
     for _ in range(3):
         env.step(np.zeros(6))
@@ -317,16 +320,26 @@ def test_real_env_reset_and_steps_follow_serl_sequence(server: FakeRobotProcess)
     reset_log, step_log = reset_log[: mid - start], reset_log[mid - start :]
 
     assert all(e["code"] == 200 for e in reset_log + step_log)
-    ours = _commands(reset_log)
-    serl_without_lift = SERL_RESET_COMMANDS[:2] + SERL_RESET_COMMANDS[3:]
-    assert ours == serl_without_lift, ours
-    routes = [e["route"] for e in reset_log]
-    assert all(routes[i - 1] == "clearerr" for i, r in enumerate(routes) if r == "pose")
-    assert routes[-4:] == ["clearerr", "getstate", "getimage", "getimage"]
-    for e in reset_log:  # our parameter sets carry SERL's peg values (and the nullspace defaults)
-        if e["route"] == "update_param":
-            ref = PRECISION_PARAM if _param_kind(e["body"]) == "precision" else COMPLIANCE_PARAM
-            assert {k: e["body"][k] for k in ref} == pytest.approx(ref)
+    assert _commands(reset_log) == SERL_RESET_COMMANDS
+    lift = ["getstate"] + ["clearerr", "pose"] * 10 + ["getstate"]
+    move = ["getstate"] + ["clearerr", "pose"] * 15 + ["getstate"]
+    serl_routes = ["update_param", "close_gripper", "getstate", "clearerr", "pose", "getstate", *lift,
+                   "update_param", *move, "update_param", "clearerr", "getstate"]
+    assert [e["route"] for e in reset_log] == serl_routes + ["getimage", "getimage"]
+    assert reset_s >= 0.6 + 0.5 + 1.0 + 0.5 + 1.5  # SERL's waits, at its pace
+    params = [e["body"] for e in reset_log if e["route"] == "update_param"]
+    assert params == [COMPLIANCE_PARAM, PRECISION_PARAM, COMPLIANCE_PARAM]  # exactly SERL's bodies
+    poses = np.array([e["body"]["arr"] for e in reset_log if e["route"] == "pose"])
+    hold, lifted, moved = poses[0], poses[1:11], poses[11:]
+    np.testing.assert_allclose(lifted[-1] - hold, [0, 0, 0.1, 0, 0, 0, 0], atol=2e-3)
+    for path in (lifted, moved):
+        steps = np.diff(path, axis=0)
+        np.testing.assert_allclose(steps, np.broadcast_to(steps[0], steps.shape), atol=1e-6)
+    goal6 = info["reset_target_pose6"]
+    # The target's rx, ry (ours stores SERL's target to 4 decimals: within 5e-5); rz randomised by +-pi/6.
+    np.testing.assert_allclose(goal6[3:5], TARGET_POSE[3:5], atol=5e-5)
+    assert abs(goal6[5] - TARGET_POSE[5]) <= RANDOM_RZ_RANGE + 5e-5
+    np.testing.assert_allclose(moved[-1], np.concatenate([goal6[:3], euler_2_quat(goal6[3:])]), atol=1e-6)
     assert [e["route"] for e in step_log] == ["clearerr", "pose", "getstate", "getimage", "getimage"] * 3
     # The reset closed the gripper on the peg again.
     assert abs(env.last_state.gripper_pos - 2 * client.status()["finger_min"]) < 1e-3  # metres, both fingers

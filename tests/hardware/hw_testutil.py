@@ -1,9 +1,11 @@
 """Shared helpers for tests/hardware: a fake-robot server process on a free loopback port, a free port,
-and a tiny random-weight policy checkpoint saved in the learner's format (symmgrid_mjx.checkpoint)."""
+a recording, faster `sleep` for the env's fixed waits, and a tiny random-weight policy checkpoint saved in
+the learner's format (symmgrid_mjx.checkpoint)."""
 
 from __future__ import annotations
 
 import socket
+import time
 from pathlib import Path
 
 import jax
@@ -26,6 +28,19 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+class FastSleep:
+    """An env `sleep` that records each requested wait (`calls`) and sleeps `scale` of it, so SERL's reset
+    (4.1 s of fixed waits) runs in a fraction of the time with the very same requests."""
+
+    def __init__(self, scale: float = 0.1) -> None:
+        self.scale = scale
+        self.calls: list[float] = []
+
+    def __call__(self, seconds: float) -> None:
+        self.calls.append(seconds)
+        time.sleep(seconds * self.scale)
 
 
 def save_tiny_policy(

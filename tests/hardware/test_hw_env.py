@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hw_testutil import free_port, save_tiny_policy, start_server
+from hw_testutil import FastSleep, free_port, save_tiny_policy, start_server
 
 from symmgrid_mjx import policy as pol
 from symmgrid_mjx.fake_robot import FakeRobotProcess
@@ -34,7 +34,7 @@ def server():
 
 @pytest.fixture(scope="module")
 def env(server):
-    e = RealFrankaEnv(FrankaClient(server.url, timeout=2.0), "peg_insert")
+    e = RealFrankaEnv(FrankaClient(server.url, timeout=2.0), "peg_insert", sleep=FastSleep())  # SERL's reset, quicker
     yield e
     e.close()
 
@@ -46,18 +46,18 @@ def _batch(x, b: int) -> jnp.ndarray:
 
 def test_observation_and_action_spec_match_the_sim(env: RealFrankaEnv) -> None:
     obs, info = env.reset(seed=0)
-    assert info["reset_converged"]
     assert env.observation_space.contains(obs)
     assert env.action_space.shape == (6,)
     spec = pol.spec_from_observation(obs, env.action_space.shape[0], "peg_insert")
     pol.check_spec_compatible(spec, env.spec_dict())
     assert env.spec_dict() == env_spec_dict("peg_insert")
     # RelativeFrame: the pose measured at reset is the origin; the reset target was randomised in the box.
+    # SERL's reset does not wait for the arm to settle: the measured pose is near the target, not on it.
     assert np.abs(obs["state"][serl.STATE_SLICES["tcp_pose"]]).max() < 1e-5
     tgt = serl.quat_to_euler_xyz(jnp.asarray(info["reset_target_pose"][3:]))
     assert abs(info["reset_target_pose"][0] - TASK.reset_pose[0]) <= TASK.random_xy
     assert abs(float(tgt[2]) - TASK.reset_pose[5]) <= TASK.random_rz + 1e-6
-    assert np.linalg.norm(info["reset_pose"][:3] - info["reset_target_pose"][:3]) < 2e-3
+    assert np.linalg.norm(info["reset_pose"][:3] - info["reset_target_pose"][:3]) < 0.05
     for _ in range(3):  # pushing against the safety box's top: the command stays in the box
         obs, r, term, trunc, info = env.step(np.array([0.0, 0.0, -1.0, 0.0, 0.0, 0.0]))
         assert info["commanded_pose"][2] <= TASK.box_high[2] + 1e-6 and r == 0.0 and not (term or trunc)
@@ -230,9 +230,45 @@ def test_gripper_reading_is_the_configured_grippers_and_a_mismatch_is_refused() 
         with pytest.raises(ValueError, match=r"^gripper reading 191.0 is outside the franka gripper's range"):
             RealFrankaEnv(client, "peg_insert")
         e = RealFrankaEnv(client, "peg_insert", params=dataclasses.replace(TASK, gripper="robotiq"),
-                          randomize_reset=False)
+                          randomize_reset=False, sleep=FastSleep())
         obs, _ = e.reset(seed=0)
         assert obs["state"][serl.STATE_SLICES["gripper_pose"]] == pytest.approx([191.0])  # on the 2 cm peg
         e.close()
     finally:
         assert srv.stop() == 0
+
+
+def test_reward_fn_sees_the_observation_the_step_returns(server) -> None:
+    """SERL's classifier wrapper calls reward_func(obs) on the step's observation; a reward of 1 ends the episode."""
+    seen = []
+
+    def reward_fn(obs):
+        seen.append({k: v.copy() for k, v in obs.items()})
+        return float(len(seen) >= 2)
+
+    e = RealFrankaEnv(FrankaClient(server.url, timeout=2.0), "peg_insert", reward_fn=reward_fn, sleep=FastSleep())
+    try:
+        e.reset(seed=0)
+        zero = np.zeros(6, np.float32)
+        obs, r, term, _, _ = e.step(zero)
+        assert (r, term) == (0.0, False)
+        for k in ("state", "wrist_1", "wrist_2"):
+            np.testing.assert_array_equal(seen[0][k], obs[k])
+        obs, r, term, _, info = e.step(zero)
+        assert (r, term, info["success"]) == (1.0, True, True)
+    finally:
+        e.close()
+
+
+def test_classifier_collect_records_labelled_robot_frames(env: RealFrankaEnv, tmp_path) -> None:
+    from symmgrid_mjx import reward as rw
+    from symmgrid_mjx.hardware.collect import record_frames
+
+    record_frames(env, 3, "success", ("wrist_1", "wrist_2"), tmp_path, progress=False)
+    record_frames(env, 2, "failure", ("wrist_1", "wrist_2"), tmp_path, progress=False)
+    images, labels, meta = rw.load_dataset(tmp_path)
+    assert labels.tolist() == [1, 1, 1, 0, 0]
+    assert images["wrist_1"].shape == (5, 128, 128, 3) and images["wrist_1"].dtype == np.uint8
+    assert meta["task"] == "peg_insert" and [p["source"] for p in meta["parts"]] == ["robot", "robot"]
+    with pytest.raises(ValueError, match="--label 'yes' is invalid; allowed: success, failure"):
+        record_frames(env, 1, "yes", ("wrist_1",), tmp_path, progress=False)

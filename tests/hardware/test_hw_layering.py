@@ -1,5 +1,6 @@
 """The robot adapter's layering: `symmgrid_mjx.hardware` imports only the robot model (`symmgrid_mjx.robot`),
-the policy (`symmgrid_mjx.policy`, with its networks and checkpoint I/O) and `symmgrid_mjx.fileio`; never
+the policy (`symmgrid_mjx.policy`, with its networks and checkpoint I/O), the learned reward
+(`symmgrid_mjx.reward`: the classifier call and its files) and `symmgrid_mjx.fileio`; never
 the simulator (envs, MuJoCo, MJX, Warp, brax), the learner (training, buffer, symmetry) or the fake robot.
 The client alone loads no JAX."""
 
@@ -14,8 +15,8 @@ from pathlib import Path
 import symmgrid_mjx.hardware
 
 HW_DIR = Path(symmgrid_mjx.hardware.__file__).parent
-ALLOWED = ("symmgrid_mjx.hardware", "symmgrid_mjx.robot", "symmgrid_mjx.policy", "symmgrid_mjx.fileio",
-           "symmgrid_mjx.argparsing")
+ALLOWED = ("symmgrid_mjx.hardware", "symmgrid_mjx.robot", "symmgrid_mjx.policy", "symmgrid_mjx.reward",
+           "symmgrid_mjx.fileio", "symmgrid_mjx.argparsing")
 FORBIDDEN_EXTERNAL = ("mujoco", "warp", "brax")
 
 # Installed on sys.meta_path before anything else is imported: importing a blocked module (or a
@@ -46,7 +47,7 @@ def _run(code: str) -> dict:
 def test_hardware_imports_without_mjx_warp_brax_or_the_simulator() -> None:
     got = _run("""
 import symmgrid_mjx.hardware, symmgrid_mjx.hardware.client, symmgrid_mjx.hardware.cameras
-import symmgrid_mjx.hardware.real_env, symmgrid_mjx.hardware.deploy
+import symmgrid_mjx.hardware.real_env, symmgrid_mjx.hardware.deploy, symmgrid_mjx.hardware.collect
 # deploy imports the policy only inside main_deploy (after its argument checks); load it too, as a
 # deployment does. (symmgrid_mjx.policy -> symmgrid_mjx.checkpoint, agents.networks: JAX, flax, orbax.)
 import symmgrid_mjx.policy

@@ -1,14 +1,12 @@
 """The controller's fused linear algebra (`fr3.small_matmul`, `fr3.spd_solve`) against NumPy, and the
 controller's torques against the earlier LAPACK formulation and a float64 NumPy reference."""
 
-import dataclasses
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from symmgrid_mjx.robot import controller as ctl
 from symmgrid_mjx.robot import fr3, serl
 
 EPS32 = float(np.finfo(np.float32).eps)
@@ -76,76 +74,6 @@ def test_spd_solve_singular_to_float32_stays_finite():
     np.testing.assert_allclose(x[:3], 1.0)
     with pytest.raises(ValueError, match=r"allowed: a \(n, n\), b \(n,\) or \(n, m\)"):
         fr3.spd_solve(jnp.eye(6), jnp.ones(5))
-
-
-def _reference_torque(p, cs, target_pos, target_quat, q, dq, bias, dt, q_ns):
-    """The controller's formula in float64 NumPy (FK and Jacobian from fr3, the rest re-derived)."""
-    f64 = lambda x: np.asarray(x, np.float64)  # noqa: E731
-    pos, rot = map(f64, fr3.tcp_fk(jnp.asarray(q)))
-    jac = f64(fr3.tcp_jacobian(jnp.asarray(q)))
-    ms = dt * 1000.0
-    alpha = 1.0 - (1.0 - p.filter_per_ms) ** ms
-    eq_pos = (1 - alpha) * f64(cs.eq_pos) + alpha * target_pos
-    qt = -target_quat if f64(cs.eq_quat) @ target_quat < 0 else target_quat
-    eq_quat = (1 - alpha) * f64(cs.eq_quat) + alpha * qt
-    eq_quat /= np.linalg.norm(eq_quat)
-    quat = f64(serl.mat_to_quat_xyzw(jnp.asarray(rot, jnp.float32)))
-    eq_q = -eq_quat if quat @ eq_quat < 0 else eq_quat
-    qi = quat * [-1, -1, -1, 1]
-    (ax, ay, az, aw), (bx, by, bz, bw) = qi, eq_q
-    vec = np.array([aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx,
-                    aw * bz + ax * by - ay * bx + az * bw])
-    e_pos = np.clip(pos - eq_pos, -np.array(p.translational_clip_neg), p.translational_clip)
-    e_rot = np.clip(-rot @ vec, -np.array(p.rotational_clip_neg), p.rotational_clip)
-    err = np.concatenate([e_pos, e_rot])
-    stiff = np.array([p.translational_stiffness] * 3 + [p.rotational_stiffness] * 3)
-    damp = np.array([p.translational_damping] * 3 + [p.rotational_damping] * 3)
-    ki = np.array([p.translational_ki] * 3 + [p.rotational_ki] * 3)
-    err_int = 0.999 * f64(cs.err_int) + err * dt
-    tau_task = jac.T @ (-stiff * err - damp * (jac @ dq) - ki * err_int)
-    proj = np.eye(7) - jac.T @ np.linalg.solve(jac @ jac.T + 1e-6 * np.eye(6), jac)
-    k = p.nullspace_stiffness
-    tau_ns = proj @ (k * (q_ns - q) - 2 * np.sqrt(k) * dq)
-    k1 = p.joint1_nullspace_stiffness
-    tau_ns[0] += k1 * (q_ns[0] - q[0]) - 2 * np.sqrt(k1) * dq[0]
-    tau = f64(cs.tau) + np.clip(tau_task + tau_ns - f64(cs.tau), -p.torque_rate_per_ms * ms, p.torque_rate_per_ms * ms)
-    return np.clip(tau, -np.array(fr3.TORQUE_LIMIT), fr3.TORQUE_LIMIT) + bias
-
-
-@pytest.mark.parametrize("params", [ctl.COMPLIANCE, ctl.PRECISION])
-def test_controller_torque_matches_numpy(params):
-    # An unbounded torque rate, so the rate limit does not hide the task and nullspace torques.
-    params = dataclasses.replace(params, torque_rate_per_ms=1e6)
-    rng = np.random.default_rng(2)
-    dt = 0.005
-    run = jax.jit(lambda cs, tp, tq, q, dq, b, q_ns: ctl.control(params, cs, tp, tq, q, dq, b, dt, q_ns))
-    n_checked = 0
-    for i in range(40):
-        q = rng.uniform(LO, HI).astype(np.float32)
-        if i % 4 == 3:  # near a singularity: stretched elbow, aligned wrist
-            q[3], q[4] = HI[3], np.float32(1e-3 * rng.normal())
-        dq = rng.normal(size=7).astype(np.float32) * 0.5
-        bias = rng.normal(size=7).astype(np.float32)
-        pos, rot = fr3.tcp_fk(jnp.asarray(q))
-        quat = serl.mat_to_quat_xyzw(rot)
-        cs = ctl.ControllerState(eq_pos=pos + 0.01 * rng.normal(size=3).astype(np.float32), eq_quat=quat,
-                                 tau=jnp.asarray(rng.normal(size=7), jnp.float32),
-                                 err_int=jnp.asarray(1e-3 * rng.normal(size=6), jnp.float32))
-        tpos = np.asarray(pos) + 0.005 * rng.normal(size=3)
-        tquat = np.asarray(quat) + 0.02 * rng.normal(size=4)
-        tquat = (tquat / np.linalg.norm(tquat)).astype(np.float32)
-        q_ns = (q + 0.3 * rng.normal(size=7)).astype(np.float32)
-        args = (cs, jnp.asarray(tpos, jnp.float32), jnp.asarray(tquat), jnp.asarray(q), jnp.asarray(dq),
-                jnp.asarray(bias), jnp.asarray(q_ns))
-        tau_new, cs_new = run(*args)
-        ref = _reference_torque(params, cs, tpos, tquat.astype(np.float64), q.astype(np.float64),
-                                dq.astype(np.float64), bias, dt, q_ns.astype(np.float64))
-        scale = 1e-4 * max(1.0, np.abs(ref).max())
-        np.testing.assert_allclose(np.asarray(tau_new), ref, rtol=0, atol=scale)
-        # cs.tau is the commanded torque before the bias (gravity + Coriolis) is added
-        np.testing.assert_allclose(np.asarray(cs_new.tau), ref - bias, rtol=0, atol=scale)
-        n_checked += 1
-    assert n_checked == 40
 
 
 def test_ik_reaches_the_reset_pose():

@@ -68,7 +68,7 @@ def test_resume_refuses_flags_it_cannot_honour(tmp_path, capsys):
     parser = cli.build_parser()
     args = parser.parse_args(["train", "--resume", str(run_dir), "--env-steps", "900"])
     resumed = cli.train_config(args, "cpu")
-    assert resumed.run.env_steps == 900 and resumed.with_overrides({"run.env_steps": 640}) == cfg
+    assert resumed.run.env_steps == 900 and resumed.with_overrides({"run.env_steps": 960}) == cfg
 
 
 def test_a_failed_setup_leaves_no_run_behind(tmp_path, capsys):

@@ -71,7 +71,7 @@ def test_run_dir_contents(tiny_run):
     assert saved == cfg and saved.env.task == "peg_reach"
     rows = _rows(run_dir)
     evals = [r for r in rows if "eval_success" in r]
-    assert [r["env_steps"] for r in evals] == [0, 320, 640]
+    assert [r["env_steps"] for r in evals] == [0, 320, 640, 960]
     assert all(r["robot_minutes"] == pytest.approx(r["env_steps"] / 600) for r in rows)
     steps = [r["env_steps"] for r in rows if "train_success" in r]
     assert steps == sorted(steps) and steps[-1] == cfg.run.env_steps
@@ -228,3 +228,22 @@ def test_eval_env_runs_all_episodes_in_one_round(tiny_run):
     assert dist.shape == (1,) and 0 < dist[0] < 0.2
     assert len(calls) == 1 and succ.shape == (1,) and 0.5 <= succ[0] <= 1.0  # 12 episodes, one round
     assert np.isclose(succ[0] * 12, round(succ[0] * 12))  # a rate over exactly 12 episodes
+
+
+def test_masks_are_serl_by_default_and_bootstrap_timeouts_on_request(tiny_run):
+    """SERL stores 1 - done (time-limit ends included) online and for the demos; bootstrap_timeouts 1 - terminated."""
+    cfg, _, _, trainer, _ = tiny_run
+    assert cfg.run.masks == "serl"
+    ts = trainer.initial_state()
+    steps_per_call = cfg.run.iters_per_call * cfg.run.steps_per_update
+    for _ in range(-(-2 * cfg.env.params.max_episode_steps // steps_per_call)):  # two episodes' worth per world
+        ts, _ = trainer.collect(ts)
+    on = jax.tree.map(np.asarray, jax.tree.map(lambda x: x[0], ts.online))
+    valid = on.valid
+    assert on.dones[valid].any()  # some episodes ended (by the 30-step time limit or the goal)
+    np.testing.assert_array_equal(on.masks[valid], 1.0 - on.dones[valid])
+    ep = {**one_transition(), "dones": jnp.ones(1, bool), "masks": jnp.ones(1)}  # a time-limit end: file mask 1
+    demo = trainer.insert_demos(trainer.initial_state().demo, [ep])
+    assert float(np.asarray(demo.masks)[np.asarray(demo.valid)][0]) == 0.0
+    with pytest.raises(ValueError, match="masks='done' is invalid; allowed: serl, bootstrap_timeouts"):
+        cfg.with_overrides({"run.masks": "done"})
