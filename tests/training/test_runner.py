@@ -62,7 +62,7 @@ def test_tiny_reach_run_beats_random_and_untrained_policy(tiny_run):
 def test_each_program_traced_once_and_progress_reported(tiny_run):
     _, summary, _, _, events = tiny_run
     assert summary["trace_counts"] == TRACED_ONCE
-    assert events[0] == "startup" and events.count("eval") == 3 and events.count("train") >= 2
+    assert events[0] == "startup" and events.count("eval") == 4 and events.count("train") >= 2
 
 
 def test_run_dir_contents(tiny_run):
@@ -157,7 +157,7 @@ def test_seeds_vmapped_together_equal_seeds_run_alone(tiny_run, multi_seed_train
         solo = drive(alone, [i])
         np.testing.assert_allclose(together.env.obs["state"][i * n:(i + 1) * n], solo.env.obs["state"], atol=1e-4)
         for a, b in zip(jax.tree.leaves(together.agent.critic), jax.tree.leaves(solo.agent.critic), strict=True):
-            np.testing.assert_allclose(a[i], b[0], atol=2e-4, rtol=1e-3)
+            np.testing.assert_allclose(a[i], b[0], atol=5e-4, rtol=1e-3)  # patches vs lax.conv rounding
     assert not np.allclose(together.env.obs["state"][:n], together.env.obs["state"][n:2 * n])
 
 
