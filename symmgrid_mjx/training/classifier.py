@@ -205,9 +205,11 @@ def confusion(pred: np.ndarray, truth: np.ndarray) -> dict[str, Any]:
             "accuracy": (tp + tn) / max(tp + fp + fn + tn, 1)}
 
 
+_success = jax.jit(clf_lib.success, static_argnums=0)  # one compile per config and batch shape, across calls
+
+
 def predict(clf: rw.Classifier, images: dict[str, np.ndarray], batch: int = 256) -> np.ndarray:
     """The classifier's success on host frames, in device batches (one compile per batch shape)."""
-    fn = jax.jit(lambda p, x: clf_lib.success(clf.spec.config, p, x))
     n = len(next(iter(images.values())))
     out = []
     for s in range(0, n, batch):
@@ -215,7 +217,7 @@ def predict(clf: rw.Classifier, images: dict[str, np.ndarray], batch: int = 256)
         pad = batch - len(chunk[clf.spec.cameras[0]])
         if pad:
             chunk = {c: np.concatenate([v, np.repeat(v[-1:], pad, 0)]) for c, v in chunk.items()}
-        out.append(np.asarray(fn(clf.params, chunk))[: batch - pad])
+        out.append(np.asarray(_success(clf.spec.config, clf.params, chunk))[: batch - pad])
     return np.concatenate(out) if out else np.zeros(0, np.float32)
 
 
