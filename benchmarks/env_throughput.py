@@ -1,4 +1,4 @@
-"""Env-steps/s of the batched peg-insertion sim: physics only, and physics + 2 cameras.
+"""Env-steps/s of the batched sims (peg insertion; `--tasks` adds others): physics only, and + 2 cameras.
 
 One env-step = one 10 Hz policy step with all its physics substeps (20 x 5 ms), the impedance
 controller on every substep, the SERL observation, and (with cameras) wrist_1 + wrist_2 rendered by
@@ -38,11 +38,11 @@ RESULTS = Path(__file__).resolve().parent / "results"
 
 
 def bench_mjx(nworld: int, cameras: tuple[str, ...], res: int, steps: int, physics: tuple[float, int] = (0.005, 20),
-              repeats: int = 1, loop: str = "python", impl: str = "warp") -> dict:
+              repeats: int = 1, loop: str = "python", impl: str = "warp", task: str = "peg_insert") -> dict:
     from symmgrid_mjx.envs import BatchedEnv, EnvConfig, make_env
 
     t0 = time.perf_counter()
-    cfg = EnvConfig(task="peg_insert", image_size=res or 128, cameras=cameras, physics_dt=physics[0],
+    cfg = EnvConfig(task=task, image_size=res or 128, cameras=cameras, physics_dt=physics[0],
                     substeps=physics[1], impl=impl)
     env = make_env(cfg, num_worlds=nworld)
     be = BatchedEnv(env)
@@ -89,7 +89,9 @@ def bench_mjx(nworld: int, cameras: tuple[str, ...], res: int, steps: int, physi
         culled.append(n)
     dt = float(np.median(blocks))
     captures = warp_captures()
+    nacon = getattr(s.pipeline_state._impl, "nacon", None)  # MJX-Warp: active contacts over all worlds, now
     row = {
+        "task": task,
         "impl": env.backend,  # mjx-warp, or mujoco-c (EnvConfig.impl="c": MuJoCo C through a host callback)
         "nworld": nworld,
         "cameras": len(cameras),
@@ -104,6 +106,7 @@ def bench_mjx(nworld: int, cameras: tuple[str, ...], res: int, steps: int, physi
         # CUDA graphs Warp captured per timed step (0 when every call replays; always 0 on CPU)
         "warp_captures_per_step": None if captures is None else (captures - captures0) / (steps * repeats),
         "block_env_steps_per_s": [nworld * steps / b for b in blocks],
+        "contacts_per_world": None if nacon is None else float(np.asarray(nacon).sum()) / nworld,
     }
     if cameras:
         row["culled_geoms"] = int(env.culled_geoms.size)
@@ -211,6 +214,7 @@ def main() -> None:
                     help="how the timed steps are called, each timed for the default camera rows: python (one "
                          "jitted step per call) and/or scan (a block of --steps steps in one jitted lax.scan, "
                          "as training calls it); the first is the baseline")
+    ap.add_argument("--tasks", default="peg_insert", help="comma-separated tasks, each timed with every setting")
     ap.add_argument("--append", action="store_true", help="add rows to an existing JSON of the same tag")
     ap.add_argument("--device-tag", default=None, help="file suffix; default from the JAX device")
     ap.add_argument("--out", default=None, help="JSON path (default results/env_throughput_<tag>.json)")
@@ -231,6 +235,12 @@ def main() -> None:
         wp.config.quiet = True
     except ImportError:
         pass
+    from symmgrid_mjx.envs.registry import available_tasks
+
+    tasks = [x for x in args.tasks.split(",") if x]
+    if not tasks or any(x not in available_tasks() for x in tasks):
+        ap.error(f"--tasks={args.tasks!r} is invalid; allowed: a comma-separated subset of "
+                 f"{','.join(available_tasks())}")
     worlds = [int(w) for w in args.worlds.split(",")]
     resolutions = [int(r) for r in args.res.split(",")]
     tag = args.device_tag or jax.devices()[0].platform
@@ -241,7 +251,7 @@ def main() -> None:
     def flush() -> None:
         doc = {
             **header("env_throughput"),
-            "task": "peg_insert",
+            "tasks": tasks,
             "substeps": 20,
             "physics_dt": 0.005,
             "rows": rows,
@@ -257,14 +267,14 @@ def main() -> None:
     if args.baseline_steps > 0:
         rows.append(bench_cpu_mujoco(False, 0, args.baseline_steps))
         flush()
-    for n in worlds:
+    for task, n in ((t, n) for t in tasks for n in worlds):
         for res in ([] if args.skip_physics_only else [0]) + resolutions:
             cams = ("wrist_1", "wrist_2") if res else ()
             base = None
             # the baseline impl first; camera rows also under each further loop, all against the first row
             variants = [(impls[0], lp) for lp in (loops if res else loops[:1])] + [(im, loops[0]) for im in impls[1:]]
             for im, lp in variants:
-                rows.append(bench_mjx(n, cams, res, args.steps, repeats=args.repeats, loop=lp, impl=im))
+                rows.append(bench_mjx(n, cams, res, args.steps, repeats=args.repeats, loop=lp, impl=im, task=task))
                 if base is None:
                     base = rows[-1]
                 else:

@@ -1,15 +1,15 @@
 #!/usr/bin/env bash
 # The GPU benchmarks, from any directory on a machine with one NVIDIA GPU:
-#   bash benchmarks/gpu_suite.sh [env|learner|buffer|study|prestudy ...]     (default: all five)
+#   bash benchmarks/gpu_suite.sh [env|learner|buffer|study|prestudy|classifier|cable ...]     (default: all)
 # Each mode writes benchmarks/results/<benchmark>_<gpu>.json (e.g. env_throughput_h100.json; the study also
 # its _curves.png, and its run dirs under runs/); then RESULTS.md is regenerated from every JSON there.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-[ $# -gt 0 ] || set -- env learner buffer study prestudy
+[ $# -gt 0 ] || set -- env learner buffer study prestudy classifier cable
 for mode in "$@"; do
   case $mode in
-    env|learner|buffer|study|prestudy) ;;
-    *) echo "unknown mode $mode; allowed: env, learner, buffer, study, prestudy" >&2; exit 2 ;;
+    env|learner|buffer|study|prestudy|classifier|cable) ;;
+    *) echo "unknown mode $mode; allowed: env, learner, buffer, study, prestudy, classifier, cable" >&2; exit 2 ;;
   esac
 done
 GPU=$(nvidia-smi --query-gpu=name --format=csv,noheader | head -1)
@@ -19,10 +19,11 @@ echo "GPU: $GPU (file tag: $TAG)"
 
 for mode in "$@"; do
   case $mode in
-    env)  # env-steps/s of 8,192 worlds with both wrist cameras at 128^2: one jitted call per step, and
-          # blocks of 20 steps in one lax.scan (as training steps); baseline: mujoco.mj_step, one world on the CPU
-      python benchmarks/env_throughput.py --worlds 8192 --res 128 --steps 20 --repeats 5 --baseline-steps 40 \
-        --skip-physics-only --loops python,scan --gl egl --device-tag "$TAG" ;;
+    env)  # env-steps/s of 8,192 worlds with both wrist cameras at 128^2, peg insertion and cable routing: one
+          # jitted call per step, and blocks of 20 steps in one lax.scan (as training steps); baseline:
+          # mujoco.mj_step, one world on the CPU
+      python benchmarks/env_throughput.py --tasks peg_insert,cable_route --worlds 8192 --res 128 --steps 20 \
+        --repeats 5 --baseline-steps 40 --skip-physics-only --loops python,scan --gl egl --device-tag "$TAG" ;;
     learner)  # RLPD critic updates/s, the default trunk against patch4 (the GPU profile's), 128^2 and 64^2; and the
               # aggregate of a vmapped grid of runs (K per run as data) next to one agent with sampling
       python benchmarks/learner_throughput.py --resolutions 128,64 --trunks default,patch4 --calls 20 \
@@ -40,6 +41,22 @@ for mode in "$@"; do
         python benchmarks/prestudy.py --study-dir runs/prestudy_peg --device-tag "$TAG" -- \
           --K 1,3,9,27 --width 0.1,0.175,0.3 --seeds 5 --parallel-runs 25
       fi ;;
+    classifier)  # the peg reward classifier (collect, train, precision/recall on 1,000 fresh episodes), then K = 27
+                 # trained with it against the privileged reward, 2 seeds each
+      [ -f runs/clf_peg128/classifier/classifier.json ] || python benchmarks/reward_classifier.py --task peg_insert \
+        --image-size 128 --per-class 1000 --episodes 1000 --out runs/clf_peg128 --device-tag "$TAG"
+      python benchmarks/classifier_training.py --classifier runs/clf_peg128/classifier --K 27 --seeds 2 \
+        --env-steps 20000 --out-dir runs/clf_training_peg --device-tag "$TAG" ;;
+    cable)  # cable routing from pixels: K = 1 against K = 27 (W = 0.3), 3 seeds each, one program, 128^2; then
+            # its reward classifier on 1,000 fresh episodes
+      if [ -f runs/cable_study/study.json ]; then
+        python benchmarks/prestudy.py --study-dir runs/cable_study --resume --name cable_route_study --device-tag "$TAG"
+      else
+        python benchmarks/prestudy.py --study-dir runs/cable_study --name cable_route_study --device-tag "$TAG" -- \
+          --task cable_route --K 1,27 --width 0.3 --seeds 3 --regime throughput --env-steps 30000
+      fi
+      [ -f runs/clf_cable128/classifier/classifier.json ] || python benchmarks/reward_classifier.py \
+        --task cable_route --image-size 128 --per-class 1000 --episodes 1000 --out runs/clf_cable128 --device-tag "$TAG" ;;
   esac
 done
 python benchmarks/report.py

@@ -2,9 +2,10 @@
 
   python benchmarks/prestudy.py --study-dir runs/prestudy_peg -- --K 1,3,9,27 --width 0.1,0.175,0.3 --seeds 5
   python benchmarks/prestudy.py --study-dir runs/prestudy_peg --resume     # a study cut short: go on
-Writes benchmarks/results/prestudy_<task>_<device-tag>.json: device, regime, runs, env_steps, wallclock_s
-(compile included, summed over resumed sessions), per (K, W) the per-seed nAUC (both forms), the summary
-rows and the comparison with the paper; the study directory keeps the curves, heatmap and table.
+Writes benchmarks/results/<name>_<device-tag>.json (name: prestudy_<task> unless --name): device, regime,
+runs, env_steps, wallclock_s (compile included, summed over resumed sessions), per (K, W) the per-seed nAUC
+(both forms), the summary rows and the comparison with the paper; the study directory keeps the curves,
+heatmap and table.
 The study command's `command` field is what reproduces the figures.
 """
 
@@ -23,12 +24,12 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 from _common import write_result  # noqa: E402
 
 
-def record(study_dir: Path, tag: str, study_argv: list[str], out: Path | None = None) -> Path:
+def record(study_dir: Path, tag: str, study_argv: list[str], out: Path | None = None, name: str | None = None) -> Path:
     res = json.loads((study_dir / "results.json").read_text())
     grid = [{"K": r["K"], "width": r["width"], "nauc": [p["nauc_standard"] for p in r["per_seed"]],
              "nauc_paper_form": [p["nauc_paper"] for p in r["per_seed"]],
              **{k: v for k, v in r.items() if k != "per_seed"}} for r in res["grid"]]
-    out = out or ROOT / "benchmarks" / "results" / f"prestudy_{res['task']}_{tag}.json"
+    out = out or ROOT / "benchmarks" / "results" / f"{name or 'prestudy_' + res['task']}_{tag}.json"
     write_result(out, "prestudy", {
         "study_command": "python -m symmgrid_mjx study " + shlex.join(study_argv), "task": res["task"],
         "regime": res["regime"], "runs": res["runs"], "runs_planned": res["runs_planned"],
@@ -48,6 +49,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--study-dir", required=True)
     p.add_argument("--resume", action="store_true", help="continue the study in --study-dir")
     p.add_argument("--device-tag", default=None, help="suffix of the JSON name (default: cpu, h100, h200, ...)")
+    p.add_argument("--name", default=None, help="the JSON's name before the tag (default prestudy_<task>)")
     a = p.parse_args(ours)
     from symmgrid_mjx import cli
 
@@ -58,7 +60,8 @@ def main(argv: list[str] | None = None) -> int:
     from learner_throughput import device_tag
 
     # A resumed study is recorded by its directory; its config (the `study` and `train_config` fields) says the rest.
-    print(record(Path(a.study_dir), a.device_tag or device_tag(), study_argv or ["--resume", a.study_dir]), flush=True)
+    print(record(Path(a.study_dir), a.device_tag or device_tag(), study_argv or ["--resume", a.study_dir],
+                 name=a.name), flush=True)
     return 0
 
 

@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 HERE = Path(__file__).resolve().parent
-MAX_FILES = 25
+MAX_FILES = 32
 Doc = dict[str, Any]
 Rows = list[list[Any]]
 
@@ -57,7 +57,9 @@ def _speedups(r: Doc) -> str:
 def env_throughput(d: Doc) -> Rows:
     rows = []
     for r in d.get("rows", []):
-        setting = [f"loop {r['loop']}"] if "loop" in r else []
+        setting = ([r["task"]] if r.get("task", "peg_insert") != "peg_insert" else []) + (
+            [f"loop {r['loop']}"] if "loop" in r else []) + (
+            [f"{r['contacts_per_world']:.1f} contacts/world"] if r.get("contacts_per_world") is not None else [])
         cams = f"{r.get('cameras', 0)} x {r.get('resolution')}^2" if r.get("cameras") else "0"
         fig = num(r["env_steps_per_s"]) if "env_steps_per_s" in r else str(r.get("error", "not run"))
         rows.append([r.get("impl"), ", ".join(setting) or "-", num(r.get("nworld")), cams, fig,
@@ -193,6 +195,7 @@ def prestudy(d: Doc) -> Rows:
             f"{num(r.get('nauc_paper_ratio'))}")
         rows.append([d.get("regime"), r["K"], r["width"], f"{r.get('n_seeds')} seeds, {d.get('env_steps'):,} steps",
                      f"{_pm(r, 'steps_to_threshold')} ({reached})", _pm(r, "robot_minutes_to_threshold"),
+                     _pm(r, "wallclock_to_threshold_s"),
                      _pm(r, "nauc_standard"), num(r.get("nauc_paper")), _pm(r, "final_success"), ratio])
     paper = d.get("paper")
     if isinstance(paper, list):  # the paper's SERL / SymmGrid figures and ratio beside ours (K=1 / K=paper's)
@@ -202,9 +205,9 @@ def prestudy(d: Doc) -> Rows:
                          f"paper {num(c.get('paper_serl'))} / {num(c.get('paper_symmgrid'))}",
                          f"ratio {num(c.get('paper_ratio'))}",
                          f"ours {num(c.get('ours_K1'))} / {num(ours[0] if ours else None)}",
-                         f"ratio {num(c.get('ours_ratio'))}", c.get("ours_note") or "-", "-"])
+                         f"ratio {num(c.get('ours_ratio'))}", c.get("ours_note") or "-", "-", "-"])
     rows.append(["wall-clock", "-", "-", f"{d.get('runs')} runs", f"{num(d.get('wallclock_s'))} s (compile included)",
-                 "-", "-", "-", "-", "-"])
+                 "-", "-", "-", "-", "-", "-"])
     return rows
 
 
@@ -239,6 +242,25 @@ def reward_classifier(d: Doc) -> Rows:
                      f"{m.get('recall', float('nan')):.4f}",
                      f"{c.get('tp')}/{c.get('fp')}/{c.get('fn')}/{c.get('tn')}", held if first else "-",
                      stages if first else "-", "privileged success (truth)"])
+    return rows
+
+
+def classifier_training(d: Doc) -> Rows:
+    """Per reward and seed, then the mean +- SEM of each reward against the privileged run."""
+    rows, summ = [], d.get("summary", {})
+    base = summ.get("privileged", {}).get("nauc_mean_sem", [None])[0]
+    for reward, seeds in d.get("runs", {}).items():
+        for s in seeds:
+            steps = s.get("steps_to_90")
+            rows.append([reward, f"K={d.get('K')} W={d.get('width')}", s.get("seed"),
+                         "not reached" if steps is None else num(steps), num(s.get("wallclock_to_90_s")),
+                         num(s.get("nauc")), num(s.get("final_eval_success")), num(s.get("false_positives")), "-"])
+        m = summ.get(reward, {})
+        nauc = m.get("nauc_mean_sem", [None, None])
+        rows.append([reward, "-", "mean +- SEM", f"reached {m.get('reached_90')}/{len(seeds)}", "-",
+                     "-" if nauc[0] is None else f"{nauc[0]:.3f} +- {nauc[1]:.3f}", "-",
+                     num(m.get("false_positives")), "baseline" if reward == "privileged" or not base else
+                     f"nAUC ratio vs privileged {nauc[0] / base:.2f}"])
     return rows
 
 
@@ -278,7 +300,8 @@ KINDS: dict[str, tuple[str, str, str, Callable[[Doc], Rows]]] = {
                  "50 episodes every 500 learner steps; mean +- SEM over seeds; robot minutes = env steps / 10 Hz + "
                  "3.5 s per reset; nAUC standard = area / span per seed over env steps, paper form = the authors' "
                  "script; ratio interval: 95% bootstrap over seeds. K = 1 is every width's baseline.",
-                 "regime;K;W m;runs;env steps to 90% (reached);robot min to 90%;nAUC;nAUC paper form;final success",
+                 "regime;K;W m;runs;env steps to 90% (reached);robot min to 90%;wall-clock s to 90% (compile incl.);"
+                 "nAUC;nAUC paper form;final success",
                  prestudy),
     "controller_rate": ("Controller rate: 5 ms x 20 against SERL's 1 kHz", "The same seeded resets and scripted "
                         "actions at both rates (`impl=c`, COMPLIANCE); differences of the 5 ms run from the 1 ms "
@@ -289,6 +312,11 @@ KINDS: dict[str, tuple[str, str, str, Callable[[Doc], Rows]]] = {
                           "(scripted expert + per-world action noise; targets 0.99 / 0.95); near misses: negatives "
                           "within 3 cm of the goal.", "task;images;subset;episodes (states);precision;recall;"
                           "TP/FP/FN/TN;held-out precision / recall;collect / train / eval s", reward_classifier),
+    "classifier_training": ("Training with the learned reward (`train --reward classifier`)", "Eval success is the "
+                            "privileged success in both runs; false positives = training steps the classifier "
+                            "rewarded that were not successes (summed over seeds on the mean row).",
+                            "reward;K, W;seed;env steps to 90%;wall-clock to 90% s;nAUC;final eval success;"
+                            "false positives", classifier_training),
     "robot_latency": ("Robot adapter latency", "Loopback round trips against `fake-robot`.",
                       "route;p50 ms;p95 ms;p99 ms;max ms", robot_latency),
 }

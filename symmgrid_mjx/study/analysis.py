@@ -46,7 +46,8 @@ SERL_RESET_S = 3.5
 @dataclasses.dataclass(frozen=True, eq=False)  # arrays: no element-wise ==
 class RunCurve:
     """One run's evaluation curve: K, width (m), seed, and per eval point the env steps, learner steps
-    (critic updates / critic_actor_ratio), eval success in [0, 1] and cumulative training episodes."""
+    (critic updates / critic_actor_ratio), eval success in [0, 1], cumulative training episodes and, where
+    recorded, the wall-clock since the run's program started (compile included), seconds."""
 
     K: int
     width: float
@@ -55,6 +56,7 @@ class RunCurve:
     learner_steps: np.ndarray
     success: np.ndarray
     episodes: np.ndarray
+    wall_s: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         if isinstance(self.K, bool) or not isinstance(self.K, int | np.integer) or self.K < 1:
@@ -67,7 +69,9 @@ class RunCurve:
         object.__setattr__(self, "width", float(self.width))
         object.__setattr__(self, "seed", int(self.seed))
         n = None
-        for name in ("env_steps", "learner_steps", "success", "episodes"):
+        for name in ("env_steps", "learner_steps", "success", "episodes", "wall_s"):
+            if name == "wall_s" and self.wall_s is None:
+                continue
             a = _array(getattr(self, name), f"{self.label} {name}")
             if n is not None and a.size != n:
                 raise ValueError(f"{self.label}: {name} has {a.size} points but env_steps has {n}; "
@@ -87,15 +91,15 @@ class RunCurve:
     @classmethod
     def from_mapping(cls, d: Mapping[str, Any]) -> RunCurve:
         """From a dict with the field names as keys (e.g. a JSON record)."""
-        missing = [f.name for f in dataclasses.fields(cls) if f.name not in d]
+        missing = [f.name for f in dataclasses.fields(cls) if f.name not in d and f.name != "wall_s"]
         if missing:
             raise ValueError(f"run record lacks {', '.join(missing)}; allowed: a mapping with "
                              f"{', '.join(f.name for f in dataclasses.fields(cls))}")
-        return cls(**{f.name: d[f.name] for f in dataclasses.fields(cls)})
+        return cls(**{f.name: d[f.name] for f in dataclasses.fields(cls) if f.name in d})
 
     def to_dict(self) -> dict[str, Any]:
-        return {"K": self.K, "width": self.width, "seed": self.seed,
-                **{k: getattr(self, k).tolist() for k in ("env_steps", "learner_steps", "success", "episodes")}}
+        keys = ("env_steps", "learner_steps", "success", "episodes") + (("wall_s",) if self.wall_s is not None else ())
+        return {"K": self.K, "width": self.width, "seed": self.seed, **{k: getattr(self, k).tolist() for k in keys}}
 
 
 def as_curve(run: RunCurve | Mapping[str, Any]) -> RunCurve:
@@ -212,6 +216,14 @@ def robot_minutes_to_threshold(run: RunCurve | Mapping[str, Any], threshold: flo
     return None if i is None else robot_minutes(c.env_steps[i], c.episodes[i], reset_s)
 
 
+def wallclock_to_threshold(run: RunCurve | Mapping[str, Any], threshold: float = 0.9) -> float | None:
+    """Seconds since the run's program started (compile included) at the first eval point reaching
+    `threshold`; None if never reached or the curve has no wall-clock."""
+    c = as_curve(run)
+    i = _crossing(c.env_steps, c.success, threshold)
+    return None if i is None or c.wall_s is None else float(c.wall_s[i])
+
+
 # ---------------------------------------------------------------------------------------------------------
 # Statistics
 
@@ -258,6 +270,7 @@ SCALAR_COLUMNS = (
     "K", "width", "n_seeds", "threshold", "reset_s", "span_start", "span_end",
     "steps_to_threshold_mean", "steps_to_threshold_sem", "n_reached",
     "robot_minutes_to_threshold_mean", "robot_minutes_to_threshold_sem",
+    "wallclock_to_threshold_s_mean", "wallclock_to_threshold_s_sem",
     "nauc_standard_mean", "nauc_standard_sem", "nauc_ratio", "nauc_ratio_lo", "nauc_ratio_hi", "ci_level",
     "nauc_paper", "nauc_paper_ratio", "final_success_mean", "final_success_sem",
     "success_at_env_steps", "success_at_mean", "success_at_sem",
@@ -270,8 +283,8 @@ def _key(width: float) -> float:
 
 def _truncate(c: RunCurve, lo: float, hi: float) -> RunCurve:
     keep = (c.env_steps >= lo) & (c.env_steps <= hi)
-    return dataclasses.replace(c, **{k: getattr(c, k)[keep] for k in ("env_steps", "learner_steps", "success",
-                                                                      "episodes")})
+    keys = ("env_steps", "learner_steps", "success", "episodes") + (("wall_s",) if c.wall_s is not None else ())
+    return dataclasses.replace(c, **{k: getattr(c, k)[keep] for k in keys})
 
 
 def summarize(runs: Iterable[RunCurve | Mapping[str, Any]], threshold: float = 0.9,
@@ -327,6 +340,7 @@ def _row(group: list[RunCurve], threshold: float, reset_s: float, start: float, 
             "seed": c.seed,
             "steps_to_threshold": steps_to_threshold(c.env_steps, c.success, threshold),
             "robot_minutes_to_threshold": robot_minutes_to_threshold(c, threshold, reset_s),
+            "wallclock_to_threshold_s": wallclock_to_threshold(c, threshold),
             "nauc_standard": nauc_standard(full.env_steps, full.success, start, end),
             "nauc_paper": nauc_paper(c.learner_steps, c.success),
             "final_success": float(c.success[-1]),
@@ -334,6 +348,7 @@ def _row(group: list[RunCurve], threshold: float, reset_s: float, start: float, 
         })
     steps = mean_sem(p["steps_to_threshold"] for p in per_seed)
     minutes = mean_sem(p["robot_minutes_to_threshold"] for p in per_seed)
+    wall = mean_sem(p["wallclock_to_threshold_s"] for p in per_seed)
     nauc = mean_sem(p["nauc_standard"] for p in per_seed)
     final = mean_sem(p["final_success"] for p in per_seed)
     at = mean_sem(p["success_at"] for p in per_seed) if success_at is not None else (None, None)
@@ -344,6 +359,7 @@ def _row(group: list[RunCurve], threshold: float, reset_s: float, start: float, 
         "steps_to_threshold_mean": steps[0], "steps_to_threshold_sem": steps[1],
         "n_reached": sum(p["steps_to_threshold"] is not None for p in per_seed),
         "robot_minutes_to_threshold_mean": minutes[0], "robot_minutes_to_threshold_sem": minutes[1],
+        "wallclock_to_threshold_s_mean": wall[0], "wallclock_to_threshold_s_sem": wall[1],
         "nauc_standard_mean": nauc[0], "nauc_standard_sem": nauc[1],
         "nauc_ratio": None, "nauc_ratio_lo": None, "nauc_ratio_hi": None,
         "nauc_paper": nauc_paper(mx, my), "nauc_paper_ratio": None,
@@ -518,8 +534,8 @@ def format_table(rows: Sequence[Mapping[str, Any]]) -> str:
         raise ValueError("format_table: no rows; allowed: a non-empty list of summary rows")
     pct = f"{100 * rows[0]['threshold']:g}%"
     ci = f"{100 * rows[0].get('ci_level', 0.95):g}%"
-    header = ["K", "W (m)", "seeds", f"env steps to {pct} (reached)", f"robot min to {pct}", "nAUC",
-              f"nAUC ratio vs K=1 [{ci} CI]", "nAUC, paper form", "ratio, paper form", "final success"]
+    header = ["K", "W (m)", "seeds", f"env steps to {pct} (reached)", f"robot min to {pct}",
+              f"wall-clock s to {pct}", "nAUC", f"nAUC ratio vs K=1 [{ci} CI]", "nAUC, paper form", "ratio, paper form", "final success"]
     body = []
     for r in rows:
         ratio = _num(r["nauc_ratio"])
@@ -529,6 +545,7 @@ def format_table(rows: Sequence[Mapping[str, Any]]) -> str:
                      f"{_pm(r['steps_to_threshold_mean'], r['steps_to_threshold_sem'], '.0f')} "
                      f"({r['n_reached']}/{r['n_seeds']})",
                      _pm(r["robot_minutes_to_threshold_mean"], r["robot_minutes_to_threshold_sem"], ".1f"),
+                     _pm(r.get("wallclock_to_threshold_s_mean"), r.get("wallclock_to_threshold_s_sem"), ".0f"),
                      _pm(r["nauc_standard_mean"], r["nauc_standard_sem"], ".3f"), ratio, _num(r["nauc_paper"]),
                      _num(r["nauc_paper_ratio"]), _pm(r["final_success_mean"], r["final_success_sem"], ".2f")])
     return _md(header, body)

@@ -40,7 +40,8 @@ def load_curves(study_dir: str | Path) -> list[analysis.RunCurve]:
                 env_steps=np.array([r["env_steps"] for r in mine], np.float64),
                 learner_steps=np.array([r["updates"] / ratio for r in mine], np.float64),
                 success=np.array([r["eval_success"] for r in mine], np.float64),
-                episodes=np.array([r["episodes"] for r in mine], np.float64)))
+                episodes=np.array([r["episodes"] for r in mine], np.float64),
+                wall_s=np.array([r["wall_s"] for r in mine], np.float64)))
     return out
 
 
@@ -70,7 +71,7 @@ def write_results(study_dir: str | Path) -> dict[str, Any]:
         "programs": d.get("programs", {}), "grid": rows,
         "curves": [{"K": c.K, "width": c.width, "seed": c.seed, "env_steps": c.env_steps.tolist(),
                     "learner_steps": c.learner_steps.tolist(), "success": c.success.tolist(),
-                    "episodes": c.episodes.tolist()} for c in curves],
+                    "episodes": c.episodes.tolist(), "wall_s": c.wall_s.tolist()} for c in curves],
         "paper": paper, "train_config": d["train"], "study_dir": str(study_dir),
     }
     analysis.write_table(rows, study_dir / "results.csv", study_dir / "grid.json")

@@ -57,6 +57,13 @@ def test_steps_to_threshold_and_robot_minutes() -> None:
     assert an.robot_minutes_to_threshold(run) == pytest.approx(10.0 + 40 * 3.5 / 60)
     assert an.robot_minutes_to_threshold(run, threshold=0.4, reset_s=2.0) == pytest.approx(5.0 + 20 * 2.0 / 60)
     assert an.robot_minutes_to_threshold(run, threshold=0.99) is None
+    assert an.wallclock_to_threshold(run) is None  # no wall-clock recorded
+    timed = an.RunCurve.from_mapping({**run.to_dict(), "wall_s": [30.0, 90.0, 150.0]})
+    assert an.wallclock_to_threshold(timed) == 150.0 and an.wallclock_to_threshold(timed, threshold=0.4) == 90.0
+    assert an.RunCurve.from_mapping(timed.to_dict()).wall_s.tolist() == [30.0, 90.0, 150.0]
+    row = an.summarize([timed, an.RunCurve.from_mapping({**timed.to_dict(), "seed": 1, "wall_s": [10, 20, 50]})])[0]
+    assert row["wallclock_to_threshold_s_mean"] == pytest.approx(100.0)
+    assert row["wallclock_to_threshold_s_sem"] == pytest.approx(50.0)
 
 
 def test_bootstrap_ratio_ci() -> None:
