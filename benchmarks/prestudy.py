@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import shlex
+import shutil
 import sys
 from pathlib import Path
 
@@ -30,12 +31,17 @@ def record(study_dir: Path, tag: str, study_argv: list[str], out: Path | None = 
              "nauc_paper_form": [p["nauc_paper"] for p in r["per_seed"]],
              **{k: v for k, v in r.items() if k != "per_seed"}} for r in res["grid"]]
     out = out or ROOT / "benchmarks" / "results" / f"{name or 'prestudy_' + res['task']}_{tag}.json"
+    figures = []
+    if (study_dir / "curves.png").is_file():  # the curves with SEM bands, beside the JSON
+        fig = out.with_name(out.stem + "_curves.png")
+        shutil.copyfile(study_dir / "curves.png", fig)
+        figures.append(fig.name)
     write_result(out, "prestudy", {
         "study_command": "python -m symmgrid_mjx study " + shlex.join(study_argv), "task": res["task"],
         "regime": res["regime"], "runs": res["runs"], "runs_planned": res["runs_planned"],
         "env_steps": res["env_steps"], "wallclock_s": res["wallclock_s"], "programs": res["programs"],
         "grid": grid, "paper": res["paper"], "study": res["study"], "curves": res["curves"],
-        "train_config": res["train_config"],
+        "train_config": res["train_config"], "figures": figures,
         "notes": "nauc: the standard form (area / span, per seed, over env steps); nauc_paper_form: the authors' "
                  "script (seed-mean curve over learner steps / (x_end * max y)); K = 1 is trained once per seed "
                  "and is every width's baseline"})

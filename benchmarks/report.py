@@ -59,7 +59,7 @@ def env_throughput(d: Doc) -> Rows:
     for r in d.get("rows", []):
         setting = ([r["task"]] if r.get("task", "peg_insert") != "peg_insert" else []) + (
             [f"loop {r['loop']}"] if "loop" in r else []) + (
-            [f"{r['contacts_per_world']:.1f} contacts/world"] if r.get("contacts_per_world") is not None else [])
+            [f"{r['contacts_per_world']:.2g} contacts/world"] if r.get("contacts_per_world") is not None else [])
         cams = f"{r.get('cameras', 0)} x {r.get('resolution')}^2" if r.get("cameras") else "0"
         fig = num(r["env_steps_per_s"]) if "env_steps_per_s" in r else str(r.get("error", "not run"))
         rows.append([r.get("impl"), ", ".join(setting) or "-", num(r.get("nworld")), cams, fig,
@@ -193,7 +193,8 @@ def prestudy(d: Doc) -> Rows:
             "-" if r.get("nauc_ratio") is None else
             f"nAUC ratio vs K=1 {r['nauc_ratio']:.2f} [{r['nauc_ratio_lo']:.2f}, {r['nauc_ratio_hi']:.2f}]; paper form "
             f"{num(r.get('nauc_paper_ratio'))}")
-        rows.append([d.get("regime"), r["K"], r["width"], f"{r.get('n_seeds')} seeds, {d.get('env_steps'):,} steps",
+        rows.append([f"{d.get('task')}, {d.get('regime')}", r["K"], r["width"],
+                     f"{r.get('n_seeds')} seeds, {d.get('env_steps'):,} steps",
                      f"{_pm(r, 'steps_to_threshold')} ({reached})", _pm(r, "robot_minutes_to_threshold"),
                      _pm(r, "wallclock_to_threshold_s"),
                      _pm(r, "nauc_standard"), num(r.get("nauc_paper")), _pm(r, "final_success"), ratio])
@@ -267,7 +268,8 @@ def classifier_training(d: Doc) -> Rows:
 # kind: (title, what one row measures, columns before the baseline column, renderer)
 KINDS: dict[str, tuple[str, str, str, Callable[[Doc], Rows]]] = {
     "env_throughput": ("Environment throughput", "One env-step = one 10 Hz policy step: 20 x 5 ms physics substeps "
-                       "with the impedance controller, the observation, the cameras rendered.",
+                       "with the impedance controller, the observation, the cameras rendered; uniformly random "
+                       "actions (contacts/world: active contacts per world at the end of the timed steps).",
                        "impl;setting;worlds;cameras;env-steps/s;step ms;render ms;compile s", env_throughput),
     "profile_env": ("Where an env step's time goes", "Each part jitted on its own, median of the timed calls.",
                     "part;worlds x res;ms per step;env-steps/s", profile_env),
@@ -297,11 +299,12 @@ KINDS: dict[str, tuple[str, str, str, Callable[[Doc], Rows]]] = {
                          "K;seed;seed's device;env steps to 90%;wall-clock to 90% s;nAUC;final eval success",
                          peg_insert_study),
     "prestudy": ("K x width pre-study (`python -m symmgrid_mjx study`)", "Eval success of the deterministic policy, "
-                 "50 episodes every 500 learner steps; mean +- SEM over seeds; robot minutes = env steps / 10 Hz + "
+                 "50 episodes per eval (robot regime: every 500 learner steps; throughput: every 1,024 env steps); "
+                 "mean +- SEM over seeds; robot minutes = env steps / 10 Hz + "
                  "3.5 s per reset; nAUC standard = area / span per seed over env steps, paper form = the authors' "
                  "script; ratio interval: 95% bootstrap over seeds. K = 1 is every width's baseline.",
-                 "regime;K;W m;runs;env steps to 90% (reached);robot min to 90%;wall-clock s to 90% (compile incl.);"
-                 "nAUC;nAUC paper form;final success",
+                 "task, regime;K;W m;runs;env steps to 90% (reached);robot min to 90%;"
+                 "wall-clock s to 90% (compile incl.);nAUC;nAUC paper form;final success",
                  prestudy),
     "controller_rate": ("Controller rate: 5 ms x 20 against SERL's 1 kHz", "The same seeded resets and scripted "
                         "actions at both rates (`impl=c`, COMPLIANCE); differences of the 5 ms run from the 1 ms "

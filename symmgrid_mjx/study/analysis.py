@@ -342,7 +342,7 @@ def _row(group: list[RunCurve], threshold: float, reset_s: float, start: float, 
             "robot_minutes_to_threshold": robot_minutes_to_threshold(c, threshold, reset_s),
             "wallclock_to_threshold_s": wallclock_to_threshold(c, threshold),
             "nauc_standard": nauc_standard(full.env_steps, full.success, start, end),
-            "nauc_paper": nauc_paper(c.learner_steps, c.success),
+            "nauc_paper": _nauc_paper_or_none(c.learner_steps, c.success),
             "final_success": float(c.success[-1]),
             **({"success_at": float(c.success[c.env_steps <= success_at][-1])} if success_at is not None else {}),
         })
@@ -362,11 +362,16 @@ def _row(group: list[RunCurve], threshold: float, reset_s: float, start: float, 
         "wallclock_to_threshold_s_mean": wall[0], "wallclock_to_threshold_s_sem": wall[1],
         "nauc_standard_mean": nauc[0], "nauc_standard_sem": nauc[1],
         "nauc_ratio": None, "nauc_ratio_lo": None, "nauc_ratio_hi": None,
-        "nauc_paper": nauc_paper(mx, my), "nauc_paper_ratio": None,
+        "nauc_paper": _nauc_paper_or_none(mx, my), "nauc_paper_ratio": None,
         "final_success_mean": final[0], "final_success_sem": final[1],
         "success_at_env_steps": success_at, "success_at_mean": at[0], "success_at_sem": at[1],
         "seeds": [c.seed for c in group], "per_seed": per_seed,
     }
+
+
+def _nauc_paper_or_none(x: ArrayLike, y: ArrayLike) -> float | None:
+    """The paper form, None for a curve that ends before any learner step (the form has no normaliser)."""
+    return nauc_paper(x, y) if np.asarray(x, np.float64)[-1] > 0 else None
 
 
 def _add_ratios(row: dict[str, Any], base: dict[str, Any] | None, n_boot: int, level: float, seed: int) -> None:
@@ -379,7 +384,7 @@ def _add_ratios(row: dict[str, Any], base: dict[str, Any] | None, n_boot: int, l
         r, lo, hi = bootstrap_ratio_ci([p["nauc_standard"] for p in row["per_seed"]],
                                        [p["nauc_standard"] for p in base["per_seed"]], n_boot, level, seed)
         row.update(nauc_ratio=r, nauc_ratio_lo=lo, nauc_ratio_hi=hi)
-    if base["nauc_paper"] > 0:
+    if base["nauc_paper"] and row["nauc_paper"] is not None:
         row["nauc_paper_ratio"] = row["nauc_paper"] / base["nauc_paper"]
 
 
@@ -535,7 +540,8 @@ def format_table(rows: Sequence[Mapping[str, Any]]) -> str:
     pct = f"{100 * rows[0]['threshold']:g}%"
     ci = f"{100 * rows[0].get('ci_level', 0.95):g}%"
     header = ["K", "W (m)", "seeds", f"env steps to {pct} (reached)", f"robot min to {pct}",
-              f"wall-clock s to {pct}", "nAUC", f"nAUC ratio vs K=1 [{ci} CI]", "nAUC, paper form", "ratio, paper form", "final success"]
+              f"wall-clock s to {pct}", "nAUC", f"nAUC ratio vs K=1 [{ci} CI]", "nAUC, paper form", "ratio, paper form",
+              "final success"]
     body = []
     for r in rows:
         ratio = _num(r["nauc_ratio"])

@@ -61,8 +61,11 @@ def write_results(study_dir: str | Path) -> dict[str, Any]:
     cfg = TrainConfig.from_dict(d["train"])
     curves = load_curves(study_dir)
     rows = analysis.summarize(with_baselines(curves, study.width), threshold=study.threshold) if curves else []
-    try:
-        paper = analysis.paper_comparison(rows, study.task)
+    try:  # at the paper's own threshold where it differs from the study's (cable: 93.2%)
+        ref = analysis.PAPER.get(study.task)
+        at = ref.threshold if ref is not None and ref.threshold is not None else study.threshold
+        paper = analysis.paper_comparison(rows if at == study.threshold else analysis.summarize(
+            with_baselines(curves, study.width), threshold=at), study.task)
     except ValueError as e:  # a grid without the paper's (K, W) or K = 1, or a task the paper did not run
         paper = {"unavailable": str(e)}
     result = {

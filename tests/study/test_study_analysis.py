@@ -64,6 +64,11 @@ def test_steps_to_threshold_and_robot_minutes() -> None:
     row = an.summarize([timed, an.RunCurve.from_mapping({**timed.to_dict(), "seed": 1, "wall_s": [10, 20, 50]})])[0]
     assert row["wallclock_to_threshold_s_mean"] == pytest.approx(100.0)
     assert row["wallclock_to_threshold_s_sem"] == pytest.approx(50.0)
+    # a grid stopped before any update: the paper form has no normaliser, the rest is summarised
+    idle = [an.RunCurve.from_mapping({**run.to_dict(), "K": k, "learner_steps": [0, 0, 0]}) for k in (1, 3)]
+    rows = an.summarize(idle)
+    assert [r["nauc_paper"] for r in rows] == [None, None] and rows[1]["nauc_paper_ratio"] is None
+    assert rows[1]["nauc_ratio"] == pytest.approx(1.0)
 
 
 def test_bootstrap_ratio_ci() -> None:
