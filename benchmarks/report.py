@@ -265,6 +265,15 @@ def classifier_training(d: Doc) -> Rows:
     return rows
 
 
+def wrist_translation(d: Doc) -> Rows:
+    """Per task, mode and camera: how far a wrist image of the translated scene is from the untranslated one."""
+    return [[r["task"], r["mode"], r["camera"], f"{r['offsets']} x {r['states']}",
+             f"{num(r['mae_mean'])} / {num(r['mae_max'])}",
+             f"{num(100 * r['share_gt8_mean'])} / {num(100 * r['share_gt8_max'])}",
+             "untranslated render" if r["mode"] == "robot + objects" else "contrast: objects left in place"]
+            for r in d.get("rows", [])]
+
+
 # kind: (title, what one row measures, columns before the baseline column, renderer)
 KINDS: dict[str, tuple[str, str, str, Callable[[Doc], Rows]]] = {
     "env_throughput": ("Environment throughput", "One env-step = one 10 Hz policy step: 20 x 5 ms physics substeps "
@@ -282,6 +291,11 @@ KINDS: dict[str, tuple[str, str, str, Callable[[Doc], Rows]]] = {
                             "moved; grey levels 0-255; table = pixels on the table plane.", "K;W m;MAE all;"
                             "PSNR all dB;MAE table;PSNR table dB;MAE off-table;border-replicated share",
                             homography_fidelity),
+    "wrist_translation": ("Wrist images under a copy's translation", "The scene rendered with the robot and "
+                          "the task's objects moved by grid offsets D_k (K = 27, W = 0.3 m) against the untranslated "
+                          "render, at states of expert episodes; grey levels 0-255 (docs/SYMMETRY.md).",
+                          "task;moved;camera;offsets x states;abs diff mean / max;% pixels > 8 levels mean / max",
+                          wrist_translation),
     "buffer_throughput": ("Replay buffer sampling", "Two 128^2 cameras (wrist egocentric, front warped).",
                           "sampler;setting;transitions/s;ms per batch", buffer_throughput),
     "learner_throughput": ("Learner throughput", "RLPD critic updates/s, 10 critics, two cameras; U critic updates "
