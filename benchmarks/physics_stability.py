@@ -28,6 +28,16 @@ press force. `--impl c` runs the physics through MuJoCo C (fast on a CPU host).
 
     timeout 900 python benchmarks/physics_stability.py --task cable_route --impl c --device-tag cpu
 Writes <results-dir>/physics_stability_cable_<device-tag>.json (no plot).
+
+`--task object_relocation` (`run_relocation_setting`; default settings as the cable's): worlds alternate
+forward and backward; the relocation expert until the ball rests in the goal tray, then zero actions. Per
+setting: success and steps to success; the ball's path as RMS / max against the reference; the ball's
+deepest penetration into the trays or the table (its sinkage) and into the fingers (the squeeze's
+compression); the ball's slip in the hand while carried (its position in the TCP frame, std over the carry);
+its speed at the end; contacts per world (MuJoCo C on the recorded states).
+
+    timeout 900 python benchmarks/physics_stability.py --task object_relocation --impl c --device-tag cpu
+Writes <results-dir>/physics_stability_relocation_<device-tag>.json (no plot).
 """
 
 from __future__ import annotations
@@ -297,6 +307,136 @@ def main_cable(args: argparse.Namespace, settings: list[tuple[float, int]], tag:
     print(f"wrote {out}; total {time.perf_counter() - t_start:.1f} s", flush=True)
 
 
+def run_relocation_setting(dt: float, substeps: int, worlds: int, steps: int, seed: int, impl: str) -> dict[str, Any]:
+    """The relocation expert (worlds on alternate trays) until the ball rests in the goal tray, then zero
+    actions; per-step host arrays."""
+    from symmgrid_mjx.envs import EnvConfig, make_env
+    from symmgrid_mjx.envs.experts import object_relocation_expert
+
+    t0 = time.perf_counter()
+    env = make_env(EnvConfig(task="object_relocation", cameras=(), physics_dt=dt, substeps=substeps, impl=impl),
+                   num_worlds=worlds)
+    expert = jax.vmap(lambda info, k: object_relocation_expert(info, k))
+
+    @jax.jit
+    def step(state: Any, held: jnp.ndarray, key: jax.Array) -> Any:
+        a = jnp.where(held[:, None], 0.0, expert(state.info, jax.random.split(key, worlds)))
+        return jax.vmap(env.step)(state, a)
+
+    s = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(seed), worlds), jnp.arange(worlds) % 2)
+    first = np.full(worlds, -1)
+    rec: dict[str, list[np.ndarray]] = {k: [] for k in ("ball", "tcp", "qpos", "qvel", "success", "carried")}
+    key = jax.random.PRNGKey(seed + 1)
+    compile_s, t_loop = 0.0, 0.0
+    for t in range(steps):
+        key, k = jax.random.split(key)
+        ts = time.perf_counter()
+        s = step(s, jnp.asarray(first > 0), k)
+        ball = np.asarray(s.info["ball_pos"])
+        if t == 0:
+            compile_s = time.perf_counter() - t0
+        else:
+            t_loop += time.perf_counter() - ts
+        succ = np.asarray(s.metrics["success"]) > 0
+        tcp = np.asarray(s.info["tcp_pose"])
+        rec["ball"].append(ball)
+        rec["tcp"].append(tcp)
+        rec["qpos"].append(np.asarray(s.pipeline_state.qpos, np.float64))
+        rec["qvel"].append(np.asarray(s.pipeline_state.qvel, np.float64))
+        rec["success"].append(succ)
+        # Carried: closed on the ball and clear of the trays' walls (its bottom 5 mm above their top).
+        rec["carried"].append((np.asarray(s.info["gripper_cmd"]) == 0) & (ball[:, 2] > 0.042 + 0.03 + 0.02 + 0.005))
+        first[(first < 0) & succ] = t + 1
+    arr: dict[str, Any] = {k: np.stack(v) for k, v in rec.items()}
+    arr.update(first=first, compile_s=compile_s, env_steps_per_s=worlds * (steps - 1) / t_loop)
+    arr.update(_relocation_host_metrics(env, arr))
+    return arr
+
+
+def _relocation_host_metrics(env: Any, a: dict[str, Any]) -> dict[str, np.ndarray]:
+    """MuJoCo C on the recorded states (steps, worlds): the ball's deepest penetration into the world (trays,
+    table) and into the fingers (m), the contacts per world."""
+    import mujoco
+
+    m = env.mj_model
+    d = mujoco.MjData(m)
+    ball = m.geom("ball").id
+    fingers = {g for g in range(m.ngeom) if m.body(m.geom_bodyid[g]).name.endswith("_finger")}
+    steps, worlds = a["qpos"].shape[:2]
+    out = {k: np.zeros((steps, worlds)) for k in ("pen_world", "pen_fingers", "contacts")}
+    for t in range(steps):
+        for w in range(worlds):
+            d.qpos[:], d.qvel[:] = a["qpos"][t, w], a["qvel"][t, w]
+            mujoco.mj_forward(m, d)
+            out["contacts"][t, w] = d.ncon
+            for c in d.contact[: d.ncon]:
+                if ball in (c.geom1, c.geom2):
+                    other = c.geom2 if c.geom1 == ball else c.geom1
+                    key = "pen_fingers" if other in fingers else "pen_world"
+                    out[key][t, w] = max(out[key][t, w], -c.dist)
+    return out
+
+
+def summarize_relocation(dt: float, n: int, a: dict[str, Any], ref: dict[str, Any] | None) -> dict[str, Any]:
+    from scipy.spatial.transform import Rotation
+
+    first, carried = a["first"], a["carried"]
+    ok = first > 0
+    tcp = a["tcp"]
+    rot = Rotation.from_quat(tcp[..., 3:].reshape(-1, 4)).as_matrix().reshape(tcp.shape[:-1] + (3, 3))
+    in_hand = np.einsum("swji,swj->swi", rot, a["ball"] - tcp[..., :3])
+    slip = [np.linalg.norm(in_hand[carried[:, w], w].std(0)) for w in range(carried.shape[1]) if carried[:, w].any()]
+    speed_end = np.linalg.norm(a["qvel"][-1][:, -6:-3], axis=1)
+    row: dict[str, Any] = {
+        "physics_dt": dt, "substeps": n,
+        "success_rate": float(ok.mean()),
+        "steps_to_success": [int(x) for x in first],
+        "mean_steps_to_success": float(first[ok].mean()) if ok.any() else None,
+        "ball_world_penetration_max_mm": float(a["pen_world"].max() * 1e3),
+        "ball_finger_penetration_max_mm": float(a["pen_fingers"].max() * 1e3),
+        "ball_finger_penetration_carry_mean_mm": float(a["pen_fingers"][carried].mean() * 1e3) if carried.any()
+        else None,
+        "ball_slip_in_hand_carry_max_mm": float(max(slip) * 1e3) if slip else None,
+        "ball_speed_end_max_mm_s": float(speed_end.max() * 1e3),
+        "contacts_per_world_max_c": int(a["contacts"].max()),
+        "contacts_per_world_mean_c": float(a["contacts"].mean()),
+        "any_nan": bool(~np.isfinite(a["qpos"]).all()),
+        "env_steps_per_s": a["env_steps_per_s"],
+        "compile_s": a["compile_s"],
+    }
+    if ref is not None:
+        db = np.linalg.norm(a["ball"] - ref["ball"], axis=-1)
+        row["ball_rms_vs_ref_mm"] = float(np.sqrt((db**2).mean()) * 1e3)
+        row["ball_max_vs_ref_mm"] = float(db.max() * 1e3)
+        row["ball_final_vs_ref_max_mm"] = float(db[-1].max() * 1e3)
+        row["tcp_rms_vs_ref_mm"] = float(np.sqrt(((tcp[..., :3] - ref["tcp"][..., :3]) ** 2).sum(-1).mean()) * 1e3)
+    return row
+
+
+def main_relocation(args: argparse.Namespace, settings: list[tuple[float, int]], tag: str, results: Path) -> None:
+    out = results / f"physics_stability_relocation_{tag}.json"
+    runs: list[dict[str, Any]] = []
+    rows: list[dict[str, Any]] = []
+    t_start = time.perf_counter()
+    for dt, n in settings:
+        a = run_relocation_setting(dt, n, args.worlds, args.steps, args.seed, args.impl)
+        runs.append(a)
+        rows.append(summarize_relocation(dt, n, a, runs[0] if runs[0] is not a else None))
+        print(rows[-1], flush=True)
+        doc = {
+            **header("physics_stability"), "task": "object_relocation", "impl": args.impl, "worlds": args.worlds,
+            "steps": args.steps, "seed": args.seed, "reference": f"{settings[0][0]}x{settings[0][1]}",
+            "protocol": ("vmap(Env.step), no auto-reset; worlds alternate forward and backward; the relocation "
+                         "expert until success (the ball resting in the goal tray, fingers open), then zero actions "
+                         "(hold); penetrations and contacts from MuJoCo C on the states recorded at each policy "
+                         "step; carry = gripper closed, the ball's bottom 5 mm above the walls' top; slip = norm of "
+                         "the per-axis std of the ball's position in the TCP frame over a world's carry"),
+            "rows": rows,
+        }
+        atomic_write_bytes(out, json.dumps(doc, indent=1).encode())
+    print(f"wrote {out}; total {time.perf_counter() - t_start:.1f} s", flush=True)
+
+
 def summarize(dt: float, n: int, a: dict[str, Any], ref: dict[str, Any] | None, window: int) -> dict[str, Any]:
     first = a["first"]
     ok = first > 0
@@ -372,11 +512,11 @@ def _plot(settings: list[tuple[float, int]], runs: list[dict[str, Any]], path: P
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--task", default="peg_insert", choices=("peg_insert", "cable_route"))
+    ap.add_argument("--task", default="peg_insert", choices=("peg_insert", "cable_route", "object_relocation"))
     ap.add_argument("--impl", default="warp", choices=("warp", "c"), help="EnvConfig.impl of the physics")
     ap.add_argument("--settings", default=None,
                     help=f"comma-separated DTxSUBSTEPS; the first is the reference (default {DEFAULT_SETTINGS}; "
-                         f"cable_route: {CABLE_SETTINGS})")
+                         f"cable_route, object_relocation: {CABLE_SETTINGS})")
     ap.add_argument("--worlds", type=int, default=4)
     ap.add_argument("--steps", type=int, default=100, help="policy steps per setting")
     ap.add_argument("--seed", type=int, default=7)
@@ -392,12 +532,15 @@ def main() -> None:
     except ImportError:
         pass
     cable = args.task == "cable_route"
-    settings = _parse_settings(args.settings or (CABLE_SETTINGS if cable else DEFAULT_SETTINGS))
+    settings = _parse_settings(args.settings or (DEFAULT_SETTINGS if args.task == "peg_insert" else CABLE_SETTINGS))
     tag = args.device_tag or jax.devices()[0].platform
     results = Path(args.results_dir)
     results.mkdir(parents=True, exist_ok=True)
     if cable:
         main_cable(args, settings, tag, results)
+        return
+    if args.task == "object_relocation":
+        main_relocation(args, settings, tag, results)
         return
     out = results / f"physics_stability_{tag}.json"
     runs: list[dict[str, Any]] = []

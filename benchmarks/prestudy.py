@@ -34,6 +34,7 @@ def record(study_dir: Path, tag: str, study_argv: list[str], out: Path | None = 
     figures = []
     if (study_dir / "curves.png").is_file():  # the curves with SEM bands, beside the JSON
         fig = out.with_name(out.stem + "_curves.png")
+        fig.parent.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(study_dir / "curves.png", fig)
         figures.append(fig.name)
     write_result(out, "prestudy", {

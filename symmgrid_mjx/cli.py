@@ -91,7 +91,7 @@ def cmd_demos(args: argparse.Namespace) -> None:
     cfg = _env_config(args)
     eps, stats = collect_demos(cfg, args.episodes, seed=args.seed, num_worlds=args.worlds)
     meta = {"task": args.task, "image_size": args.image_size, "seed": args.seed, "expert": "scripted", **stats}
-    path = save_demos(args.out, eps, meta)
+    path = save_demos(args.out or f"demos/{args.task}.npz", eps, meta)
     print(f"wrote {len(eps)} demos ({stats['successes']}/{stats['attempts']} expert successes) to {path}")
 
 
@@ -340,7 +340,7 @@ def build_parser() -> argparse.ArgumentParser:
     common(d)
     d.add_argument("--episodes", type=_positive_int("--episodes"), default=None, help="default: the task's")
     d.add_argument("--worlds", type=_positive_int("--worlds"), default=8)
-    d.add_argument("--out", default="demos/peg_insert.npz")
+    d.add_argument("--out", default=None, help="default: demos/<task>.npz")
     d.set_defaults(fn=cmd_demos)
 
     t = sub.add_parser("train", help="train RLPD (+SymmGrid) from pixels in the batched sim")

@@ -1,5 +1,5 @@
 """Process-wide test settings, set before imports: headless MuJoCo rendering (osmesa), quiet Warp, and a
-cheaper XLA:CPU compile."""
+cheaper XLA:CPU compile; and the xdist groups (which tests share a worker) and the order they start in."""
 
 import os
 from pathlib import Path
@@ -18,15 +18,46 @@ try:
 except ImportError:  # pragma: no cover - warp is a hard dependency
     pass
 
+# Long files that share no session fixture with the rest of their folder: each is a group of its own, so
+# the two workers can balance (a folder's group runs on one worker from start to end).
+OWN_GROUP = ("training/test_classifier.py", "training/test_fixed_camera.py", "envs/test_env_brax.py")
+# Rough seconds of the longest groups on 2 cores with a cold compile cache (the CI run); the others count
+# SECONDS_PER_TEST per test. Longest first: a long group handed out last would leave the other worker idle.
+GROUP_SECONDS = {"training": 300, "study": 280, "envs": 250, "hardware": 250, "training/test_classifier.py": 130,
+                 "agents": 150, "envs/test_env_brax.py": 120, "training/test_fixed_camera.py": 100}
+SECONDS_PER_TEST = 1.5
+
+
+def group_of(path: Path) -> str:
+    """The xdist group of a test file: its folder under tests/ ("top" for tests/test_*.py), or the file
+    itself where OWN_GROUP names it."""
+    parts = path.relative_to(Path(__file__).parent).parts
+    rel = "/".join(parts)
+    return rel if rel in OWN_GROUP else parts[0] if len(parts) > 1 else "top"
+
+
+def pytest_configure(config) -> None:
+    # xdist hands out groups in order of their test count by default; keep the collection order instead,
+    # which pytest_collection_modifyitems sorts longest group first (read by the controller's scheduler).
+    if hasattr(config.option, "loadscopereorder"):
+        config.option.loadscopereorder = False
+
 
 def pytest_collection_modifyitems(config, items) -> None:
-    """Under pytest-xdist (`-n 2 --dist loadgroup`, the README's test command), each test folder runs on
-    one worker, so a folder's session fixtures (compiled envs, the shared trainers) are built once."""
+    """Under pytest-xdist (`-n 2 --dist loadgroup`, the README's test command), each group (a test folder,
+    or a file of OWN_GROUP) runs on one worker, so a folder's session fixtures (compiled envs, the shared
+    trainers) are built once; groups start longest first."""
     if not config.pluginmanager.hasplugin("xdist"):
         return
     import pytest
 
-    root = Path(__file__).parent
+    groups = {}
     for item in items:
-        parts = Path(item.path).relative_to(root).parts
-        item.add_marker(pytest.mark.xdist_group(parts[0] if len(parts) > 1 else "top"))
+        groups[item] = group_of(Path(item.path))
+        item.add_marker(pytest.mark.xdist_group(groups[item]))
+    if hasattr(config, "workerinput"):  # a worker: the order it reports is the order the controller hands out
+        counts = {}
+        for g in groups.values():
+            counts[g] = counts.get(g, 0) + 1
+        cost = {g: GROUP_SECONDS.get(g, SECONDS_PER_TEST * n) for g, n in counts.items()}
+        items.sort(key=lambda item: -cost[groups[item]])  # stable: a group's tests keep their order

@@ -28,13 +28,53 @@ def asset_dir() -> Path:
     raise FileNotFoundError(f"symmgrid_mjx assets not found (looked in the package and in {here})")
 
 
+def _local_quat(el: mujoco.MjsGeom | mujoco.MjsBody | mujoco.MjsCamera) -> np.ndarray:
+    """An element's orientation in its parent as a wxyz quat, from `quat` or `xyaxes` (what fr3.xml uses)."""
+    kind = el.alt.type
+    if kind == mujoco.mjtOrientation.mjORIENTATION_QUAT:
+        return np.asarray(el.quat, np.float64)
+    if kind != mujoco.mjtOrientation.mjORIENTATION_XYAXES:
+        raise ValueError(f"gripper_yaw: hand element {el.name!r} has orientation {kind.name}; allowed: quat, xyaxes")
+    x, y = np.asarray(el.alt.xyaxes[:3], np.float64), np.asarray(el.alt.xyaxes[3:], np.float64)
+    x = x / np.linalg.norm(x)
+    y = y - x * (x @ y)
+    y = y / np.linalg.norm(y)
+    q = np.zeros(4)
+    mujoco.mju_mat2Quat(q, np.stack([x, y, np.cross(x, y)], 1).ravel())
+    return q
+
+
+def _edit_hand(spec: mujoco.MjSpec) -> None:
+    """A scene's edits of the shared hand, declared in its `<custom>` (assets/object_relocation.xml): the numeric
+    `gripper_yaw` (rad) turns everything on the hand (its housing, fingers, cameras) about the hand's z axis,
+    which holds the flange and the TCP, so the TCP frame stays; the text `remove_cameras` (space-separated
+    names) deletes cameras."""
+    yaw = next((float(n.data[0]) for n in spec.numerics if n.name == "gripper_yaw"), 0.0)
+    if yaw:
+        hand = spec.body("fr3_hand")
+        rot = np.array([[np.cos(yaw), -np.sin(yaw), 0.0], [np.sin(yaw), np.cos(yaw), 0.0], [0.0, 0.0, 1.0]])
+        q_yaw = np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
+        for el in (*hand.geoms, *hand.bodies, *hand.cameras):
+            el.pos = rot @ np.asarray(el.pos)
+            q = np.zeros(4)
+            mujoco.mju_mulQuat(q, q_yaw, _local_quat(el))
+            el.quat = q
+            el.alt.type = mujoco.mjtOrientation.mjORIENTATION_QUAT
+    for t in spec.texts:
+        if t.name == "remove_cameras":
+            for name in t.data.split():
+                spec.delete(spec.camera(name))
+
+
 def compile_scene(scene: str, tool: str | None = None) -> mujoco.MjModel:
-    """Compile `assets/<scene>.xml`, attaching `assets/<tool>.xml`'s first body at the `tcp` site."""
+    """Compile `assets/<scene>.xml` with the scene's hand edits (`_edit_hand`), attaching `assets/<tool>.xml`'s
+    first body at the `tcp` site."""
     root = asset_dir()
     path = root / f"{scene}.xml"
     if not path.is_file():
         raise FileNotFoundError(f"scene {scene!r} not found at {path}")
     spec = mujoco.MjSpec.from_file(str(path))
+    _edit_hand(spec)
     if tool is not None:
         tspec = mujoco.MjSpec.from_file(str(root / f"{tool}.xml"))
         body = tspec.worldbody.first_body()

@@ -13,6 +13,10 @@ leaves brax's `info["steps"]` to brax (its own count is `info["step_count"]`); a
 the controller afresh, so brax's auto-reset, which restores only `pipeline_state` and `obs`, is exact.
 Pixels come via `BatchedEnv`.
 
+Reset-free episodes (the relocation): `Env.reset_keep_objects` resets the robot and keeps the objects
+(`Task.carry_objects`), on the tray `Env.next_task_id` picks (`info["task_id"]`, the direction, flipped after
+a success); `info["gripper_toggled"]` marks a step whose gripper command took effect (SERL's penalty).
+
 Auto-reset is delayed by one step: the step that ends an episode returns its true final observation;
 the next `BatchedEnv.step` resets that world instead of stepping it (one render per step, never
 two) and marks the transition it returns with `info["reset_step"] = 1`; learners must skip those.
@@ -43,7 +47,31 @@ from symmgrid_mjx.robot import fr3, serl
 
 IMPLS = ("warp", "jax", "c")
 CAMERAS = ("wrist_1", "wrist_2", "front")
-CONTROLLERS = {"compliance": ctl.COMPLIANCE, "precision": ctl.PRECISION, "default": ctl.ImpedanceParams()}
+CONTROLLERS = ("compliance", "precision", "default")
+_CLIP_AXES = ("x", "y", "z")
+
+
+def controller_params(name: str, task: serl.TaskParams) -> ctl.ImpedanceParams:
+    """`EnvConfig.controller` `name`'s impedance parameters for `task`: "compliance" / "precision" are the
+    task's own `/update_param` bodies (`TaskParams.compliance_param` / `precision_param`, as RealFrankaEnv
+    sends them) over the controller's defaults, "default" the defaults (cfg/compliance_param.cfg)."""
+    if name not in CONTROLLERS:
+        raise _invalid("controller", name, ", ".join(CONTROLLERS))
+    body = {"compliance": task.compliance_param, "precision": task.precision_param, "default": ()}[name]
+    base = ctl.ImpedanceParams()
+    fields: dict[str, Any] = {}
+    for key, v in body:  # SERL names: {translational,rotational}_{stiffness,damping,Ki,clip_[neg_]x|y|z}, ...
+        kind, clip, axis = key.partition("_clip_")
+        field = f"{kind}_clip{'_neg' if axis.startswith('neg_') else ''}" if clip else key.replace("_Ki", "_ki")
+        if not hasattr(base, field) or (clip and axis[-1:] not in _CLIP_AXES):
+            raise _invalid(f"{task.name} {name}_param name", key, "SERL /update_param names")
+        if clip:
+            vals = list(fields.get(field, getattr(base, field)))
+            vals[_CLIP_AXES.index(axis[-1])] = float(v)
+            fields[field] = tuple(vals)
+        else:
+            fields[field] = float(v)
+    return dataclasses.replace(base, **fields)
 
 
 def wait_for_device_work() -> None:
@@ -156,9 +184,20 @@ class Task:
 
     def __init__(self, m: mujoco.MjModel, params: serl.TaskParams) -> None:
         self.params = params
+        robot = [m.joint(n) for n in (*fr3.ARM_JOINTS, "fr3_finger_joint1", "fr3_finger_joint2")]
+        self.robot_qpos = np.array([int(j.qposadr[0]) for j in robot])
+        self.robot_dof = np.array([int(j.dofadr[0]) for j in robot])
 
     def reset_objects(self, rng: jax.Array, qpos: jnp.ndarray) -> jnp.ndarray:
         return qpos
+
+    def carry_objects(self, rng: jax.Array, qpos: jnp.ndarray, qvel: jnp.ndarray,
+                      d: mjx.Data) -> tuple[jnp.ndarray, jnp.ndarray]:
+        """A reset-free start (`Env.reset_keep_objects`): the reset's `qpos`/`qvel` (robot at its reset pose,
+        objects placed) with the objects taken from `d` instead; default: every non-robot entry of `d`."""
+        keep_q = np.setdiff1d(np.arange(qpos.shape[0]), self.robot_qpos)
+        keep_v = np.setdiff1d(np.arange(qvel.shape[0]), self.robot_dof)
+        return qpos.at[keep_q].set(d.qpos[keep_q]), qvel.at[keep_v].set(d.qvel[keep_v])
 
     def finger_opening(self) -> float:
         """Per-finger opening (m) at reset."""
@@ -207,11 +246,15 @@ class Env(BraxEnv):
         self.params = config.params if params is None else params
         self.num_worlds = num_worlds
         m = assets.compile_scene(task_cls.scene, task_cls.tool)
+        names = [m.camera(i).name for i in range(m.ncam)]
+        for c in config.camera_names:
+            if c not in names:
+                raise ValueError(f"camera {c!r} is invalid for {config.task}; allowed: {', '.join(names)}")
         m.opt.timestep = config.physics_dt
         self.mj_model = m
         self.task = task_cls(m, self.params)
         self.ids = assets.ModelIds.from_model(m)
-        self.impedance = CONTROLLERS[config.controller]
+        self.impedance = controller_params(config.controller, self.params)  # the task's own SERL parameter set
         # "c" keeps Warp's Data layout where cameras render (mjx.render reads it); state only, it uses MJX-JAX's,
         # a plain per-world pytree (Warp's shares contact buffers across worlds, which brax's pmap rejects).
         mjx_impl = config.impl if config.impl != "c" else ("warp" if config.camera_names else "jax")
@@ -239,9 +282,11 @@ class Env(BraxEnv):
             )
         self._data0 = mjx.make_data(m, impl=mjx_impl, device=jax.local_devices()[0], **kw)
         self.cameras = config.camera_names
-        # Nominal reset joint configuration (host, once): IK seed and nullspace target.
+        # Nominal reset joint configuration (host, once): IK seed and nullspace target, at the orientation
+        # SERL's reset commands (`serl.serl_reset_pose6`: euler_2_quat's ry flip), as `_sample_reset_pose6`.
         p = self.params
-        self._reset_pose7 = np.asarray(serl.pose6_to_pose7(jnp.asarray(p.reset_pose, jnp.float32)))
+        reset6 = serl.serl_reset_pose6(jnp.asarray(p.reset_pose, jnp.float32))
+        self._reset_pose7 = np.asarray(serl.pose6_to_pose7(reset6))
         self.q_reset = fr3.ik_pose7(self._reset_pose7)
         self.renderer: render.Cameras | None = None  # None: state only
         if self.cameras:
@@ -287,21 +332,24 @@ class Env(BraxEnv):
         rot = d.site_xmat[self.ids.tcp_site].reshape(3, 3)
         return jnp.concatenate([d.site_xpos[self.ids.tcp_site], serl.mat_to_quat_xyzw(rot)])
 
-    def _sample_reset_pose6(self, rng: jax.Array) -> jnp.ndarray:
+    def _sample_reset_pose6(self, rng: jax.Array, tray: jax.Array | None = None) -> tuple[jnp.ndarray, jnp.ndarray]:
         """The reset goal as the robot gets it (RealFrankaEnv.reset draws the same): SERL's goal
-        (`serl.reset_pose6`: tray `params.task_id`, a random one when None; xy +-random_xy and the target's
-        Euler angles with rz +-random_rz when randomised) with the Euler angles of the orientation SERL's
+        (`serl.reset_pose6`: tray `tray`, else `params.task_id`, a random one when None; xy +-random_xy and the
+        target's Euler angles with rz +-random_rz when randomised) with the Euler angles of the orientation SERL's
         `euler_2_quat` commands (`serl.serl_reset_pose6`: ry's sign flipped), so `pose6_to_pose7` of it is
-        the rotation of `serl.serl_reset_pose7`."""
+        the rotation of `serl.serl_reset_pose7`. And () int32 the tray (0 for a task without trays)."""
         p = self.params
         k1, k2, k3 = jax.random.split(rng, 3)
         randomize = self.config.randomize_reset
-        tray = jax.random.randint(k3, (), 0, p.num_trays) if p.task_id is None and randomize and p.num_trays else None
+        if tray is None:
+            random_tray = p.task_id is None and randomize and p.num_trays
+            tray = jax.random.randint(k3, (), 0, p.num_trays) if random_tray else jnp.asarray(p.task_id or 0)
+        tray = jnp.asarray(tray, jnp.int32)
         if not (randomize and p.random_reset):
-            return serl.serl_reset_pose6(serl.reset_pose6(p, tray))
+            return serl.serl_reset_pose6(serl.reset_pose6(p, tray)), tray
         dxy = jax.random.uniform(k1, (2,), minval=-p.random_xy, maxval=p.random_xy)
         drz = jax.random.uniform(k2, (), minval=-p.random_rz, maxval=p.random_rz)
-        return serl.serl_reset_pose6(serl.reset_pose6(p, tray, dxy, drz))
+        return serl.serl_reset_pose6(serl.reset_pose6(p, tray, dxy, drz)), tray
 
     def nominal_reset_data(self) -> mujoco.MjData:
         """Host MjData at the nominal reset: the arm at `q_reset`, fingers and objects as a reset sets them."""
@@ -316,18 +364,24 @@ class Env(BraxEnv):
         qpos = qpos.at[self.ids.finger_qpos].set(self.task.finger_opening())
         return self.task.reset_objects(rng, qpos)
 
-    def physics_reset(self, rng: jax.Array) -> tuple[mjx.Data, dict[str, Any]]:
+    def physics_reset(self, rng: jax.Array, tray: jax.Array | None = None,
+                      keep: mjx.Data | None = None) -> tuple[mjx.Data, dict[str, Any]]:
         """Pure, one world: the reset physics state and the info entries the physics carries (no
-        observation): a TCP pose drawn by `rng`, reached by IK, held still under bias compensation."""
+        observation): a TCP pose drawn by `rng` (on tray `tray`, default as `_sample_reset_pose6` draws it),
+        reached by IK, held still under bias compensation. `keep`: a reset-free start, the objects as the task
+        carries them over from this state (`Task.carry_objects`) instead of placed afresh."""
         k_pose, k_obj = jax.random.split(rng)
-        pose6 = self._sample_reset_pose6(k_pose)
+        pose6, tray = self._sample_reset_pose6(k_pose, tray)
         pose7 = serl.pose6_to_pose7(pose6)
         q = fr3.ik(pose7[:3], serl.quat_xyzw_to_mat(pose7[3:]), jnp.asarray(self.q_reset), iters=15)
         qpos = self._reset_qpos(q, k_obj)
         ctrl = jnp.zeros(self.mj_model.nu, jnp.float32).at[self.ids.gripper_actuator].set(
             self.task.finger_opening()
         )
-        d = self._data0.replace(qpos=qpos, qvel=jnp.zeros_like(self._data0.qvel), ctrl=ctrl)
+        qvel = jnp.zeros_like(self._data0.qvel)
+        if keep is not None:
+            qpos, qvel = self.task.carry_objects(k_obj, qpos, qvel, keep)
+        d = self._data0.replace(qpos=qpos, qvel=qvel, ctrl=ctrl)
         d = self._physics_substep.forward(d)  # for qfrc_bias only
         # Hold still under bias compensation, so the reset wrench reads ~0 as on the robot.
         d = self._physics_last.forward(d.replace(ctrl=ctrl.at[:7].set(d.qfrc_bias[self.ids.arm_dof])))
@@ -340,7 +394,10 @@ class Env(BraxEnv):
             "gripper_cmd": jnp.ones((), jnp.float32) * self.task.finger_opening(),
             "reset_step": jnp.ones((), jnp.float32),
             "truncation": jnp.zeros((), jnp.float32),
+            "gripper_toggled": jnp.zeros((), jnp.float32),  # 1: this step's gripper command took effect
         }
+        if self.params.num_trays:
+            info["task_id"] = tray  # the tray reset on: SERL's task_id (the relocation's direction)
         return d, info
 
     def physics_step(self, d: mjx.Data, info: dict[str, Any], action: jnp.ndarray) -> tuple[mjx.Data, dict]:
@@ -392,7 +449,8 @@ class Env(BraxEnv):
             )
         d, cs = substep(self._physics_last.step, carry)  # the last substep computes the sensors the observation reads
         count = jnp.where(fresh, 0, info["step_count"]) + 1
-        info = dict(info, controller=cs, gripper_cmd=opening, step_count=count)
+        info = dict(info, controller=cs, gripper_cmd=opening, step_count=count,
+                    gripper_toggled=(opening != grip0).astype(jnp.float32))  # SERL's `gripper_action_effective`
         info["reset_step"] = jnp.zeros((), jnp.float32)
         return d, info
 
@@ -458,9 +516,28 @@ class Env(BraxEnv):
 
     # ---------------------------------------------------------------- brax Env API
     # Robot math runs at full float32: GPUs would otherwise take TF32 for f32 matmuls (mm-level FK error).
-    def reset(self, rng: jax.Array) -> State:
+    def reset(self, rng: jax.Array, tray: jax.Array | None = None) -> State:
+        """A fresh episode; `tray` (a task with trays) sets `info["task_id"]` instead of the task's own."""
         with jax.default_matmul_precision("float32"):
-            d, info = self.physics_reset(rng)
+            d, info = self.physics_reset(rng, tray)
+            return self._state(d, info)
+
+    def next_task_id(self, state: State) -> jnp.ndarray:
+        """() int32: the tray (`task_id`) the episode after `state`'s starts on, as SERL's reset-free loop
+        picks it (SERL's async_drq_randomized.py:265-272: the next task after a success, else the same): the
+        next tray if `state` ended by the reward's success (done, not truncated: the privileged success, or
+        `BatchedEnv`'s image reward), else the same. 0 for a task without trays."""
+        if not self.params.num_trays:
+            return jnp.zeros((), jnp.int32)
+        won = ((state.done > 0) & (state.info["truncation"] == 0)).astype(jnp.int32)
+        return (state.info["task_id"] + won) % self.params.num_trays
+
+    def reset_keep_objects(self, rng: jax.Array, state: State) -> State:
+        """Pure, one world: a reset-free episode start after `state` (SERL's bin relocation): the robot
+        resets as `reset` does, on tray `next_task_id(state)`, and the objects stay as they are in `state`
+        (`Task.carry_objects`: position and velocity; no teleport). Info and metrics are a reset's."""
+        with jax.default_matmul_precision("float32"):
+            d, info = self.physics_reset(rng, self.next_task_id(state), keep=state.pipeline_state)
             return self._state(d, info)
 
     def step(self, state: State, action: jax.Array) -> State:
@@ -520,9 +597,12 @@ class BatchedEnv:
         done = jnp.where(fresh, 0.0, jnp.maximum(hit, truncated))
         return state.replace(reward=reward, done=done, info={**state.info, "truncation": truncated})
 
-    def reset_worlds(self, keys: jax.Array) -> State:
-        """Pure: reset every world with its own key (num_worlds keys)."""
-        return self._with_images(jax.vmap(self.env.reset)(keys))
+    def reset_worlds(self, keys: jax.Array, trays: jax.Array | None = None) -> State:
+        """Pure: reset every world with its own key (num_worlds keys); `trays` (num_worlds,) each world's
+        `task_id` (a task with trays; default the task's)."""
+        if trays is None:
+            return self._with_images(jax.vmap(self.env.reset)(keys))
+        return self._with_images(jax.vmap(self.env.reset)(keys, trays))
 
     def step_worlds(self, state: State, action: jax.Array, keys: jax.Array) -> State:
         """Pure: step (or reset, if its episode ended) every world with its own key."""

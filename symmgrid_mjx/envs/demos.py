@@ -9,7 +9,8 @@ successful episodes out of the returned arrays.
 File layout (format "symmgrid_mjx.demos", version 1): per camera `frames/<cam>` (sum_i (T_i + 1), H,
 W, 3) uint8 with each episode's T_i + 1 observation frames stored once; `state` (sum_i (T_i + 1), 19);
 `actions` (sum T_i, A); `rewards`, `masks`, `dones` (sum T_i,); `reset_pose` (episodes, 7);
-`lengths` (episodes,); `meta` (JSON: format, version, task, cameras, image_size, seed, ...).
+`lengths` (episodes,); `meta` (JSON: format, version, task, cameras, image_size, seed, ...; for a task with
+trays, `task_ids`: each episode's direction).
 """
 
 from __future__ import annotations
@@ -44,14 +45,16 @@ def expert_rollout(
     (index 0 the reset observation, t + 1 the one after step t), `actions` (T, N, A), `rewards`, `dones`,
     `success` (T, N; the privileged success), `terminated` (T, N; an end by the reward's success, not the time
     limit: the same unless `batched` has an image reward), `ends` (N,) the step index at which each world's
-    episode ended, and `reset_pose` (N, 7). All worlds are stepped; `record` only bounds the buffers (a big
-    eval env at 128^2 would otherwise hold GBs of frames)."""
+    episode ended, and `reset_pose` (N, 7). A task with trays (relocation) starts world w on tray
+    `w % num_trays`, forward and backward alike, and also returns `task_id` (N,). All worlds are stepped;
+    `record` only bounds the buffers (a big eval env at 128^2 would otherwise hold GBs of frames)."""
     rec = get_task(batched.env.config.task)
     horizon, n_all = rec.params.max_episode_steps, batched.num_worlds
     n = n_all if record is None else max(1, min(int(record), n_all))
     k0, k_steps = jax.random.split(key)
     step_keys = jax.random.split(k_steps, (horizon, 2))
-    s0 = batched.reset_worlds(jax.random.split(k0, n_all))
+    trays = jnp.arange(n_all) % rec.params.num_trays if rec.params.num_trays else None
+    s0 = batched.reset_worlds(jax.random.split(k0, n_all), trays)
     expert = jax.vmap(lambda info, k: rec.expert(info, k, noise))
     a_dim = batched.env.action_size
     buf = {
@@ -83,7 +86,8 @@ def expert_rollout(
 
     init = (jnp.zeros((), jnp.int32), s0, jnp.zeros(n, bool), jnp.full(n, horizon - 1, jnp.int32), buf)
     _, _, _, ends, b = jax.lax.while_loop(cond, body, init)
-    return {**b, "ends": ends, "reset_pose": s0.info["reset_pose"][:n]}
+    out = {**b, "ends": ends, "reset_pose": s0.info["reset_pose"][:n]}
+    return out if trays is None else {**out, "task_id": trays[:n]}
 
 
 def rollout_episodes(rollout: dict[str, Any]) -> tuple[list[Episode], list[bool]]:
@@ -121,9 +125,12 @@ def collect_demos(
     reset_pose; leaves with a leading time axis) and collection stats.
 
     Rounds of `expert_rollout` (one episode per world, all on the device, one call per round) until
-    `num_episodes` have succeeded; the first successes in (round, world) order are kept. `batched`: reuse
-    a built env (its worlds and config win over `num_worlds`/`config`); `rollout`: an already compiled
-    `key -> expert_rollout(batched, key, noise)` (the trainer's, compiled in the background)."""
+    `num_episodes` have succeeded; the first successes in (round, world) order are kept. A task with trays
+    (relocation) collects `num_episodes` per tray, i.e. per direction (default `num_demos` each: the SymmGrid
+    authors' record_demo.py:59 records 30 forward and 30 backward), and `stats["task_ids"]` gives each kept
+    episode's. `batched`: reuse a built env (its worlds and config win over `num_worlds`/`config`);
+    `rollout`: an already compiled `key -> expert_rollout(batched, key, noise)` (the trainer's, compiled in
+    the background)."""
     rec = get_task(config.task)
     n_eps = rec.params.num_demos if num_episodes is None else num_episodes
     if not isinstance(n_eps, int) or n_eps < 1:
@@ -131,25 +138,32 @@ def collect_demos(
     if rollout is None:
         be = batched if batched is not None else BatchedEnv(make_env(config, num_worlds))
         rollout = jax.jit(lambda k: expert_rollout(be, k, noise))
+    groups = max(rec.params.num_trays, 1)
     done_eps: list[Episode] = []
+    task_ids: list[int] = []
     attempts = successes = steps = rounds = 0
-    bar = _bar(n_eps, progress, "demos")
-    while len(done_eps) < n_eps and rounds < max_rounds:
-        eps, succ = rollout_episodes(rollout(jax.random.fold_in(jax.random.PRNGKey(seed), rounds)))
+    bar = _bar(n_eps * groups, progress, "demos")
+    while len(done_eps) < n_eps * groups and rounds < max_rounds:
+        r = rollout(jax.random.fold_in(jax.random.PRNGKey(seed), rounds))
+        eps, succ = rollout_episodes(r)
+        ids = np.asarray(r["task_id"]).tolist() if "task_id" in r else [0] * len(eps)
         rounds += 1
         attempts += len(eps)
         successes += sum(succ)
         steps += max(len(e["actions"]) for e in eps)
-        keep = [e for e, ok in zip(eps, succ, strict=True) if ok][: n_eps - len(done_eps)]
-        done_eps += keep
-        bar.update(len(keep))
+        for e, ok, k in zip(eps, succ, ids, strict=True):
+            if ok and task_ids.count(k) < n_eps:
+                done_eps.append(e)
+                task_ids.append(k)
+                bar.update(1)
     bar.close()
-    if len(done_eps) < n_eps:
-        raise RuntimeError(f"expert produced {len(done_eps)} of {n_eps} successful demos in {rounds} rounds "
-                           f"of {len(eps)} episodes")
+    if len(done_eps) < n_eps * groups:
+        per = f" per tray ({[task_ids.count(k) for k in range(groups)]})" if groups > 1 else ""
+        raise RuntimeError(f"expert produced {len(done_eps)} of {n_eps * groups} successful demos{per} in {rounds} "
+                           f"rounds of {len(eps)} episodes")
     stats = {"attempts": attempts, "successes": successes, "env_steps": steps, "rounds": rounds,
              "num_worlds": len(eps)}
-    return done_eps, stats
+    return done_eps, (stats if groups == 1 else {**stats, "task_ids": task_ids})
 
 
 def save_demos(path: str | os.PathLike, episodes: list[Episode], meta: dict[str, Any]) -> Path:

@@ -20,12 +20,15 @@ class TaskRecord:
 def _records() -> dict[str, TaskRecord]:
     from symmgrid_mjx.envs import experts
     from symmgrid_mjx.envs.tasks.cable_route import CableRouteTask
+    from symmgrid_mjx.envs.tasks.object_relocation import ObjectRelocationTask
     from symmgrid_mjx.envs.tasks.peg_insert import PegInsertTask, PegReachTask
 
     return {
         "peg_insert": TaskRecord("peg_insert", serl.PEG_INSERT, PegInsertTask, experts.peg_insert_expert),
         "peg_reach": TaskRecord("peg_reach", serl.PEG_REACH, PegReachTask, experts.peg_reach_expert),
         "cable_route": TaskRecord("cable_route", serl.CABLE_ROUTE, CableRouteTask, experts.cable_route_expert),
+        "object_relocation": TaskRecord("object_relocation", serl.OBJECT_RELOCATION, ObjectRelocationTask,
+                                        experts.object_relocation_expert),
     }
 
 

@@ -1,10 +1,12 @@
 """A simulated FR3 behind SERL's franka_server HTTP API (spec/SERL_INTERFACE.md §1), for tests and demos.
 
-`sim` owns the simulation (`FakeRobot`: CPU MuJoCo in real time with the jitted JAX impedance
-controller, cameras), `server` the HTTP front end (`serve`, `FakeRobotServer`: routes, counters, request
-log, fault injection), `cli` the command (`main(argv)`: `python -m symmgrid_mjx fake-robot`), and
+`sim` owns the simulation (`FakeRobot`: CPU MuJoCo in real time, or in lockstep with the requests, with
+the jitted JAX impedance controller, cameras drawn by `mjx.render`), `server` the HTTP front end
+(`serve`, `FakeRobotServer`: routes, counters, request log, fault injection), `cli` the command
+(`main(argv)`: `python -m symmgrid_mjx fake-robot`), and
 `process` a child-process launcher (`FakeRobotProcess`). Importing this package loads neither MuJoCo
-nor JAX: the simulator's names load on first use, so `main` can choose the GL backend first.
+nor JAX: the simulator's names load on first use, so `main` checks its arguments (and the launcher
+starts) without that cost.
 """
 
 from __future__ import annotations

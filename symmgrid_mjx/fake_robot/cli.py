@@ -1,19 +1,19 @@
 """`main(argv)`: the `fake-robot` command, a simulated FR3 behind SERL's franka_server HTTP API.
 
     python -m symmgrid_mjx fake-robot --task peg_insert [--host 127.0.0.1] [--port 5000]
-        [--token T] [--image-size 128] [--gripper franka|robotiq] [--debug]
+        [--token T] [--image-size 128] [--gripper franka|robotiq] [--lockstep] [--debug]
 
 `--gripper` (default: the task's `TaskParams.gripper`) sets what `gripper_pos` reads and what
-`/move_gripper` means, as SERL's server with that gripper (`serl.gripper_reading`).
+`/move_gripper` means, as SERL's server with that gripper (`serl.gripper_reading`). `--lockstep`: no
+real-time loop, each `/pose` runs one policy period (deterministic; `FakeRobot`).
 
 The token may instead come from the environment variable SYMMGRID_ROBOT_TOKEN (not visible in `ps`);
 `--token` wins, and an empty value means no token.
 
-Checks the arguments first (a bad one: one line, exit 2), then picks the headless GL backend for the
-cameras (`MUJOCO_GL`: EGL on GPU hosts, else OSMesa, unless set; it must precede the first
-`import mujoco`, so the simulator is imported only after), builds the `FakeRobot` and serves it until
-SIGINT/SIGTERM (exit 0). The ready line `fake-robot ready on http://HOST:PORT/ ...` goes to stdout
-once requests are served; the HTTP server runs in the main thread.
+Checks the arguments first (a bad one: one line, exit 2; the simulator is imported only after), builds
+the `FakeRobot`, compiles its cameras at `--image-size` (`mjx.render`: no OpenGL library needed) and
+serves it until SIGINT/SIGTERM (exit 0). The ready line `fake-robot ready on http://HOST:PORT/ ...` goes
+to stdout once requests are served; the HTTP server runs in the main thread.
 """
 
 from __future__ import annotations
@@ -26,14 +26,6 @@ from typing import Any
 
 from symmgrid_mjx.argparsing import OneLineParser, exit_code
 from symmgrid_mjx.hardware.client import TOKEN_ENV, TOKEN_HEADER
-
-
-def _default_gl_backend() -> None:
-    if "mujoco" in sys.modules:  # too late to choose: the importer's setting stands
-        return
-    if "MUJOCO_GL" not in os.environ:
-        os.environ["MUJOCO_GL"] = "egl" if os.path.exists("/dev/nvidia0") else "osmesa"
-    os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -51,6 +43,7 @@ def _main(argv: list[str] | None) -> int:
                     help=f"require this {TOKEN_HEADER} header (default: ${TOKEN_ENV} if set and non-empty)")
     ap.add_argument("--image-size", type=int, default=128, help="default /getimage size (square)")
     ap.add_argument("--gripper", default=None, help="franka or robotiq (default: the task's TaskParams.gripper)")
+    ap.add_argument("--lockstep", action="store_true", help="each /pose runs one policy period; no real-time loop")
     ap.add_argument("--debug", action="store_true", help="enable /debug_fault (fault injection, tests)")
     args = ap.parse_args(argv)
     if not 0 <= args.port <= 65535:
@@ -67,7 +60,6 @@ def _main(argv: list[str] | None) -> int:
 
     if args.gripper is not None and args.gripper not in serl.GRIPPERS:
         ap.error(f"--gripper {args.gripper!r} invalid; allowed: {', '.join(serl.GRIPPERS)}")
-    _default_gl_backend()
     from symmgrid_mjx.envs import registry
 
     try:
@@ -80,7 +72,8 @@ def _main(argv: list[str] | None) -> int:
     from symmgrid_mjx.fake_robot.sim import FakeRobot
 
     try:
-        robot = FakeRobot(args.task, image_size=args.image_size, params=params)
+        robot = FakeRobot(args.task, image_size=args.image_size, params=params, lockstep=args.lockstep)
+        robot.warm_cameras()  # a first /getimage then answers within a client's timeout
     except (OSError, ValueError) as e:  # e.g. a scene file missing from the assets
         print(f"fake-robot: error: cannot build the {args.task} simulation: {str(e).splitlines()[0]}",
               file=sys.stderr)
@@ -101,7 +94,8 @@ def _main(argv: list[str] | None) -> int:
     robot.warm_in_background()
     host, port = server.server_address[:2]
     print(f"fake-robot ready on http://{host}:{port}/ task={args.task} gripper={params.gripper} "
-          f"token={'on' if args.token else 'off'} debug={'on' if args.debug else 'off'}", flush=True)
+          f"token={'on' if args.token else 'off'} lockstep={'on' if args.lockstep else 'off'} "
+          f"debug={'on' if args.debug else 'off'}", flush=True)
     try:
         server.serve_forever(poll_interval=0.2)
     except KeyboardInterrupt:

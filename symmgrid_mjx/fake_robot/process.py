@@ -29,7 +29,7 @@ class FakeRobotProcess:
     """
 
     def __init__(self, *args: str, env: Mapping[str, str] | None = None, stderr_path: Path | None = None,
-                 timeout: float = 120.0) -> None:
+                 timeout: float = 300.0) -> None:  # a loaded 2-core CI host has taken > 120 s
         child_env = dict(os.environ, JAX_PLATFORMS="cpu") | dict(env or {})
         self._own_stderr = stderr_path is None
         if stderr_path is None:

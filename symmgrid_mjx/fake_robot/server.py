@@ -7,8 +7,9 @@ The routes call `FakeRobot`'s thread-safe methods; the only jitted code here is 
 quaternion -> Euler conversion.
 
 Routes beyond SERL's: `/getimage` (body `{"camera": NAME, "width"?: W, "height"?: H}`, default the
-`--image-size` square; answer: PNG bytes, `Content-Type: image/png`, the RGB image as the simulated
-camera sees it), `/status` (JSON: controller mode and target, request counters), `/request_log` (body
+`--image-size` square; answer: PNG bytes, `Content-Type: image/png`, the RGB image `mjx.render` draws of
+the simulated camera, at the env's image size the training image itself: `FakeRobot.render`), `/status`
+(JSON: controller mode and target, request counters), `/request_log` (body
 `{"since"?: I}`; JSON `{"next": N, "entries": [{"i", "t", "route", "code", "body"}, ...]}`: every request
 but `/request_log` itself, oldest first, the last `LOG_LEN`; `t` is the server's `time.monotonic()`,
 `body` the parsed JSON body when it was at most `LOG_BODY_BYTES`, else null), and with `debug`
@@ -119,14 +120,10 @@ def _routes(srv: FakeRobotServer, debug: bool) -> dict[str, Callable[[Any], Repl
         if cam not in robot.cameras:
             raise BadRequest(f"unknown camera {cam[:40]!r}; cameras: {', '.join(robot.cameras)}", 404)
         size = robot.image_size
-        w, h = b.get("width", size), b.get("height", size)
-        for v, hi, name in ((w, 640, "width"), (h, 480, "height")):
-            if isinstance(v, bool) or not isinstance(v, int) or not 8 <= v <= hi:
-                raise BadRequest(f"{name}={show_value(v)} invalid; allowed: an integer in [8, {hi}]")
         try:
-            rgb = robot.render(cam, w, h)
-        except (RuntimeError, TimeoutError) as e:
-            return _text(str(e), 503)
+            rgb = robot.render(cam, b.get("width", size), b.get("height", size))
+        except ValueError as e:  # a size out of range
+            raise BadRequest(str(e)) from None
         ok, png = cv2.imencode(".png", rgb[..., ::-1])  # cv2 writes BGR input as an RGB PNG
         return 200, "image/png", png.tobytes()
 

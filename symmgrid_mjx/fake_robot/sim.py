@@ -1,37 +1,55 @@
 """`FakeRobot`: a CPU MuJoCo simulation of the FR3 in a registered task's scene, as the robot server sees it.
 
-Owns the simulated arm, gripper, impedance controller and cameras. The scene, held tool and
-reset finger opening come from the task registry (`envs.registry.get_task`), so every simulated task
-can be served. Threads: "physics" steps `mj_step` in real time at `physics_dt` (5 ms) and runs the
-jitted JAX impedance law (`robot.controller.control`, one compile per distinct `ImpedanceParams`) on
-every substep; "render" owns the `mujoco.Renderer`s (GL contexts are per thread) and serves
-`render()`; "warm" compiles the other SERL parameter sets at start. Callers (the HTTP request threads)
-use the public methods, all serialised by one `RLock`. `state()` is one jitted readout (Jacobian,
-`J dq`, the wrench as SERL sends it through `envs.wrench.external_wrench` and the gripper reading in the
-task's gripper units through `serl.gripper_reading`, as the MJX env computes them) plus the TCP quaternion
-as SERL's server computes it (`quat_as_serl_server`).
+Owns the simulated arm, gripper, impedance controller and cameras. The scene, held tool, reset finger
+opening and controller parameter sets come from the task registry (`envs.registry.get_task`) and the
+task's SERL parameters, so every simulated task is served as the MJX env simulates it: the controller
+starts with the task's COMPLIANCE set (`envs.base.controller_params`), the reset joints are the IK of the
+reset pose SERL's reset commands (`serl.serl_reset_pose6`). Threads: "physics" steps `mj_step` in real
+time at `physics_dt` (5 ms) and runs the jitted JAX impedance law (`robot.controller.control`, one
+compile per distinct `ImpedanceParams`) on every substep; "warm" compiles the other SERL parameter sets
+at start. Callers (the HTTP request threads) use the public methods; the
+physics is serialised by one `RLock`. `state()` is one jitted readout (Jacobian, `J dq`, the wrench as
+SERL sends it through `envs.wrench.external_wrench` and the gripper reading in the task's gripper units
+through `serl.gripper_reading`, as the MJX env computes them) plus the TCP quaternion as SERL's server
+computes it (`quat_as_serl_server`).
+
+With `lockstep=True` the fake robot steps as the env (`impl="c"`) does: no physics thread; each accepted
+`/pose` runs exactly one policy period (`1 / serl.CONTROL_HZ`, the env's substeps) before it is answered,
+nothing else advances the simulation (a joint reset runs its whole move inside the request), and the
+integration state is rounded to float32 around every substep, as `envs.host_physics` rounds it. The
+real-time loop advances by the wall clock, so how many substeps fall between a `/pose` and the next
+`/getstate` depends on scheduling; and with float64 states the two agree to ~1e-7 m but the wrench only
+to ~1e-4 N (a pose's float32 rounding times 2000 N/m). Lockstep makes a request sequence give the
+observations `Env.step` gives (the sim-to-fake parity test).
 
 As on the real stack, the controller holds the last commanded pose for as long as no new one comes
 (SERL's franka_server only publishes equilibrium poses; the C++ controller keeps the last one). The
 gripper cannot close through a held tool: a finger target below the tool's grasp opening stops there.
 
-Cameras render with the GL backend `MUJOCO_GL` names, which must be set before `mujoco` is first
-imported (`symmgrid_mjx.fake_robot.main` does).
+Cameras render with the simulation's own renderer, `mjx.render` (MJX-Warp, CPU or GPU; no OpenGL): one
+render context per (camera, width, height), with the shading terms `envs.render.render_features` keeps
+for the scene at the reset pose, every geom of `envs.render.RENDER_GEOM_GROUPS`, no shadows, as the env's
+`render.Cameras`. At the env's image size a square `/getimage` is the training image at the same state
+(SERL's crop and resize leave it unchanged, cropped camera or not); the kinematics it draws are those the
+last `mj_step` computed, as in the env. Contexts are built and compiled on first use (seconds on a CPU;
+`warm_cameras` does it ahead for the default size), the oldest dropped beyond `MAX_RENDER_CONTEXTS`.
 """
 
 from __future__ import annotations
 
-import queue
 import threading
 import time
+from collections import OrderedDict
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
+from mujoco import mjx
 
-from symmgrid_mjx.envs import assets, registry, wrench
+from symmgrid_mjx.envs import assets, host_physics, registry, render, wrench
+from symmgrid_mjx.envs.base import controller_params
 from symmgrid_mjx.hardware.client import impedance_from_serl, impedance_to_serl, json_float, show_value
 from symmgrid_mjx.robot import controller as ctl
 from symmgrid_mjx.robot import fr3, serl
@@ -39,6 +57,10 @@ from symmgrid_mjx.robot import fr3, serl
 WORKSPACE_LOW = (-1.0, -1.0, -0.2)  # set_pose targets outside this box (m, base frame) are refused
 WORKSPACE_HIGH = (1.0, 1.0, 1.3)
 JOINT_RESET_S = 1.0
+REALSENSE_SIZE = (640, 480)  # SERL's camera frames (width, height): the largest /getimage
+MAX_RENDER_CONTEXTS = 8
+_RENDER_FIELDS = ("geom_xpos", "geom_xmat", "cam_xpos", "cam_xmat")  # what mjx.refit_bvh / mjx.render read
+_RENDER_IMPL_FIELDS = ("light_xpos", "light_xdir")  # under the Warp impl these live in `Data._impl`
 
 # One compile per distinct ImpedanceParams; args (params, cs, target pos, target quat, q, dq, qfrc_bias, dt, gravity).
 _control = jax.jit(ctl.control, static_argnums=(0, 7))
@@ -101,19 +123,56 @@ def _make_readout(ids: assets.ModelIds, gravity: np.ndarray, gripper: str) -> An
     return readout
 
 
+class _RenderContext:
+    """One camera at one size: its MJX-Warp render context and the jitted draw (refit the BVH, render)."""
+
+    def __init__(self, m: mujoco.MjModel, mx: Any, template: Any, camera: str, width: int, height: int,
+                 features: dict[str, bool], warp_lock: threading.Lock) -> None:
+        with warp_lock:  # builds the BVHs with Warp kernels
+            self.rc = mjx.create_render_context(
+                m, nworld=1, cam_res=(width, height), render_rgb=True, render_depth=False, cam_active=[camera],
+                use_shadows=False, enabled_geom_groups=list(render.RENDER_GEOM_GROUPS), **features)
+        ctx = self.rc.pytree()
+
+        def draw(d: Any, fields: dict[str, jax.Array]) -> jax.Array:
+            impl = {k: fields[k] for k in _RENDER_IMPL_FIELDS if k in fields}
+            d = d.replace(**{k: fields[k] for k in _RENDER_FIELDS}, _impl=d._impl.replace(**impl))
+            rgb, _, _ = mjx.render(mx, mjx.refit_bvh(mx, d, ctx), ctx)
+            return rgb
+
+        self.shape = (height, width)
+        self.template = template
+        self.draw: Any = None
+        self._draw = jax.jit(draw)
+
+    def __call__(self, fields: dict[str, np.ndarray], warp_lock: threading.Lock) -> np.ndarray:
+        if self.draw is None:  # compile (XLA only) outside the Warp lock
+            self.draw = self._draw.lower(self.template, fields).compile()
+        with warp_lock:
+            packed = np.asarray(self.draw(self.template, fields))[0, : self.shape[0] * self.shape[1]]
+        chans = [(packed >> s) & 0xFF for s in (16, 8, 0)]  # packed ABGR -> R, G, B (as envs/render.py)
+        return np.stack(chans, -1).astype(np.uint8).reshape(self.shape + (3,))
+
+
 class FakeRobot:
     """The simulated arm, controller, gripper and cameras of `task` (see the module doc).
 
     ValueError (one line, naming the simulated tasks) for a task the registry does not simulate. `params`
     replaces the task's SERL parameters (same name; e.g. another `gripper`, which sets the units of
-    `gripper_pos` and of `/move_gripper`).
+    `gripper_pos` and of `/move_gripper`). `lockstep`: no real-time loop; each `/pose` runs one policy
+    period (module doc). `physics_dt` must divide the 0.1 s policy period.
     """
 
     def __init__(self, task: str = "peg_insert", image_size: int = 128, physics_dt: float = 0.005,
-                 params: serl.TaskParams | None = None) -> None:
+                 params: serl.TaskParams | None = None, lockstep: bool = False) -> None:
         rec = registry.get_task(task)
         if params is not None and params.name != rec.name:
             raise ValueError(f"params.name={params.name!r} is invalid; allowed: the task {rec.name!r}")
+        period = 1.0 / serl.CONTROL_HZ
+        steps = round(period / physics_dt) if physics_dt > 0 else 0
+        if steps < 1 or abs(steps * physics_dt - period) > 1e-9:
+            raise ValueError(f"physics_dt={physics_dt!r} is invalid; allowed: the {period:g} s policy period "
+                             "divided by a positive integer (e.g. 0.005, 0.001)")
         self.task = rec.params if params is None else params
         m = assets.compile_scene(rec.task_cls.scene, rec.task_cls.tool)
         self.finger_reset = float(rec.task_cls(m, rec.params).finger_opening())
@@ -124,19 +183,30 @@ class FakeRobot:
         self.m, self.d = m, mujoco.MjData(m)
         self.ids = assets.ModelIds.from_model(m)
         self.dt, self.image_size = physics_dt, image_size
+        self.lockstep, self.steps_per_pose = bool(lockstep), steps
         self.cameras = tuple(m.camera(i).name for i in range(m.ncam))
         self._readout = _make_readout(self.ids, np.array(m.opt.gravity), self.task.gripper)
 
-        reset7 = np.asarray(serl.pose6_to_pose7(jnp.asarray(self.task.reset_pose, jnp.float32)))
-        self.q_reset = fr3.ik_pose7(reset7)
+        # The reset pose as SERL's reset commands it (euler_2_quat's ry flip), as the env's `q_reset`.
+        reset6 = serl.serl_reset_pose6(jnp.asarray(self.task.reset_pose, jnp.float32))
+        self.q_reset = fr3.ik_pose7(np.asarray(serl.pose6_to_pose7(reset6)))
 
         self.lock = threading.RLock()
-        self.params = ctl.COMPLIANCE
+        self.params = controller_params("compliance", self.task)  # what RealFrankaEnv's reset sends first
         self.mode = "impedance"  # | "off" (stopimp) | "joint" (jointreset motion)
         self.finger_target = self.finger_reset
-        self._set_joints(self.q_reset)
+        qpos = self.m.qpos0.copy()
+        qpos[self.ids.arm_qpos] = self.q_reset
+        qpos[self.ids.finger_qpos] = self.finger_target
+        self._place(qpos, np.zeros(m.nv), np.zeros(m.nv))
         self._hold_here()
         self._warm(self.params)  # compile the controller before the physics thread starts
+        # Cameras: the shading terms the scene needs at the reset pose (as the env's render.Cameras).
+        self._render_features = render.render_features(m, self.d)
+        self._render_contexts: OrderedDict[tuple[str, int, int], _RenderContext] = OrderedDict()
+        self._render_build_lock = threading.Lock()  # one context built at a time
+        self._warp_lock = threading.Lock()  # Warp work on the render contexts (their buffers are shared)
+        self._render_model: tuple[Any, Any] | None = None  # (mx, batched template Data), built on first use
 
         # Counters (under self.lock).
         self.last_pose_t = 0.0
@@ -145,21 +215,21 @@ class FakeRobot:
         self._joint_path: tuple[np.ndarray, np.ndarray, int, int] | None = None
 
         self._stop = threading.Event()
-        self._render_q: queue.Queue = queue.Queue()
-        self._threads = [threading.Thread(target=self._physics_loop, name="physics", daemon=True),
-                         threading.Thread(target=self._render_loop, name="render", daemon=True)]
+        self._threads = [] if self.lockstep else [threading.Thread(target=self._physics_loop, name="physics",
+                                                                   daemon=True)]
         self.state()  # compile the readout before serving
 
     # ------------------------------------------------------------------ physics (hold self.lock)
-    def _set_joints(self, q: np.ndarray) -> None:
-        i = self.ids
-        self.d.qpos[:] = self.m.qpos0
-        self.d.qpos[i.arm_qpos] = q
-        self.d.qpos[i.finger_qpos] = self.finger_target
-        self.d.qvel[:] = 0.0
-        self.d.ctrl[:] = 0.0
-        self.d.ctrl[i.gripper_actuator] = self.finger_target
-        mujoco.mj_forward(self.m, self.d)
+    def _place(self, qpos: np.ndarray, qvel: np.ndarray, qacc_warmstart: np.ndarray) -> None:
+        """The simulation at (qpos, qvel), held still under bias compensation as the env's reset holds it
+        (so the wrench reads ~0 at rest), the gripper at its target."""
+        i, d = self.ids, self.d
+        d.qpos[:], d.qvel[:], d.qacc_warmstart[:] = qpos, qvel, qacc_warmstart
+        d.ctrl[:] = 0.0
+        d.ctrl[i.gripper_actuator] = self.finger_target
+        mujoco.mj_forward(self.m, d)
+        d.ctrl[:7] = d.qfrc_bias[i.arm_dof]
+        mujoco.mj_forward(self.m, d)
 
     def measured_pose(self) -> np.ndarray:
         """TCP [xyz, xyzw] from the simulated site (NumPy; used for holds)."""
@@ -211,8 +281,19 @@ class FakeRobot:
         else:  # impedance stopped: gravity-compensated and lightly damped, like the robot's own mode
             d.ctrl[:7] = bias - 2.0 * dq
         d.ctrl[i.gripper_actuator] = self.finger_target
+        self._round_state()
         mujoco.mj_step(self.m, d)
+        self._round_state()
         self.sim_steps += 1
+
+    def _round_state(self) -> None:
+        """Lockstep: the integration state in float32, as the env keeps it between substeps."""
+        for f in host_physics.STATE_FIELDS if self.lockstep else ():
+            v = getattr(self.d, f)
+            if np.ndim(v):
+                v[...] = v.astype(np.float32)
+            elif f == "time":
+                self.d.time = float(np.float32(v))
 
     def _physics_loop(self) -> None:
         next_t = time.monotonic()
@@ -229,44 +310,49 @@ class FakeRobot:
                 self.lag_resets += 1
 
     # ------------------------------------------------------------------ cameras
-    def _render_loop(self) -> None:
-        renderers: dict[tuple[int, int], mujoco.Renderer] = {}
-        snap = mujoco.MjData(self.m)
-        try:
-            while not self._stop.is_set():
-                try:
-                    job = self._render_q.get(timeout=0.1)
-                except queue.Empty:
-                    continue
-                cam, w, h, box, done = job
-                try:
-                    if (w, h) not in renderers:
-                        renderers[(w, h)] = mujoco.Renderer(self.m, h, w)
-                    with self.lock:
-                        mujoco.mj_copyData(snap, self.m, self.d)
-                    r = renderers[(w, h)]
-                    r.update_scene(snap, camera=cam)
-                    box.append(r.render().copy())
-                except Exception as e:  # noqa: BLE001 - reported to the requester as one line
-                    box.append(e)
-                done.set()
-        finally:
-            for r in renderers.values():
-                r.close()
+    def _context(self, camera: str, width: int, height: int) -> _RenderContext:
+        key = (camera, width, height)
+        with self._render_build_lock:
+            ctx = self._render_contexts.get(key)
+            if ctx is None:
+                if self._render_model is None:
+                    mx = mjx.put_model(self.m, impl="warp")
+                    d0 = mjx.make_data(self.m, impl="warp")
+                    self._render_model = mx, jax.vmap(lambda _: d0)(jnp.zeros(1))  # one world
+                ctx = _RenderContext(self.m, *self._render_model, camera, width, height, self._render_features,
+                                     self._warp_lock)
+                self._render_contexts[key] = ctx
+                if len(self._render_contexts) > MAX_RENDER_CONTEXTS:
+                    self._render_contexts.popitem(last=False)
+            return ctx
 
-    def render(self, camera: str, width: int, height: int, timeout: float = 10.0) -> np.ndarray:
-        """(height, width, 3) uint8 RGB of `camera` now (rendered in the "render" thread)."""
-        box: list[Any] = []
-        done = threading.Event()
-        self._render_q.put((camera, width, height, box, done))
-        if not done.wait(timeout):
-            raise TimeoutError("render timed out")
-        if isinstance(box[0], Exception):
-            raise RuntimeError(f"render failed: {type(box[0]).__name__}: {box[0]}")
-        return box[0]
+    def render(self, camera: str, width: int, height: int) -> np.ndarray:
+        """(height, width, 3) uint8 RGB of `camera` now, drawn by `mjx.render` (module doc). ValueError
+        (one line) for an unknown camera or a size outside 8..640 x 8..480."""
+        if camera not in self.cameras:
+            raise ValueError(f"camera={camera[:40]!r} is invalid; allowed: {', '.join(self.cameras)}")
+        for v, hi, name in ((width, REALSENSE_SIZE[0], "width"), (height, REALSENSE_SIZE[1], "height")):
+            if isinstance(v, bool) or not isinstance(v, int) or not 8 <= v <= hi:
+                raise ValueError(f"{name}={show_value(v)} is invalid; allowed: an integer in [8, {hi}]")
+        ctx = self._context(camera, width, height)
+        tmpl, d = ctx.template, self.d
+        with self.lock:  # a snapshot of what the renderer reads, in the template's shapes
+            fields = {k: np.asarray(getattr(d, k), np.float32).reshape(np.shape(getattr(tmpl, k)))
+                      for k in _RENDER_FIELDS}
+            fields |= {k: np.asarray(getattr(d, k), np.float32).reshape(np.shape(getattr(tmpl._impl, k)))
+                       for k in _RENDER_IMPL_FIELDS if hasattr(tmpl._impl, k)}
+        return ctx(fields, self._warp_lock)
+
+    def warm_cameras(self, sizes: tuple[tuple[int, int], ...] | None = None) -> None:
+        """Build and compile the task's cameras at each (width, height) of `sizes` (default: the square
+        `image_size`), so a first `/getimage` answers within a client's timeout."""
+        for w, h in sizes or ((self.image_size, self.image_size),):
+            for cam in self.task.cameras:
+                self.render(cam, w, h)
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> None:
+        """Start the real-time physics thread (none in lockstep)."""
         for t in self._threads:
             t.start()
 
@@ -277,9 +363,9 @@ class FakeRobot:
                 t.join(timeout=30.0 if t.name == "warm" else 2.0)
 
     def warm_in_background(self) -> None:
-        """Compile the other SERL parameter sets off the request path."""
+        """Compile the task's other SERL parameter sets off the request path."""
         def work() -> None:
-            for p in (ctl.PRECISION, ctl.ImpedanceParams()):
+            for p in (controller_params("precision", self.task), ctl.ImpedanceParams()):
                 if self._stop.is_set():
                     return
                 with self.lock:
@@ -335,11 +421,13 @@ class FakeRobot:
                 "sim_time_s": self.sim_steps * self.dt,
                 "lag_resets": self.lag_resets,
                 "cameras": list(self.cameras),
+                "lockstep": self.lockstep,
             }
 
     # ------------------------------------------------------------------ commands
     def set_pose(self, arr: Any) -> None:
-        """New equilibrium pose [x, y, z, qx, qy, qz, qw] (a JSON list), held until the next one."""
+        """New equilibrium pose [x, y, z, qx, qy, qz, qw] (a JSON list), held until the next one; in
+        lockstep, one policy period of physics runs before this returns."""
         if not isinstance(arr, list) or len(arr) != 7:
             raise BadRequest('body must be {"arr": [x, y, z, qx, qy, qz, qw]} (7 numbers)')
         v = np.array([finite_number(x, f"arr[{k}]") for k, x in enumerate(arr)])
@@ -353,6 +441,8 @@ class FakeRobot:
         with self.lock:
             self.target = v.astype(np.float32)
             self.last_pose_t = time.monotonic()
+            for _ in range(self.steps_per_pose if self.lockstep else 0):
+                self._substep()
 
     def clear_error(self) -> None:
         """SERL's `/clearerr` (libfranka error recovery). The simulation has no reflex errors to clear."""
@@ -388,6 +478,8 @@ class FakeRobot:
             q0 = self.d.qpos[self.ids.arm_qpos].copy()
             self._joint_path = (q0, self.q_reset.astype(np.float64), 0, int(JOINT_RESET_S / self.dt))
             self.mode = "joint"
+            while self.lockstep and self._joint_path is not None:  # the whole move, in this request
+                self._substep()
         t_end = time.monotonic() + timeout
         while time.monotonic() < t_end:
             with self.lock:
@@ -400,6 +492,25 @@ class FakeRobot:
                 self.d.qpos[self.ids.arm_qpos] = self.q_reset
                 self.d.qvel[:] = 0.0
                 mujoco.mj_forward(self.m, self.d)
+            self._hold_here()
+            self.mode = "impedance"
+
+    def set_state(self, qpos: Any, qvel: Any, qacc_warmstart: Any = None) -> None:
+        """Place the simulation at a physics state, e.g. an `envs` Env's (`pipeline_state.qpos` / `qvel` /
+        `qacc_warmstart`; None: zeros, as a fresh MjData), held still under bias compensation as the env's
+        reset holds it. The controller restarts there as SERL's `starting()` does (equilibrium = the measured
+        pose, nullspace target = these joints; parameters and gripper target kept), in impedance mode.
+        ValueError (one line) for a wrong size or a non-finite value."""
+        m = self.m
+        arrs = []
+        for name, v, n in (("qpos", qpos, m.nq), ("qvel", qvel, m.nv), ("qacc_warmstart", qacc_warmstart, m.nv)):
+            a = np.zeros(n) if v is None else np.asarray(v, np.float64).reshape(-1)
+            if a.shape != (n,) or not np.all(np.isfinite(a)):
+                raise ValueError(f"{name} of shape {list(np.shape(v))} is invalid; allowed: {n} finite numbers")
+            arrs.append(a)
+        with self.lock:
+            self._joint_path = None
+            self._place(*arrs)
             self._hold_here()
             self.mode = "impedance"
 

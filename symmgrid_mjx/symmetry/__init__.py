@@ -19,6 +19,7 @@ from symmgrid_mjx.symmetry.homography import (
     crop_homography,
     intrinsics_from_fovy,
     inverse_shift_homographies,
+    learning_homography,
     mujoco_camera_to_opencv,
     precompute_inverse_homographies,
     project,
@@ -46,7 +47,8 @@ __all__ = [
     "apply_copy", "base_to_relative", "calibrate_homography", "camera_plane_homography", "copy_displacements",
     "copy_translation", "crop_homography", "draw_copies", "grid_offsets", "grid_params", "grid_translations",
     "homography_in_reset_frame",
-    "identity_copy_index", "intrinsics_from_fovy", "inverse_shift_homographies", "mujoco_camera_to_opencv",
+    "identity_copy_index", "intrinsics_from_fovy", "inverse_shift_homographies", "learning_homography",
+    "mujoco_camera_to_opencv",
     "precompute_inverse_homographies", "project", "relative_to_base", "rescale_homography",
     "shift_homography", "tcp_box_xy", "translate_state", "translation_matrix", "warp_images",
 ]

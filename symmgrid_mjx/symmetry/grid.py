@@ -18,8 +18,10 @@ import numpy as np
 
 Frame = Literal["relative", "base"]
 OutOfBox = Literal["keep", "mask", "resample"]
+HomographyMode = Literal["exact", "calibrated"]
 _FRAMES = ("relative", "base")
 _OUT_OF_BOX = ("keep", "mask", "resample")
+HOMOGRAPHY_MODES = ("exact", "calibrated")
 
 
 def grid_offsets(K: int, width: float) -> np.ndarray:
@@ -82,6 +84,21 @@ def _check_k(K: object) -> None:
         raise ValueError(f"K={K!r} is invalid; allowed: a positive integer (1 = no augmentation)")
 
 
+def _check_homographies(v: object) -> tuple[tuple[str, tuple[float, ...]], ...]:
+    """((name, 9 floats), ...) from any sequence of (name, 9 numbers or 3x3) pairs (e.g. JSON lists)."""
+    out = []
+    for entry in v if isinstance(v, tuple | list) else [None]:
+        try:
+            name, m = entry
+            flat = tuple(float(x) for x in np.asarray(m, np.float64).ravel())
+        except (TypeError, ValueError):
+            flat, name = (), None
+        if not isinstance(name, str) or len(flat) != 9 or not all(math.isfinite(x) for x in flat):
+            raise ValueError(f"exo_homographies entry {entry!r} is invalid; allowed: (camera name, 9 finite numbers)")
+        out.append((name, flat))
+    return tuple(out)
+
+
 def _check_width(width: object, limit: float) -> None:
     if isinstance(width, bool) or not isinstance(width, int | float | np.floating | np.integer):
         raise ValueError(f"width={width!r} is invalid; allowed: a number of metres in (0, {limit}]")
@@ -105,6 +122,11 @@ class SymmetryConfig:
     box_low, box_high: (x, y) bounds of the TCP position in metres, required for "mask"/"resample".
     box_frame: "base" = bounds on the absolute base-frame TCP xy (like SERL's safety box,
       `TaskParams.box_low[:2]`); "relative" = bounds on the reset-relative tcp x, y state entries.
+    homography: where each fixed (exocentric) camera's plane->pixel M comes from: "exact" (the simulated
+      camera's intrinsics and pose) or "calibrated" (RANSAC on rendered markers, as a user calibrates a real
+      camera); training fills in the result.
+    exo_homographies: ((camera, M as 9 row-major floats), ...) at the learning resolution on base-frame xy, as
+      the run warps with them (filled in by training; a run directory's config.json keeps them for deploy).
     """
 
     K: int = 27
@@ -115,9 +137,14 @@ class SymmetryConfig:
     box_low: tuple[float, float] | None = None
     box_high: tuple[float, float] | None = None
     box_frame: Frame = "base"
+    homography: HomographyMode = "exact"
+    exo_homographies: tuple[tuple[str, tuple[float, ...]], ...] = ()
 
     def __post_init__(self) -> None:
         _check_k(self.K)
+        if self.homography not in HOMOGRAPHY_MODES:
+            raise ValueError(f"homography={self.homography!r} is invalid; allowed: {', '.join(HOMOGRAPHY_MODES)}")
+        object.__setattr__(self, "exo_homographies", _check_homographies(self.exo_homographies))
         if not (isinstance(self.workspace_limit, int | float) and self.workspace_limit > 0):
             raise ValueError(f"workspace_limit={self.workspace_limit!r} is invalid; allowed: a number > 0")
         _check_width(self.width, float(self.workspace_limit))

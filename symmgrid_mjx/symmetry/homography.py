@@ -82,6 +82,19 @@ def crop_homography(m: np.ndarray, x0: int, y0: int) -> np.ndarray:
     return normalize_homography(c @ np.asarray(m, np.float64))
 
 
+def learning_homography(m_full: np.ndarray, full_wh: tuple[int, int], image_size: int, cropped: bool) -> np.ndarray:
+    """M of a camera calibrated on its full frames (W, H) at the image_size^2 learning resolution: SERL's centred
+    square crop first where `cropped` (for 640x480, [:, 80:560]), else the whole frame resized (anisotropic)."""
+    w, h = (int(v) for v in full_wh)
+    if w < 1 or h < 1 or image_size < 1:
+        raise ValueError(f"resolutions {full_wh} -> {image_size} are invalid; allowed: positive sizes")
+    m = np.asarray(m_full, np.float64)
+    if cropped and w != h:
+        s = min(w, h)
+        m, w, h = crop_homography(m, (w - s) // 2, (h - s) // 2), s, s
+    return rescale_homography(m, (w, h), (image_size, image_size))
+
+
 def project(m: np.ndarray, xy: np.ndarray) -> np.ndarray:
     """Apply a homography to (n, 2) points (host, float64)."""
     xy = np.asarray(xy, np.float64)

@@ -5,7 +5,15 @@ The sub-configs are the libraries' own (`envs.EnvConfig`, `agents.AgentConfig` w
 `NetworkConfig`, `symmetry.SymmetryConfig`) plus `RunConfig` (seeds, sizes, schedule). A knob is one field
 in one of them: its flag (`--batch-size`, `--K`, `--conv-trunk`) is derived from the field name, its
 check is the dataclass's own, and `config.json` stores it. Fields the task determines (action dimension,
-camera keys, the safety box the symmetry clips to) are filled in by `TrainConfig` and have no flag.
+camera keys, the safety box the symmetry clips to, each fixed camera's homography M) are filled in by
+`TrainConfig` and have no flag.
+
+Fixed (exocentric) cameras: every camera not named wrist* is warped per copy in training with the plane->pixel M
+that `fixed_camera_homography` derives on the host (once per process per task, camera, image size and mode) from
+the task's compiled MjModel, `symmetry.homography` choosing "exact" (the simulated camera's intrinsics and pose,
+for the plane `envs.cameras.plane_height` declares) or "calibrated" (`calibrate_fixed_camera`: RANSAC on markers
+rendered on that plane). M lands in `symmetry.exo_homographies`, so the run directory's config.json holds it
+for deploy; loading a config recomputes it.
 
 `profile="auto"` picks the settings for the device it runs on and says so in the run's log: on a GPU
 SERL's (128^2 images, batch 256, 200k online buffer), on a CPU a small profile that learns the task within
@@ -16,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import types
 import typing
@@ -23,10 +32,20 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from symmgrid_mjx.agents import AgentConfig
 from symmgrid_mjx.envs import EnvConfig
+from symmgrid_mjx.envs import cameras as env_cameras
 from symmgrid_mjx.reward import REWARDS
-from symmgrid_mjx.symmetry import SymmetryConfig
+from symmgrid_mjx.robot import serl
+from symmgrid_mjx.symmetry import (
+    Calibration,
+    SymmetryConfig,
+    calibrate_homography,
+    camera_plane_homography,
+    rescale_homography,
+)
 
 CAPACITY_UNITS = ("real", "virtual")
 MASKS = ("serl", "bootstrap_timeouts")
@@ -124,9 +143,9 @@ class TrainConfig:
         """Fill in what the task determines, so every TrainConfig is consistent."""
         params = self.env.params
         cams = self.env.camera_names
-        if any(not c.startswith("wrist") for c in cams):
-            raise ValueError(f"cameras={cams!r} is invalid for task {self.env.task!r}: a fixed camera's homography is "
-                             "not wired into training yet; allowed: the wrist cameras")
+        exo = tuple((c, tuple(fixed_camera_homography(self.env.task, c, self.env.image_size,
+                                                      self.symmetry.homography).ravel()))
+                    for c in cams if not c.startswith(serl.EGOCENTRIC_PREFIX))
         # Seeds vmapped on one device turn lax.conv into grouped convs; patch matmuls are faster there, lax.conv
         # alone (the same function). `training.programs.make_setup` decides again once devices=0 is resolved.
         per_device = self.run.num_seeds // max(self.run.devices, 1)
@@ -134,7 +153,7 @@ class TrainConfig:
                                   conv_lowering="patches" if per_device > 1 else "xla")
         object.__setattr__(self, "agent", dataclasses.replace(self.agent, network=net))
         sym = dataclasses.replace(self.symmetry, box_low=tuple(params.box_low[:2]), box_high=tuple(params.box_high[:2]),
-                                  box_frame="base")
+                                  box_frame="base", exo_homographies=exo)
         for k, w, _ in self.run.runs:  # each run's K and W as data; symmetry.K bounds K (a shape where resampling)
             dataclasses.replace(sym, K=k, width=w)
             if k > sym.K:
@@ -189,6 +208,49 @@ class TrainConfig:
         return from_dict(TrainConfig, d)
 
 
+# ----------------------------------------------------------------------------------------------
+# Fixed cameras' M (host, NumPy/OpenCV).
+
+CALIBRATION_RES = (256, 512)  # markers are rendered at 4x the learning resolution, clipped to this range
+
+
+def fixed_camera_homography(task: str, camera: str, image_size: int, mode: str = "exact") -> np.ndarray:
+    """The 3x3 M (base-frame plane xy -> pixels of the image_size^2 image, M[2,2] = 1) a run of `task` warps the
+    fixed `camera` with: "exact" from the simulated camera (`envs.cameras.fixed_camera_geometry`), or
+    "calibrated" (`calibrate_fixed_camera`). One-line errors for an unknown, moving or plane-blind camera."""
+    if mode not in ("exact", "calibrated"):
+        raise ValueError(f"homography={mode!r} is invalid; allowed: exact, calibrated")
+    return np.asarray(_fixed_camera_homography(task, camera, int(image_size), mode)).reshape(3, 3)
+
+
+@functools.lru_cache(maxsize=32)
+def _fixed_camera_homography(task: str, camera: str, image_size: int, mode: str) -> tuple[float, ...]:
+    geo = env_cameras.fixed_camera_geometry(task, camera, image_size)  # checks the camera in either mode
+    if mode == "calibrated":
+        return tuple(calibrate_fixed_camera(task, camera, image_size).M.ravel())
+    r_wc, t_wc = geo.opencv_pose()
+    return tuple(camera_plane_homography(geo.intrinsics, r_wc, t_wc, geo.plane_z).ravel())
+
+
+def calibrate_fixed_camera(task: str, camera: str, image_size: int, points: np.ndarray | None = None) -> Calibration:
+    """M as a user calibrates a real camera: a red marker rendered on the task's plane at each known point
+    (default: 20 on a 5 x 4 grid, 0.24 x 0.4 m around the task's target, the robot at home, so it hides some),
+    its detected centroid paired with the point, `cv2.findHomography` RANSAC (1 px threshold) at 4x the learning
+    resolution, then rescaled to image_size. The errors in the `Calibration` are at the calibration resolution."""
+    if points is None:
+        target = serl.get_task_params(task).target_pose
+        points = env_cameras.calibration_points((target[0], target[1]))
+    lo, hi = CALIBRATION_RES
+    res = max(image_size, min(max(4 * image_size, lo), hi))
+    pix = env_cameras.render_marker_centroids(task, camera, points, res)
+    seen = np.all(np.isfinite(pix), 1)
+    if seen.sum() < 4:
+        raise ValueError(f"camera {camera!r} sees {int(seen.sum())} of {len(pix)} calibration markers of task "
+                         f"{task!r}; allowed: points at least 4 of which it sees")
+    cal = calibrate_homography(np.asarray(points)[seen], pix[seen], ransac_threshold=1.0)
+    return dataclasses.replace(cal, M=rescale_homography(cal.M, (res, res), (image_size, image_size)))
+
+
 # Device profiles: dotted-path overrides of the defaults; explicit flags override these in turn.
 PROFILES: dict[str, dict[str, Any]] = {
     "gpu": {"run.num_worlds": 64, "env.image_size": 128, "run.batch_size": 256, "run.updates_per_iter": 16,
@@ -224,7 +286,8 @@ def load_run_config(run_dir: str | Path) -> TrainConfig:
 
 # Fields the task, the trainer or the study fills in: no flag.
 DERIVED = frozenset({"run.runs", "agent.network.action_dim", "agent.network.image_keys", "agent.network.conv_lowering",
-                     "symmetry.box_low", "symmetry.box_high", "symmetry.box_frame", "symmetry.workspace_limit"})
+                     "symmetry.box_low", "symmetry.box_high", "symmetry.box_frame", "symmetry.workspace_limit",
+                     "symmetry.exo_homographies"})
 
 
 def to_dict(obj: Any) -> Any:

@@ -7,7 +7,8 @@
   the symmetry applied (`agents.rlpd.update`). Runs are a batch axis of this one step (agents and online
   buffers vmapped, the demo buffer shared; the worlds of all runs stepped and rendered as one flat batch),
   each with its own RNG stream, K, width and buffer capacity as data, so a run does not depend on the
-  others and a grid of (K, W, seed) is one program.
+  others and a grid of (K, W, seed) is one program. Fixed (exocentric) cameras' images are stored once per real
+  transition and warped per sampled copy with the config's M (`transition_layout`); acting and eval never warp.
 - `train_call`: `iters_per_call` iterations; this is what gets jitted and donated.
 - `eval_round`: the deterministic policy (the very `policy_apply` deploy uses), one episode per world of
   the eval env, in a `while_loop` that stops once every world's episode has ended.
@@ -98,7 +99,7 @@ def make_setup(cfg: TrainConfig) -> Setup:
     eval_worlds = eval_world_count(cfg)
     eval_batched = batched if eval_worlds == run.num_worlds else BatchedEnv(
         make_env(cfg.env, eval_worlds * per_dev, render_devices=render_devices), reward_fn)
-    layout = TransitionLayout.create(ego_keys=tuple(cameras), exo={})
+    layout = transition_layout(cfg)
     shapes = {c: (cfg.env.image_size, cfg.env.image_size, 3) for c in cameras}
     action_dim = cfg.agent.network.action_dim
     # One allocation for every run's buffer, whatever its K: the largest real capacity any K gives (K = 1), capped
@@ -111,6 +112,13 @@ def make_setup(cfg: TrainConfig) -> Setup:
     lowering = "patches" if per_dev > 1 else "xla"
     agent_cfg = dataclasses.replace(cfg.agent, network=dataclasses.replace(cfg.agent.network, conv_lowering=lowering))
     return Setup(cfg, env, batched, online, demo, agent_cfg, tuple(cameras), per_dev, eval_batched, eval_worlds)
+
+
+def transition_layout(cfg: TrainConfig) -> TransitionLayout:
+    """The buffer's layout: wrist cameras egocentric (stored once, never warped), every other camera exocentric
+    with the config's M (stored once per real transition, warped per sampled copy; the policy never warps)."""
+    exo = {c: np.reshape(m, (3, 3)) for c, m in cfg.symmetry.exo_homographies}
+    return TransitionLayout.create(ego_keys=tuple(c for c in cfg.env.camera_names if c not in exo), exo=exo)
 
 
 def image_reward(cfg: TrainConfig) -> Any:

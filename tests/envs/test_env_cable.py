@@ -211,7 +211,7 @@ def test_task_config_errors_are_one_line():
         (lambda: Env(EnvConfig(task="cable_route", cameras=()), cr.CableRouteTask, params=serl.PEG_INSERT),
          r"params.name='peg_insert' is invalid; allowed: the config's task 'cable_route'"),
         (lambda: EnvConfig(task="cable_route", impl="jax"), r"impl='jax' cannot render cameras"),
-        (lambda: get_task("cable"), r"unknown or unsimulated task 'cable'; allowed: cable_route, peg_insert"),
+        (lambda: get_task("cable"), r"unknown or unsimulated task 'cable'; allowed: cable_route, object_relocation"),
     ]
     for fn, match in cases:
         with pytest.raises(ValueError, match=match) as e:

@@ -213,8 +213,8 @@ def test_bad_configs_give_one_line_errors(kwargs, match):
 
 
 def test_unsimulated_task_and_bad_world_count():
-    with pytest.raises(ValueError, match=r"not simulated yet\); allowed: cable_route, peg_insert, peg_reach"):
-        get_task("object_relocation")
+    with pytest.raises(ValueError, match=r"'bin'; allowed: cable_route, object_relocation, peg_insert, peg_reach$"):
+        get_task("bin")
     with pytest.raises(ValueError, match="num_worlds=0 is invalid"):
         make_env(EnvConfig(cameras=()), num_worlds=0)
 

@@ -192,13 +192,16 @@ def test_every_registered_task_is_served() -> None:
 
 
 def test_unknown_or_unsimulated_task_is_one_line_exit_2(capsys, monkeypatch) -> None:
-    with pytest.raises(ValueError, match="allowed: cable_route, peg_insert, peg_reach"):
+    allowed = "allowed: " + ", ".join(registry.available_tasks())
+    with pytest.raises(ValueError, match=allowed):
         FakeRobot("nope")
-    for task, why in (("nope", "unknown or unsimulated task 'nope'"), ("object_relocation", "not simulated yet")):
+    cases = [("nope", "unknown or unsimulated task 'nope'")]
+    cases += [(t, "not simulated yet") for t in serl.TASK_PARAMS if t not in registry.available_tasks()]
+    for task, why in cases:
         assert main(["--task", task, "--port", "0"]) == 2
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and err.startswith("fake-robot: error: --task: ") and why in err
-        assert "allowed: cable_route, peg_insert, peg_reach" in err
+        assert allowed in err
     assert main(["--port", "70000"]) == 2
     assert capsys.readouterr().err == "fake-robot: error: --port 70000 invalid; allowed: 0..65535\n"
     monkeypatch.setenv("SYMMGRID_ROBOT_TOKEN", "  ")  # the token from the environment is checked as --token

@@ -74,18 +74,25 @@ def test_deploy_refuses_a_mismatched_checkpoint(server: FakeRobotProcess, runs, 
     assert not (tmp_path / "x.jsonl").exists()
 
 
-@pytest.mark.slow  # three deploy processes, each loading JAX and the policy
-def test_deploy_bad_args_and_unreachable_robot(runs, tmp_path) -> None:
-    r = _deploy("--checkpoint", str(runs["good"]), "--robot", "http://127.0.0.1:1/", "--episodes", "0")
-    assert r.returncode == 2 and r.stderr.strip().count("\n") == 0 and "--episodes 0" in r.stderr
-    r = _deploy("--checkpoint", str(tmp_path / "missing"), "--robot", "http://127.0.0.1:1/",
-                "--episodes", "1")
-    assert r.returncode == 2 and "cannot load checkpoint" in r.stderr
-    r = _deploy("--checkpoint", str(runs["good"]), "--robot", f"http://127.0.0.1:{free_port()}/",
-                "--episodes", "1", "--timeout", "0.3")
-    assert r.returncode == 1
-    assert r.stderr.strip().splitlines()[-1].startswith("deploy: error: robot http://127.0.0.1:")
-    assert "connection refused" in r.stderr and "Traceback" not in r.stderr
+def test_deploy_bad_args_and_unreachable_robot(runs, tmp_path, capsys) -> None:
+    """In this process (the command's own process is checked above and below): main_deploy is `python -m`'s."""
+    def deploy(*args: str) -> tuple[int, str]:
+        handler = signal.getsignal(signal.SIGINT)  # deploy installs its Ctrl-C handler before connecting
+        try:
+            rc = main_deploy(list(args))
+        finally:
+            signal.signal(signal.SIGINT, handler)
+        return rc, capsys.readouterr().err
+
+    rc, err = deploy("--checkpoint", str(runs["good"]), "--robot", "http://127.0.0.1:1/", "--episodes", "0")
+    assert rc == 2 and err.strip().count("\n") == 0 and "--episodes 0" in err
+    rc, err = deploy("--checkpoint", str(tmp_path / "missing"), "--robot", "http://127.0.0.1:1/", "--episodes", "1")
+    assert rc == 2 and "cannot load checkpoint" in err
+    rc, err = deploy("--checkpoint", str(runs["good"]), "--robot", f"http://127.0.0.1:{free_port()}/",
+                     "--episodes", "1", "--timeout", "0.3")
+    assert rc == 1
+    assert err.strip().splitlines()[-1].startswith("deploy: error: robot http://127.0.0.1:")
+    assert "connection refused" in err and "Traceback" not in err
 
 
 def test_deploy_ctrl_c_holds_the_pose(server: FakeRobotProcess, runs, tmp_path) -> None:

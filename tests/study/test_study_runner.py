@@ -145,4 +145,6 @@ def test_the_benchmark_record_renders_in_results_md(tiny_study, tmp_path):
                         "--out", str(md)], capture_output=True, text=True, check=False)
     assert r.returncode == 0, r.stderr
     text = md.read_text()
-    assert "K x width pre-study" in text and text.count("| robot | 3 |") == 2 and "| robot | 1 |" in text
+    assert "K x width pre-study" in text and text.count("| peg_reach, robot | 3 |") == 2
+    assert "| peg_reach, robot | 1 |" in text
+    assert "prestudy_peg_reach_cpu_curves.png" in doc["figures"] and (out.parent / doc["figures"][0]).is_file()

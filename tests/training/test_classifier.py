@@ -9,6 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from symmgrid_mjx import cli
 from symmgrid_mjx import reward as rw
 from symmgrid_mjx.agents import NetworkConfig
 from symmgrid_mjx.agents import classifier as C
@@ -101,8 +102,7 @@ def test_reward_inside_the_env_step_equals_the_classifier_outside(trained, env):
     s = env.reset(jax.random.PRNGKey(3))
     clf = _half_positive(clf, {c: s.obs[c] for c in clf.spec.cameras})
     with_clf = BatchedEnv(env.env, lambda images: rw.classifier_success(clf, images))
-    step = jax.jit(with_clf.step_worlds)
-    s = with_clf.reset(jax.random.PRNGKey(3))
+    step = jax.jit(with_clf.step_worlds)  # from env's reset state (a fresh one: no reward either way; one compile less)
     seen_hit = seen_miss = 0
     for t in range(6):
         a = jax.random.uniform(jax.random.PRNGKey(t), (WORLDS, 6), minval=-1, maxval=1)
@@ -146,15 +146,23 @@ def test_trainer_refuses_a_mismatched_classifier(trained):
     np.testing.assert_array_equal(np.asarray(fn(x)), np.asarray(outside))
 
 
-@pytest.mark.parametrize("argv, message", [
-    (["train", "--reward", "classifier", "--classifier", "/nonexistent/clf", "--env-steps", "8"],
-     "error: --classifier '/nonexistent/clf' is invalid; allowed: a folder written by `classifier train`"),
-    (["classifier", "eval", "--classifier", "/nonexistent/clf"], "error: --classifier '/nonexistent/clf' is invalid"),
-    (["classifier", "train", "--data", "/nonexistent/data", "--out", "/tmp/unused"], "error: --data"),
-])
-def test_cli_errors_are_one_line(argv, message, tmp_path):
+def test_cli_errors_are_one_line(tmp_path):
+    """As a process (all of stderr is the one line) for train; in this process for the classifier commands."""
+    argv = ["train", "--reward", "classifier", "--classifier", "/nonexistent/clf", "--env-steps", "8"]
     r = subprocess.run([sys.executable, "-m", "symmgrid_mjx", *argv], capture_output=True, text=True, cwd=tmp_path,
                        timeout=300)
     assert r.returncode == 2, r.stderr
     lines = [x for x in r.stderr.splitlines() if x.strip()]
+    message = "error: --classifier '/nonexistent/clf' is invalid; allowed: a folder written by `classifier train`"
     assert len(lines) == 1 and lines[0].startswith(message), r.stderr
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["classifier", "eval", "--classifier", "/nonexistent/clf"], "error: --classifier '/nonexistent/clf' is invalid"),
+    (["classifier", "train", "--data", "/nonexistent/data", "--out", "/tmp/unused"], "error: --data"),
+])
+def test_classifier_cli_errors_are_one_line(argv, message, capsys):
+    assert cli.main(argv) == 2
+    out = capsys.readouterr()
+    lines = [x for x in out.err.splitlines() if x.strip()]
+    assert len(lines) == 1 and lines[0].startswith(message), out.err
