@@ -42,18 +42,20 @@ for mode in "$@"; do
           --K 1,3,9,27 --width 0.1,0.175,0.3 --seeds 5 --parallel-runs 25
       fi ;;
     classifier)  # the peg reward classifier (collect, train, precision/recall on 1,000 fresh episodes), then K = 27
-                 # trained with it against the privileged reward, 2 seeds each
+                 # trained with it against the privileged reward, 2 seeds each, 0.5 critic updates per env step
+                 # (the GPU profile's 0.25 left both short of 90% at 20k env steps)
       [ -f runs/clf_peg128/classifier/classifier.json ] || python benchmarks/reward_classifier.py --task peg_insert \
         --image-size 128 --per-class 1000 --episodes 1000 --out runs/clf_peg128 --device-tag "$TAG"
       python benchmarks/classifier_training.py --classifier runs/clf_peg128/classifier --K 27 --seeds 2 \
-        --env-steps 20000 --out-dir runs/clf_training_peg --device-tag "$TAG" ;;
-    cable)  # cable routing from pixels: K = 1 against K = 27 (W = 0.3), 3 seeds each, one program, 128^2; then
+        --env-steps 40000 --out-dir runs/clf_training_peg --device-tag "$TAG" -- --updates-per-iter 32 ;;
+    cable)  # cable routing from pixels: K = 1 against K = 27 (W = 0.3), 3 seeds each, one program, 128^2, 0.5 critic
+            # updates per env step (at the profile's 0.25 neither K reached 90% in 30k env steps); then
             # its reward classifier on 1,000 fresh episodes
       if [ -f runs/cable_study/study.json ]; then
         python benchmarks/prestudy.py --study-dir runs/cable_study --resume --name cable_route_study --device-tag "$TAG"
       else
         python benchmarks/prestudy.py --study-dir runs/cable_study --name cable_route_study --device-tag "$TAG" -- \
-          --task cable_route --K 1,27 --width 0.3 --seeds 3 --regime throughput --env-steps 30000
+          --task cable_route --K 1,27 --width 0.3 --seeds 3 --regime throughput --env-steps 50000 --updates-per-iter 32
       fi
       [ -f runs/clf_cable128/classifier/classifier.json ] || python benchmarks/reward_classifier.py \
         --task cable_route --image-size 128 --per-class 1000 --episodes 1000 --out runs/clf_cable128 --device-tag "$TAG" ;;
