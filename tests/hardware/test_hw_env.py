@@ -25,7 +25,7 @@ TASK = serl.PEG_INSERT
 
 @pytest.fixture(scope="module")
 def server():
-    srv = start_server("--debug")
+    srv = start_server("--debug", "--image-size", "32")  # mjx.render on CPU: small frames keep the fetch short
     yield srv
     code = srv.stop()
     assert "Traceback" not in srv.stderr_text()
