@@ -6,6 +6,7 @@ import json
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation as R
+from serl_testutil import euler_2_quat
 
 from symmgrid_mjx.robot import serl
 
@@ -105,30 +106,6 @@ def test_gripper_reading_in_the_configured_grippers_units() -> None:
 # SERL's reset goal, its euler_2_quat orientation, per-task parameters, the inner box, task-params files.
 
 
-def _serl_euler_2_quat(xyz: np.ndarray) -> np.ndarray:
-    """rail-berkeley/serl utils/rotations.py `euler_2_quat`, transcribed: R = Rz(pi - rx) Ry(ry) Rx(rz), then
-    pyquaternion's `Quaternion(matrix=R).elements` (its trace method on R^T), which are (w, x, y, z)."""
-    yaw, pitch, roll = np.pi - xyz[0], xyz[1], xyz[2]
-    rz = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1.0]])
-    ry = np.array([[np.cos(pitch), 0, np.sin(pitch)], [0, 1.0, 0], [-np.sin(pitch), 0, np.cos(pitch)]])
-    rx = np.array([[1.0, 0, 0], [0, np.cos(roll), -np.sin(roll)], [0, np.sin(roll), np.cos(roll)]])
-    m = (rz @ ry @ rx).T
-    if m[2, 2] < 0:
-        if m[0, 0] > m[1, 1]:
-            t = 1 + m[0, 0] - m[1, 1] - m[2, 2]
-            q = [m[1, 2] - m[2, 1], t, m[0, 1] + m[1, 0], m[2, 0] + m[0, 2]]
-        else:
-            t = 1 - m[0, 0] + m[1, 1] - m[2, 2]
-            q = [m[2, 0] - m[0, 2], m[0, 1] + m[1, 0], t, m[1, 2] + m[2, 1]]
-    elif m[0, 0] < -m[1, 1]:
-        t = 1 - m[0, 0] - m[1, 1] + m[2, 2]
-        q = [m[0, 1] - m[1, 0], m[2, 0] + m[0, 2], m[1, 2] + m[2, 1], t]
-    else:
-        t = 1 + m[0, 0] + m[1, 1] + m[2, 2]
-        q = [t, m[1, 2] - m[2, 1], m[2, 0] - m[0, 2], m[0, 1] - m[1, 0]]
-    return np.array(q) * 0.5 / np.sqrt(t)
-
-
 def test_reset_orientation_is_serls_euler_2_quat_with_ry_flipped() -> None:
     """The quaternion SERL's reset sends, sign included; as the robot reads it (xyzw) it is (rx, -ry, rz)."""
     rng = np.random.default_rng(0)
@@ -137,7 +114,7 @@ def test_reset_orientation_is_serls_euler_2_quat_with_ry_flipped() -> None:
                                     rng.uniform(-np.pi, np.pi, 200)]))
     for e in eulers:
         q = np.asarray(serl.serl_reset_quat(e))
-        np.testing.assert_allclose(q, _serl_euler_2_quat(e), atol=1e-6)  # the very numbers, not just the rotation
+        np.testing.assert_allclose(q, euler_2_quat(e), atol=1e-6)  # the very numbers, not just the rotation
         np.testing.assert_allclose(R.from_quat(q).as_matrix(), R.from_euler("xyz", e * [1, -1, 1]).as_matrix(),
                                    atol=1e-5)
     e = np.array(serl.PEG_INSERT.target_pose[3:])
