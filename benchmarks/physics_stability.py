@@ -47,6 +47,7 @@ import io
 import json
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -279,32 +280,34 @@ def _in_tcp_frame(a: dict[str, Any]) -> np.ndarray:
 
 
 def main_cable(args: argparse.Namespace, settings: list[tuple[float, int]], tag: str, results: Path) -> None:
-    out = results / f"physics_stability_cable_{tag}.json"
+    sweep(settings, lambda dt, n: run_cable_setting(dt, n, args.worlds, args.steps, args.seed, args.press_steps,
+                                                    args.impl),
+          summarize_cable, results / f"physics_stability_cable_{tag}.json", {
+              "task": "cable_route", "impl": args.impl, "worlds": args.worlds, "steps": args.steps, "seed": args.seed,
+              "protocol": ("vmap(Env.step), no auto-reset; cable expert until the cable is seated, then "
+                           f"{args.press_steps} more expert steps (press: at the box floor), then zero actions "
+                           "(hold); the cable = its axis' nodes (TCP, each link's root, the free end); penetration, "
+                           "contacts and energies from MuJoCo C on the states recorded at each policy step; insert = "
+                           "steps with the cable on or between the lips before it is seated (force = |state[1:4]|)")})
+
+
+def sweep(settings: list[tuple[float, int]], run: Callable[[float, int], dict[str, Any]],
+          summarize_fn: Callable[..., dict[str, Any]], out: Path, fields: dict[str, Any]) -> list[dict[str, Any]]:
+    """Run every (dt, substeps) setting, each summarised against the first (the reference); the JSON is
+    rewritten atomically after each one. Returns the runs' arrays."""
     runs: list[dict[str, Any]] = []
     rows: list[dict[str, Any]] = []
     t_start = time.perf_counter()
     for dt, n in settings:
-        a = run_cable_setting(dt, n, args.worlds, args.steps, args.seed, args.press_steps, args.impl)
+        a = run(dt, n)
         runs.append(a)
-        rows.append(summarize_cable(dt, n, a, runs[0] if runs[0] is not a else None))
+        rows.append(summarize_fn(dt, n, a, runs[0] if runs[0] is not a else None))
         print(rows[-1], flush=True)
-        doc = {
-            **header("physics_stability"),
-            "task": "cable_route",
-            "impl": args.impl,
-            "worlds": args.worlds,
-            "steps": args.steps,
-            "seed": args.seed,
-            "reference": f"{settings[0][0]}x{settings[0][1]}",
-            "protocol": ("vmap(Env.step), no auto-reset; cable expert until the cable is seated, then "
-                         f"{args.press_steps} more expert steps (press: at the box floor), then zero actions "
-                         "(hold); the cable = its axis' nodes (TCP, each link's root, the free end); penetration, "
-                         "contacts and energies from MuJoCo C on the states recorded at each policy step; insert = "
-                         "steps with the cable on or between the lips before it is seated (force = |state[1:4]|)"),
-            "rows": rows,
-        }
+        doc = {**header("physics_stability"), **fields, "reference": f"{settings[0][0]}x{settings[0][1]}",
+               "rows": rows}
         atomic_write_bytes(out, json.dumps(doc, indent=1).encode())
     print(f"wrote {out}; total {time.perf_counter() - t_start:.1f} s", flush=True)
+    return runs
 
 
 def run_relocation_setting(dt: float, substeps: int, worlds: int, steps: int, seed: int, impl: str) -> dict[str, Any]:
@@ -414,27 +417,15 @@ def summarize_relocation(dt: float, n: int, a: dict[str, Any], ref: dict[str, An
 
 
 def main_relocation(args: argparse.Namespace, settings: list[tuple[float, int]], tag: str, results: Path) -> None:
-    out = results / f"physics_stability_relocation_{tag}.json"
-    runs: list[dict[str, Any]] = []
-    rows: list[dict[str, Any]] = []
-    t_start = time.perf_counter()
-    for dt, n in settings:
-        a = run_relocation_setting(dt, n, args.worlds, args.steps, args.seed, args.impl)
-        runs.append(a)
-        rows.append(summarize_relocation(dt, n, a, runs[0] if runs[0] is not a else None))
-        print(rows[-1], flush=True)
-        doc = {
-            **header("physics_stability"), "task": "object_relocation", "impl": args.impl, "worlds": args.worlds,
-            "steps": args.steps, "seed": args.seed, "reference": f"{settings[0][0]}x{settings[0][1]}",
-            "protocol": ("vmap(Env.step), no auto-reset; worlds alternate forward and backward; the relocation "
-                         "expert until success (the ball resting in the goal tray, fingers open), then zero actions "
-                         "(hold); penetrations and contacts from MuJoCo C on the states recorded at each policy "
-                         "step; carry = gripper closed, the ball's bottom 5 mm above the walls' top; slip = norm of "
-                         "the per-axis std of the ball's position in the TCP frame over a world's carry"),
-            "rows": rows,
-        }
-        atomic_write_bytes(out, json.dumps(doc, indent=1).encode())
-    print(f"wrote {out}; total {time.perf_counter() - t_start:.1f} s", flush=True)
+    sweep(settings, lambda dt, n: run_relocation_setting(dt, n, args.worlds, args.steps, args.seed, args.impl),
+          summarize_relocation, results / f"physics_stability_relocation_{tag}.json", {
+              "task": "object_relocation", "impl": args.impl, "worlds": args.worlds, "steps": args.steps,
+              "seed": args.seed,
+              "protocol": ("vmap(Env.step), no auto-reset; worlds alternate forward and backward; the relocation "
+                           "expert until success (the ball resting in the goal tray, fingers open), then zero "
+                           "actions (hold); penetrations and contacts from MuJoCo C on the states recorded at each "
+                           "policy step; carry = gripper closed, the ball's bottom 5 mm above the walls' top; slip = "
+                           "norm of the per-axis std of the ball's position in the TCP frame over a world's carry")})
 
 
 def summarize(dt: float, n: int, a: dict[str, Any], ref: dict[str, Any] | None, window: int) -> dict[str, Any]:
@@ -542,34 +533,18 @@ def main() -> None:
     if args.task == "object_relocation":
         main_relocation(args, settings, tag, results)
         return
-    out = results / f"physics_stability_{tag}.json"
-    runs: list[dict[str, Any]] = []
-    rows: list[dict[str, Any]] = []
-    t_start = time.perf_counter()
-    for dt, n in settings:
-        a = run_setting(dt, n, args.worlds, args.steps, args.seed, args.press_steps, args.impl)
-        runs.append(a)
-        rows.append(summarize(dt, n, a, runs[0] if runs[0] is not a else None, args.jitter_window))
-        print(rows[-1], flush=True)
-        doc = {
-            **header("physics_stability"),
-            "task": "peg_insert",
-            "impl": "mjx-warp" if args.impl == "warp" else "mujoco-c",
-            "worlds": args.worlds,
-            "steps": args.steps,
-            "seed": args.seed,
-            "reference": f"{settings[0][0]}x{settings[0][1]}",
+    runs = sweep(
+        settings, lambda dt, n: run_setting(dt, n, args.worlds, args.steps, args.seed, args.press_steps, args.impl),
+        lambda dt, n, a, ref: summarize(dt, n, a, ref, args.jitter_window), results / f"physics_stability_{tag}.json", {
+            "task": "peg_insert", "impl": "mjx-warp" if args.impl == "warp" else "mujoco-c", "worlds": args.worlds,
+            "steps": args.steps, "seed": args.seed,
             "protocol": ("vmap(Env.step), no auto-reset; expert until first success (insert: steps with the peg tip "
                          f"below the board top), then {args.press_steps} more expert steps (press: seated; the "
                          "expert's 4 mm push is clipped by the safety-box floor at the seated pose), then zero "
                          "actions (hold); force = |state[1:4]|; "
                          f"jitter = norm of the per-axis std of the TCP position over the last {args.jitter_window} "
-                         "steps of the phase; tcp_rms_vs_ref over all steps and worlds"),
-            "rows": rows,
-        }
-        atomic_write_bytes(out, json.dumps(doc, indent=1).encode())
+                         "steps of the phase; tcp_rms_vs_ref over all steps and worlds")})
     _plot(settings, runs, results / "physics_stability.png")
-    print(f"wrote {out}; total {time.perf_counter() - t_start:.1f} s", flush=True)
 
 
 if __name__ == "__main__":
