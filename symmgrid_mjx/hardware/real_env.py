@@ -21,7 +21,7 @@ import collections
 import os
 import time
 from collections.abc import Callable, Mapping
-from typing import Any
+from typing import Any, Protocol
 
 import gymnasium as gym
 import jax
@@ -39,6 +39,15 @@ _gripper_command = jax.jit(serl.gripper_command, static_argnums=1)
 _pose_reward = jax.jit(serl.pose_reward, static_argnums=1)
 _reset_pose6 = jax.jit(serl.reset_pose6, static_argnums=0)
 _serl_reset_pose7 = jax.jit(serl.serl_reset_pose7)
+
+
+class Clock(Protocol):
+    """What paces the control loop: the `time` module, or a test's virtual clock."""
+
+    def monotonic(self) -> float: ...
+
+    def sleep(self, seconds: float, /) -> None: ...
+
 
 OVERRUN_TOLERANCE_S = 0.005  # a step period (observation to observation) longer than 1/hz + this overran
 FETCH_HISTORY = 5  # the observation fetch is started the median of the last this many fetch times early
@@ -101,7 +110,8 @@ class RealFrankaEnv(gym.Env):
     gripper's range (`serl.check_gripper_reading`) is refused with a ValueError. `compliance` / `precision`
     replace the task's COMPLIANCE_PARAM / PRECISION_PARAM (SERL names or an ImpedanceParams). Resets joint-reset
     every `joint_reset_period`-th time (SERL: 200; 0 never). `sleep` does SERL's fixed waits (the reset's
-    and the gripper's); tests may pass a faster one: the requests stay the same.
+    and the gripper's); tests may pass a faster one: the requests stay the same. `clock` (`monotonic()`,
+    `sleep()`; the `time` module) paces the control loop; tests may pass a virtual one.
     """
 
     metadata = {"render_modes": []}
@@ -127,6 +137,7 @@ class RealFrankaEnv(gym.Env):
         params: serl.TaskParams | None = None,
         params_file: str | os.PathLike | None = None,
         sleep: Callable[[float], None] = time.sleep,
+        clock: Clock = time,
     ) -> None:
         if params is not None and params_file is not None:
             raise ValueError(f"params and params_file={str(params_file)!r} are both given; allowed: one of them")
@@ -157,6 +168,7 @@ class RealFrankaEnv(gym.Env):
         self.task_id: int | None = self.task.task_id  # the relocation's tray (franka_bin_relocation.py:23)
         self.reward_fn = reward_fn
         self._sleep = sleep
+        self._clock = clock
 
         names = self.task.cameras
         if cameras is not None:
@@ -235,9 +247,9 @@ class RealFrankaEnv(gym.Env):
 
     def _sleep_until(self, t_end: float) -> bool:
         """Sleep to `t_end` (monotonic); False if it had already passed (an overrun)."""
-        left = t_end - time.monotonic()
+        left = t_end - self._clock.monotonic()
         if left > 0:
-            time.sleep(left)
+            self._clock.sleep(left)
             return True
         return False
 
@@ -273,7 +285,7 @@ class RealFrankaEnv(gym.Env):
 
     def _fetched(self, t_start: float) -> float:
         """Book an observation fetch begun at `t_start` (monotonic) and just completed; its duration, s."""
-        self._t_obs = time.monotonic()
+        self._t_obs = self._clock.monotonic()
         self._fetch_times.append(min(self._t_obs - t_start, self.period))
         return self._t_obs - t_start
 
@@ -364,7 +376,7 @@ class RealFrankaEnv(gym.Env):
         self._interpolate_move(target7, RESET_MOVE_S)
         c.update_param(self.compliance)
         c.clear_error()  # FrankaEnv.reset: self._recover()
-        t_fetch = time.monotonic()
+        t_fetch = self._clock.monotonic()
         state = c.get_state()
         serl.check_gripper_reading(state.gripper_pos, self.task.gripper)
         self.reset_pose7 = state.pose.copy()  # RelativeFrame origin: the pose measured at reset
@@ -391,7 +403,7 @@ class RealFrankaEnv(gym.Env):
         `overruns` (`info["overrun"]`), except one that waited for the gripper as SERL does."""
         if not self._active:
             raise RuntimeError("RealFrankaEnv.step called before reset() or after the episode ended")
-        t0 = time.monotonic()
+        t0 = self._clock.monotonic()
         t_prev = self._t_obs if self._t_obs is not None else t0
         a = np.asarray(action, np.float64).reshape(-1)
         if a.shape != (self.task.action_dim,):
@@ -409,12 +421,12 @@ class RealFrankaEnv(gym.Env):
         if not toggled:
             self._sleep_until(t_prev + self.period - self.fetch_estimate_s())
 
-        t_fetch = time.monotonic()
+        t_fetch = self._clock.monotonic()
         state = self.client.get_state()
         obs = self._observe(state)
         fetch_s = self._fetched(t_fetch)
         if not toggled and self._sleep_until(t_prev + self.period):  # a fetch faster than estimated
-            self._t_obs = time.monotonic()  # never faster than 1/hz
+            self._t_obs = self._clock.monotonic()  # never faster than 1/hz
         step_s = self._t_obs - t_prev
         overrun = not toggled and step_s > self.period + OVERRUN_TOLERANCE_S
         self.overruns += int(overrun)

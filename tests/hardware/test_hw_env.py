@@ -1,6 +1,6 @@
 """RealFrankaEnv on a fake-robot process: obs/action spec, sim/real parity, NaN action, crash mid-episode,
-SERL's image preprocessing, SERL's step requests (`/clearerr` before `/pose`), the 10 Hz loop with the
-observation fetch and a policy's time inside it, and SERL's binary gripper."""
+SERL's image preprocessing, SERL's step requests (`/clearerr` before `/pose`), the 10 Hz loop's pacing (in
+virtual time) with the observation fetch and a policy's time inside it, and SERL's binary gripper."""
 
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ from symmgrid_mjx import policy as pol
 from symmgrid_mjx.fake_robot import FakeRobotProcess
 from symmgrid_mjx.hardware.cameras import CameraError, OpenCVCamera, process_frame
 from symmgrid_mjx.hardware.client import FrankaClient, RobotError
-from symmgrid_mjx.hardware.real_env import OVERRUN_TOLERANCE_S, NonFiniteActionError, RealFrankaEnv, env_spec_dict
+from symmgrid_mjx.hardware.real_env import NonFiniteActionError, RealFrankaEnv, env_spec_dict
 from symmgrid_mjx.robot import serl
 
 TASK = serl.PEG_INSERT
@@ -143,27 +143,82 @@ def test_step_sends_clearerr_before_pose_as_serl(env: RealFrankaEnv) -> None:
     np.testing.assert_allclose(log[-4]["body"]["arr"], info["commanded_pose"], atol=1e-9)
 
 
-def test_loop_holds_10_hz_with_the_observation_fetch_and_a_policy(env: RealFrankaEnv) -> None:
+class VirtualClock:
+    """The env's pacing clock in virtual time: `sleep` advances it, nothing else does, so the loop's timing
+    is tested apart from the host's speed (benchmarks/robot_latency.py measures the real round trips)."""
+
+    def __init__(self) -> None:
+        self.now = 1000.0
+
+    def monotonic(self) -> float:
+        return self.now
+
+    def sleep(self, seconds: float) -> None:
+        assert seconds >= 0
+        self.now += seconds
+
+
+class TimedCamera:
+    """A camera whose read takes `wait_s` of the clock's time."""
+
+    def __init__(self, clock: VirtualClock, wait_s: float) -> None:
+        self.clock, self.wait_s = clock, wait_s
+        self.frame = np.full((480, 640, 3), 90, np.uint8)
+
+    def read(self) -> np.ndarray:
+        self.clock.sleep(self.wait_s)
+        return self.frame
+
+    def close(self) -> None:
+        pass
+
+
+def test_loop_holds_10_hz_with_the_observation_fetch_and_a_policy(server: FakeRobotProcess) -> None:
     """The period from one observation to the next (what the policy loop runs at) is 1/hz with the
-    /getstate + camera fetch and 15 ms of policy inside it; `overruns` counts the steps over 1/hz + tol."""
-    obs, _ = env.reset(seed=5)
-    n0 = env.overruns
-    start = env.client.request_log()[-1]["i"] + 1
-    t_prev, periods, step_s = time.monotonic(), [], []
-    for _ in range(25):
-        time.sleep(0.015)  # the policy
-        obs, _, term, trunc, info = env.step(np.zeros(6))
-        t = time.monotonic()
-        periods.append(t - t_prev)
-        step_s.append(info["step_s"])
-        t_prev = t
-        assert not (term or trunc)
-    periods, step_s = np.array(periods[1:]), np.array(step_s)
-    assert abs(np.median(periods) - 0.1) < 0.006 and periods.mean() < 0.11, periods
-    np.testing.assert_allclose(periods, step_s[1:], atol=0.015)  # info["step_s"] is that period
-    assert env.overruns - n0 == int(np.sum(step_s > env.period + OVERRUN_TOLERANCE_S))  # counts real ones
-    poses = [e["t"] for e in env.client.request_log(since=start) if e["route"] == "pose"]
-    assert abs(np.median(np.diff(poses)) - 0.1) < 0.006  # the robot sees a command every 0.1 s
+    /getstate + camera fetch and 15 ms of policy inside it; the pose goes out the fetch's estimated
+    duration before the period ends; a fetch longer than the period shows as counted overruns, a faster
+    one than estimated waits (never faster than 1/hz)."""
+    clock = VirtualClock()
+    cams = {n: TimedCamera(clock, 0.012) for n in TASK.cameras}
+    env = RealFrankaEnv(FrankaClient(server.url, timeout=2.0), "peg_insert", cameras=cams, sleep=FastSleep(),
+                        clock=clock)
+    sent: list[float] = []
+    send_pose = env.client.send_pose
+    env.client.send_pose = lambda pose: (sent.append(clock.now), send_pose(pose))[1]
+    env.reset(seed=5)
+
+    def run(n: int, policy_s: float = 0.015) -> tuple[np.ndarray, np.ndarray, list[bool]]:
+        t_prev, periods, step_s, over = clock.now, [], [], []
+        for _ in range(n):
+            clock.sleep(policy_s)
+            _, _, term, trunc, info = env.step(np.zeros(6))
+            periods.append(clock.now - t_prev)
+            step_s.append(info["step_s"])
+            over.append(info["overrun"])
+            t_prev = clock.now
+            assert not (term or trunc)
+        return np.array(periods), np.array(step_s), over
+
+    n_sent = len(sent)
+    periods, step_s, over = run(12)
+    np.testing.assert_allclose(periods[1:], 0.1, atol=1e-9)  # the first step starts from reset's fetch
+    np.testing.assert_allclose(step_s, periods, atol=1e-9)  # info["step_s"] is that period
+    assert not any(over) and env.overruns == 0
+    np.testing.assert_allclose(np.diff(sent[n_sent + 1:]), 0.1, atol=1e-9)  # a command every 0.1 s
+    assert env.fetch_estimate_s() == pytest.approx(0.024)
+    # A faster fetch than estimated waits for the period's end.
+    for c in cams.values():
+        c.wait_s = 0.002
+    periods, _, over = run(3)
+    np.testing.assert_allclose(periods, 0.1, atol=1e-9)
+    assert not any(over)
+    # A fetch of 2 x 70 ms cannot fit 0.1 s: every step overruns, counted, and the loop runs at the fetch's pace.
+    for c in cams.values():
+        c.wait_s = 0.07
+    periods, step_s, over = run(6)
+    assert all(over) and env.overruns == 6
+    np.testing.assert_allclose(periods[-1], 0.015 + 0.14, atol=1e-9)  # policy + fetch, no wait
+    env.close()
 
 
 def test_relocation_binary_gripper_semantics(server: FakeRobotProcess) -> None:
