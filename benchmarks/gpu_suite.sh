@@ -34,12 +34,13 @@ for mode in "$@"; do
       python benchmarks/peg_insert_study.py --K-values 1,27 --seeds 3 --num-worlds 32 --updates-per-iter 16 \
         --image-size 64 --env-steps 16384 --eval-every 2048 --device-tag "$TAG" ;;
     prestudy)  # the K x W pre-study in the robot's regime: 4 K x 3 W x 5 seeds (K = 1 once per seed: 50 runs) to
-               # 10,000 env steps; resumable (rerun the same line after a cut: finished programs are kept)
+               # 10,000 env steps, in 5 programs of 10 runs (one agent already fills an H100: 10 vmapped runs give
+               # 605 critic updates/s summed, 50 give 630); resumable: rerun the same line, finished programs are kept
       if [ -f runs/prestudy_peg/study.json ]; then
         python benchmarks/prestudy.py --study-dir runs/prestudy_peg --resume --device-tag "$TAG"
       else
         python benchmarks/prestudy.py --study-dir runs/prestudy_peg --device-tag "$TAG" -- \
-          --K 1,3,9,27 --width 0.1,0.175,0.3 --seeds 5 --parallel-runs 25
+          --K 1,3,9,27 --width 0.1,0.175,0.3 --seeds 5 --parallel-runs 10
       fi ;;
     classifier)  # the peg reward classifier (collect, train, precision/recall on 1,000 fresh episodes), then K = 27
                  # trained with it against the privileged reward, 2 seeds each, 0.5 critic updates per env step
