@@ -21,13 +21,20 @@
      `envs.assets.compile_scene`), so the fingers close along the world's y axis and the fixed front camera
      (scene_common.xml, looking along -x) sees the ball between them. The TCP frame is unchanged (SERL's
      poses mean what they say). The wrist camera `wrist_1` turns with the hand to its rear (the robot's
-     side); `wrist_2`, which would now face the front camera, is removed (`remove_cameras`). -->
+     side); `wrist_2`, which would now face the front camera, is removed (`remove_cameras`).
+
+     The front camera: SERL does not crop the relocation's front image (franka_bin_relocation.py:82-88), it
+     resizes the whole 640x480 frame to the square. `squash_cameras` makes the square render that squashed
+     frame (`envs.assets._squash_cameras`): the vertical field stays the 45 degree fovy, the horizontal one is
+     the 4:3 frame's (tangent 4/3 times wider), so its pixels are 3/4 as wide as tall. -->
 <mujoco model="object_relocation">
   <include file="scene_common.xml"/>
   <include file="fr3.xml"/>
   <custom>
     <numeric name="gripper_yaw" data="-1.5707963267948966"/>
     <text name="remove_cameras" data="wrist_2"/>
+    <text name="squash_cameras" data="front"/>
+    <numeric name="squash_aspect" data="1.3333333333333333"/>
   </custom>
   <default>
     <default class="tray">

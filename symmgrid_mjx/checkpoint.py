@@ -5,7 +5,9 @@ Layout: RUN_DIR/checkpoints/ckpt_<step:010d>/ holding
   state/        orbax PyTree checkpoint of the training state (restored into a target structure)
   policy/       orbax PyTree checkpoint of {"encoder", "actor"} as NumPy arrays (topology-free, so a
                 GPU-trained policy restores on the robot's CPU host)
-  meta.json     {"step", "network_config", "policy_spec", "metadata"}
+  policy_<name>/  the same for each further named policy (relocation: policy/ is the forward policy,
+                policy_backward/ the backward one), listed in meta.json's "policies"
+  meta.json     {"step", "network_config", "policy_spec", "metadata", "policies"}
 Atomic: everything is written into RUN_DIR/checkpoints/.tmp_<...>/ and renamed into place, so a
 directory named ckpt_* is always complete. Keeps the newest `keep` checkpoints. Nothing here is jitted.
 Imports no agent code: the policy is found by duck typing (`.policy_params()`).
@@ -71,6 +73,7 @@ def save_checkpoint(
     state: Any,
     *,
     policy: Any = None,
+    policies: Mapping[str, Any] | None = None,
     spec: Any = None,
     metadata: Mapping[str, Any] | None = None,
     keep: int = 3,
@@ -78,6 +81,7 @@ def save_checkpoint(
     """Write checkpoint `step` atomically and prune to the newest `keep`; returns its directory.
 
     `policy`: a PolicyParams (default: found in `state` via `.policy_params()`; omitted if none).
+    `policies`: further named PolicyParams of the same network and spec (`restore_policy(name=)`).
     `spec`: a PolicySpec or its dict (stored in meta.json). `metadata`: JSON-serialisable extras.
     """
     if keep < 1:
@@ -95,9 +99,14 @@ def save_checkpoint(
     meta: dict[str, Any] = {"step": int(step), "policy_spec": _spec_dict(spec),
                             "metadata": dict(metadata or {}), "network_config": None}
     if policy is not None:
-        trees = {"encoder": policy.encoder, "actor": policy.actor}
-        ckptr.save(tmp / "policy", jax.tree.map(np.asarray, trees))
+        named = {"": policy, **dict(policies or {})}
+        for name, pp in named.items():
+            if name and not re.fullmatch(r"[a-z][a-z0-9_]*", name):
+                raise ValueError(f"policy name {name!r} is invalid; allowed: lower-case letters, digits, _")
+            trees = {"encoder": pp.encoder, "actor": pp.actor}
+            ckptr.save(tmp / _policy_dir(name), jax.tree.map(np.asarray, trees))
         meta["network_config"] = policy.config.to_dict()
+        meta["policies"] = [n for n in named if n]
     (tmp / "meta.json").write_text(json.dumps(meta, indent=2, sort_keys=True))
     if final.exists():  # re-saving a step replaces it
         shutil.rmtree(final)
@@ -149,17 +158,30 @@ def _like(target: Any, value: Any) -> Any:
     return value
 
 
+def _policy_dir(name: str) -> str:
+    return f"policy_{name}" if name else "policy"
+
+
+def policy_names(path: str | os.PathLike) -> list[str]:
+    """The checkpoint's further named policies (`save_checkpoint(policies=)`), e.g. ["backward"]."""
+    return list(read_meta(path).get("policies", []))
+
+
 def restore_policy(
-    path: str | os.PathLike,
+    path: str | os.PathLike, name: str | None = None,
 ) -> tuple[dict[str, Any], dict[str, Any], dict[str, Any] | None]:
-    """({"encoder", "actor"} as NumPy trees, network_config dict, policy_spec dict or None)."""
+    """({"encoder", "actor"} as NumPy trees, network_config dict, policy_spec dict or None) of the
+    checkpoint's policy, or of its further policy `name`."""
     ck = resolve_checkpoint(path)
     meta = read_meta(ck)
     if meta.get("network_config") is None or not (ck / "policy").is_dir():
         raise ValueError(f"checkpoint {os.fspath(ck)!r} holds no policy")
+    if name and name not in meta.get("policies", []):
+        raise ValueError(f"policy {name!r} is invalid for checkpoint {os.fspath(ck)!r}; allowed: "
+                         f"{', '.join(meta.get('policies', [])) or 'none (it holds one policy)'}")
     ckptr = _checkpointer()
-    md = ckptr.metadata(ck / "policy")
+    md = ckptr.metadata(ck / _policy_dir(name or ""))
     tree = md.item_metadata.tree if hasattr(md, "item_metadata") else md
     args = jax.tree.map(lambda _: ocp.RestoreArgs(restore_type=np.ndarray), tree)
-    trees = ckptr.restore(ck / "policy", restore_args=args)
+    trees = ckptr.restore(ck / _policy_dir(name or ""), restore_args=args)
     return trees, meta["network_config"], meta.get("policy_spec")

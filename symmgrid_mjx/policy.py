@@ -206,9 +206,10 @@ class Policy:
         return np.asarray(out, np.float32)
 
 
-def load_policy(run_dir_or_ckpt: str | os.PathLike) -> Policy:
-    """Load the policy of a checkpoint dir, or of a run dir's latest checkpoint."""
-    trees, net_cfg, spec = ckpt.restore_policy(run_dir_or_ckpt)
+def load_policy(run_dir_or_ckpt: str | os.PathLike, name: str | None = None) -> Policy:
+    """Load the policy of a checkpoint dir, or of a run dir's latest checkpoint; `name`: one of its further
+    named policies instead (`checkpoint.policy_names`; relocation: "backward")."""
+    trees, net_cfg, spec = ckpt.restore_policy(run_dir_or_ckpt, name)
     cfg = nets.NetworkConfig.from_dict(net_cfg)
     params = nets.PolicyParams(
         encoder=jax.tree.map(jnp.asarray, trees["encoder"]),

@@ -88,3 +88,22 @@ def test_relative_run_dir_round_trip(tmp_path, monkeypatch):
     assert path.is_absolute() and ck.latest_checkpoint("runs/rel") == path
     restored, meta = ck.restore_checkpoint("runs/rel", state)
     assert meta["step"] == 7 and float(restored["w"][2]) == 2.0
+
+
+def test_named_policies_round_trip(tmp_path: Path) -> None:
+    """A reset-free run's checkpoint: the policy (forward) plus a named "backward" one, each restored by name."""
+    fw, bw = _state(0)["agent"].policy_params(), _state(1)["agent"].policy_params()
+    path = ckpt.save_checkpoint(tmp_path, 5, {"step": np.int32(5)}, policy=fw, policies={"backward": bw})
+    assert (path / "policy_backward").is_dir() and ckpt.policy_names(tmp_path) == ["backward"]
+    trees, _, _ = ckpt.restore_policy(tmp_path)
+    trees_bw, _, _ = ckpt.restore_policy(tmp_path, "backward")
+    _assert_trees_equal(trees, {"encoder": fw.encoder, "actor": fw.actor})
+    _assert_trees_equal(trees_bw, {"encoder": bw.encoder, "actor": bw.actor})
+    with pytest.raises(ValueError, match="policy 'sideways' is invalid.*allowed: backward"):
+        ckpt.restore_policy(tmp_path, "sideways")
+    with pytest.raises(ValueError, match="name 'Bad Name' is invalid"):
+        ckpt.save_checkpoint(tmp_path, 6, {"step": np.int32(6)}, policy=fw, policies={"Bad Name": bw})
+    one = ckpt.save_checkpoint(tmp_path / "one", 1, {"step": np.int32(1)}, policy=fw)
+    assert ckpt.policy_names(one) == []
+    with pytest.raises(ValueError, match="it holds one policy"):
+        ckpt.restore_policy(one, "backward")

@@ -146,7 +146,7 @@ class ReplayState(NamedTuple):
     obs_frame: jnp.ndarray  # absolute frame index of the obs frame; next_obs is obs_frame + 1
     valid: jnp.ndarray  # (N, L) bool: samplable
     frames: dict[str, jnp.ndarray]
-    t: jnp.ndarray  # () transitions inserted per lane
+    t: jnp.ndarray  # (N,) transitions inserted into each lane
     frame_next: jnp.ndarray  # (N,) absolute index of the next obs frame to write
     oldest: jnp.ndarray  # (N,) absolute index of the lane's oldest valid transition
     lane_limit: jnp.ndarray  # () int32 real transitions per lane (ring length), <= lane_capacity
@@ -172,7 +172,7 @@ def init(spec: ReplaySpec, capacity: int | jax.Array | None = None) -> ReplaySta
         rewards=z(), masks=z(), dones=z(dt=jnp.bool_), reset_pose=z(7), obs_frame=z(dt=jnp.int32),
         valid=z(dt=jnp.bool_),
         frames={k: jnp.zeros((n, f) + s, d) for k, s, d in spec.image_shapes},
-        t=jnp.zeros((), jnp.int32), frame_next=jnp.zeros((n,), jnp.int32), oldest=jnp.zeros((n,), jnp.int32),
+        t=jnp.zeros((n,), jnp.int32), frame_next=jnp.zeros((n,), jnp.int32), oldest=jnp.zeros((n,), jnp.int32),
         lane_limit=limit,
     )
 
@@ -199,30 +199,37 @@ def _check(spec: ReplaySpec, tr: Mapping[str, Any], lead: tuple[int, ...]) -> No
             raise ValueError(f"{name} has shape {tuple(np.shape(v))}; allowed: {lead + shape}")
 
 
-def insert(spec: ReplaySpec, state: ReplayState, transition: Mapping[str, Any]) -> ReplayState:
-    """Add one transition per world; every leaf has a leading axis N (see the module docstring)."""
+def insert(spec: ReplaySpec, state: ReplayState, transition: Mapping[str, Any],
+           active: jax.Array | None = None) -> ReplayState:
+    """Add one transition per world; every leaf has a leading axis N (see the module docstring). `active`
+    (N,) bool: lanes where it is False are left as they are (nothing written, no cursor moved), e.g. the
+    worlds another policy acts in; a lane may only skip between episodes (its last insert was a done)."""
     _check(spec, transition, (spec.num_worlds,))
     n, lane, f = spec.num_worlds, state.lane_limit, spec.frame_capacity
+    on = jnp.ones((n,), jnp.bool_) if active is None else jnp.asarray(active, jnp.bool_)
     obs, nxt, sk = transition["observations"], transition["next_observations"], spec.layout.state_key
     w = jnp.arange(n)
     slot = state.t % lane
     f0 = state.frame_next
-    frames = {
-        k: state.frames[k].at[w, f0 % f].set(jnp.asarray(obs[k], d))
-        .at[w, (f0 + 1) % f].set(jnp.asarray(nxt[k], d))
-        for k, _, d in spec.image_shapes
-    }
+    def keep(new: jnp.ndarray, old: jnp.ndarray) -> jnp.ndarray:  # per lane: the new value where active
+        return jnp.where(on.reshape((n,) + (1,) * (jnp.ndim(new) - 1)), new, old)
+
+    def put_frame(buf: jnp.ndarray, i: jnp.ndarray, v: Any) -> jnp.ndarray:
+        return buf.at[w, i % f].set(keep(jnp.asarray(v, buf.dtype), buf[w, i % f]))
+
+    frames = {k: put_frame(put_frame(state.frames[k], f0, obs[k]), f0 + 1, nxt[k]) for k, _, _ in spec.image_shapes}
 
     def put(buf: jnp.ndarray, v: Any) -> jnp.ndarray:
-        return buf.at[w, slot].set(jnp.asarray(v, buf.dtype))
+        return buf.at[w, slot].set(keep(jnp.broadcast_to(jnp.asarray(v, buf.dtype), buf[w, slot].shape), buf[w, slot]))
 
     dones = jnp.asarray(transition["dones"], jnp.bool_)
     obs_frame = put(state.obs_frame, f0)
-    t = state.t + 1
+    step = on.astype(jnp.int32)
+    t = state.t + step
     lo = f0 + 2 - f  # frames with absolute index >= lo are intact
     oldest = jnp.maximum(state.oldest, t - lane)
     for _ in range(2):  # the frame cursor moves <= 2 per insert and each transition owns >= 1 frame
-        stale = (obs_frame[w, oldest % lane] < lo) & (oldest < t - 1)
+        stale = (obs_frame[w, oldest % lane] < lo) & (oldest < t - 1) & on
         oldest = oldest + stale.astype(jnp.int32)
     return ReplayState(
         state=put(state.state, obs[sk]), next_state=put(state.next_state, nxt[sk]),
@@ -230,7 +237,7 @@ def insert(spec: ReplaySpec, state: ReplayState, transition: Mapping[str, Any]) 
         masks=put(state.masks, transition["masks"]), dones=put(state.dones, dones),
         reset_pose=put(state.reset_pose, transition["reset_pose"]), obs_frame=obs_frame,
         valid=put(state.valid, transition.get("valid", jnp.ones((n,), jnp.bool_))), frames=frames,
-        t=t, frame_next=f0 + 1 + dones.astype(jnp.int32), oldest=oldest, lane_limit=state.lane_limit,
+        t=t, frame_next=f0 + step * (1 + dones.astype(jnp.int32)), oldest=oldest, lane_limit=state.lane_limit,
     )
 
 
@@ -267,10 +274,10 @@ def _gather(spec: ReplaySpec, state: ReplayState, key: jax.Array, batch_size: in
     cum = jnp.cumsum(lane_n)
     n_cand = 2 * batch_size  # candidates; the first `batch_size` samplable ones are kept
     u = jax.random.randint(key, (n_cand,), 0, jnp.maximum(cum[-1], 1))
-    w = jnp.searchsorted(cum, u, side="right").astype(jnp.int32)
-    j = state.t - 1 - (u - (cum[w] - lane_n[w]))  # absolute transition index, uniform over stored ones
+    w = jnp.minimum(jnp.searchsorted(cum, u, side="right"), spec.num_worlds - 1).astype(jnp.int32)
+    j = state.t[w] - 1 - (u - (cum[w] - lane_n[w]))  # absolute transition index, uniform over stored ones
     slot = j % state.lane_limit
-    ok = state.valid[w, slot]
+    ok = state.valid[w, slot] & (cum[-1] > 0)
     keep = jnp.argsort(~ok, stable=True)[:batch_size]  # i.i.d. candidates: first valid ones stay uniform
     w, slot, ok = w[keep], slot[keep], ok[keep]
     f0 = state.obs_frame[w, slot]

@@ -1,10 +1,12 @@
-"""The simulated FR3's MuJoCo model: locating `assets/`, compiling a task scene with its held tool, and
-the model indices every env and the fake robot cache once per compiled model (`ModelIds`)."""
+"""The simulated FR3's MuJoCo model: locating `assets/`, compiling a task scene with its held tool and its
+squashed cameras, and the model indices every env and the fake robot cache once per compiled model
+(`ModelIds`)."""
 
 from __future__ import annotations
 
 import dataclasses
 import importlib.resources
+import math
 import warnings
 from pathlib import Path
 
@@ -66,15 +68,56 @@ def _edit_hand(spec: mujoco.MjSpec) -> None:
                 spec.delete(spec.camera(name))
 
 
+SQUASH_CAMERAS = "squash_cameras"  # custom text: cameras whose square image is a whole frame resized
+SQUASH_ASPECT = "squash_aspect"  # custom numeric: that frame's width / height
+
+
+def _squash_cameras(spec: mujoco.MjSpec) -> None:
+    """A scene's squashed cameras, declared in its `<custom>` (assets/object_relocation.xml): each camera named
+    in the text `squash_cameras` (a fovy camera) becomes a camera whose square render is its whole frame of
+    width / height `squash_aspect` (vertical field fovy, horizontal tangent `squash_aspect` times wider) resized
+    to the square, as SERL resizes an uncropped frame. MuJoCo (and MJX-Warp) crop a sensor to the image's
+    aspect, so a 4:3 sensor would give the centred crop; the sensor is a unit square instead with
+    focal = 0.5 / tan(half field) per axis (fx = fy / aspect): non-square pixels at a square render."""
+    names = next((t.data.split() for t in spec.texts if t.name == SQUASH_CAMERAS), [])
+    if not names:
+        return
+    aspect = next((float(n.data[0]) for n in spec.numerics if n.name == SQUASH_ASPECT), float("nan"))
+    if not (math.isfinite(aspect) and 0.1 <= aspect <= 10.0):
+        raise ValueError(f"{SQUASH_ASPECT}={aspect!r} is invalid; allowed: a frame width / height in [0.1, 10]")
+    for name in names:
+        cam = spec.camera(name)
+        if cam is None:
+            allowed = ", ".join(c.name for c in spec.cameras)
+            raise ValueError(f"{SQUASH_CAMERAS} camera {name!r} is invalid; allowed: {allowed}")
+        if cam.proj != mujoco.mjtProjection.mjPROJ_PERSPECTIVE or np.any(np.asarray(cam.sensor_size) != 0):
+            raise ValueError(f"{SQUASH_CAMERAS} camera {name!r} is invalid; allowed: a perspective fovy camera "
+                             "(no sensorsize)")
+        tan_y = math.tan(math.radians(cam.fovy) / 2.0)
+        cam.sensor_size = [1.0, 1.0]
+        cam.focal_length = [0.5 / (aspect * tan_y), 0.5 / tan_y]
+        cam.principal_length = [0.0, 0.0]
+
+
+def squashed_cameras(m: mujoco.MjModel) -> tuple[str, ...]:
+    """The cameras `compile_scene` squashed in `m` (its scene's custom text `squash_cameras`)."""
+    i = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_TEXT, SQUASH_CAMERAS)
+    if i < 0:
+        return ()
+    adr, size = int(m.text_adr[i]), int(m.text_size[i])
+    return tuple(bytes(m.text_data[adr : adr + size]).rstrip(b"\0").decode().split())
+
+
 def compile_scene(scene: str, tool: str | None = None) -> mujoco.MjModel:
-    """Compile `assets/<scene>.xml` with the scene's hand edits (`_edit_hand`), attaching `assets/<tool>.xml`'s
-    first body at the `tcp` site."""
+    """Compile `assets/<scene>.xml` with the scene's hand edits (`_edit_hand`) and squashed cameras
+    (`_squash_cameras`), attaching `assets/<tool>.xml`'s first body at the `tcp` site."""
     root = asset_dir()
     path = root / f"{scene}.xml"
     if not path.is_file():
         raise FileNotFoundError(f"scene {scene!r} not found at {path}")
     spec = mujoco.MjSpec.from_file(str(path))
     _edit_hand(spec)
+    _squash_cameras(spec)
     if tool is not None:
         tspec = mujoco.MjSpec.from_file(str(root / f"{tool}.xml"))
         body = tspec.worldbody.first_body()

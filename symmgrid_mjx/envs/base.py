@@ -43,35 +43,25 @@ from mujoco import mjx
 
 from symmgrid_mjx.envs import assets, host_physics, render, wrench
 from symmgrid_mjx.robot import controller as ctl
-from symmgrid_mjx.robot import fr3, serl
+from symmgrid_mjx.robot import fr3, serl, update_param
 
 IMPLS = ("warp", "jax", "c")
 CAMERAS = ("wrist_1", "wrist_2", "front")
 CONTROLLERS = ("compliance", "precision", "default")
-_CLIP_AXES = ("x", "y", "z")
 
 
 def controller_params(name: str, task: serl.TaskParams) -> ctl.ImpedanceParams:
     """`EnvConfig.controller` `name`'s impedance parameters for `task`: "compliance" / "precision" are the
     task's own `/update_param` bodies (`TaskParams.compliance_param` / `precision_param`, as RealFrankaEnv
-    sends them) over the controller's defaults, "default" the defaults (cfg/compliance_param.cfg)."""
+    sends them) over the controller's defaults, "default" the defaults (cfg/compliance_param.cfg). The
+    names and ranges are the robot's (`robot.update_param`); ValueError (one line) for any it refuses."""
     if name not in CONTROLLERS:
         raise _invalid("controller", name, ", ".join(CONTROLLERS))
     body = {"compliance": task.compliance_param, "precision": task.precision_param, "default": ()}[name]
-    base = ctl.ImpedanceParams()
-    fields: dict[str, Any] = {}
-    for key, v in body:  # SERL names: {translational,rotational}_{stiffness,damping,Ki,clip_[neg_]x|y|z}, ...
-        kind, clip, axis = key.partition("_clip_")
-        field = f"{kind}_clip{'_neg' if axis.startswith('neg_') else ''}" if clip else key.replace("_Ki", "_ki")
-        if not hasattr(base, field) or (clip and axis[-1:] not in _CLIP_AXES):
-            raise _invalid(f"{task.name} {name}_param name", key, "SERL /update_param names")
-        if clip:
-            vals = list(fields.get(field, getattr(base, field)))
-            vals[_CLIP_AXES.index(axis[-1])] = float(v)
-            fields[field] = tuple(vals)
-        else:
-            fields[field] = float(v)
-    return dataclasses.replace(base, **fields)
+    try:
+        return update_param.impedance_from_serl(dict(body), ctl.ImpedanceParams())
+    except ValueError as e:
+        raise ValueError(f"{task.name} {name}_param: {e}") from None
 
 
 def wait_for_device_work() -> None:
@@ -181,6 +171,9 @@ class Task:
 
     scene: str = ""
     tool: str | None = None
+    # Reset-free (SERL's bin relocation): an ended episode's world restarts with the objects where they are
+    # (`carry_objects`), on `Env.next_task_id`'s tray; one policy per tray (`num_policies`) learns its direction.
+    reset_free: bool = False
 
     def __init__(self, m: mujoco.MjModel, params: serl.TaskParams) -> None:
         self.params = params
@@ -304,6 +297,11 @@ class Env(BraxEnv):
     @property
     def action_size(self) -> int:
         return self.params.action_dim
+
+    @property
+    def num_policies(self) -> int:
+        """Policies a learner trains here: one per tray (direction) of a reset-free task, else 1."""
+        return max(self.params.num_trays, 1) if self.task.reset_free else 1
 
     @property
     def backend(self) -> str:
@@ -547,10 +545,15 @@ class Env(BraxEnv):
             return self._state(d, info, state.metrics)
 
     def step_or_reset(self, state: State, action: jax.Array, rng: jax.Array) -> State:
-        """Steps the world, or resets it if its previous step ended an episode (one render)."""
+        """Steps the world, or resets it if its previous step ended an episode (one render): a reset-free
+        task (`Task.reset_free`) as `reset_keep_objects` (the objects stay, the direction flips after a
+        success), any other as `reset`."""
         with jax.default_matmul_precision("float32"):
             d1, i1 = self.physics_step(state.pipeline_state, state.info, action)
-            d0, i0 = self.physics_reset(rng)
+            if self.task.reset_free:
+                d0, i0 = self.physics_reset(rng, self.next_task_id(state), keep=state.pipeline_state)
+            else:
+                d0, i0 = self.physics_reset(rng)
             redo = state.done > 0
             d = d1.where(redo, d0)  # mjx's merge: contact buffers are shared across worlds under Warp
             info = dict(i1)

@@ -3,7 +3,10 @@
 Owns (host only, NumPy/MuJoCo; nothing here is jitted), for `training` to build the plane->pixel homography M
 from (the symmetry layer may not import envs, so M itself is composed there):
 - `render_intrinsics`: the OpenCV intrinsics of a MuJoCo camera exactly as MJX-Warp casts its rays (fovy, or
-  `sensorsize` + `focal`/`principal` with the sensor cropped to the image's aspect) at a W x H render.
+  `sensorsize` + `focal`/`principal` with the sensor cropped to the image's aspect) at a W x H render; fx != fy
+  for a squashed camera (`envs.assets._squash_cameras`).
+- `stretch_sensor`: a model copy whose camera's sensor is stretched to a W x H image's aspect, so the render
+  shows the camera's whole field of view resized to W x H (no crop), as the fake robot serves a squashed one.
 - `fixed_camera_geometry`: a task's camera fixed to the world body, its MuJoCo world pose (the same in every
   state) and intrinsics at the env's image size, and `plane_height`: the plane the warp is exact for, a task's
   `homography_plane_z` class attribute (m, base frame) where it declares one (e.g. a tray base), else the top of
@@ -13,10 +16,12 @@ from (the symmetry layer may not import envs, so M itself is composed there):
   MJX-Warp world per point, the robot at its home pose, so it may hide some) and its centroid detected in the
   image; no projection of the true camera is used, only rendered pixels.
 
-In simulation the render is already the image the policy sees (MuJoCo renders the W x H image of the camera's
-own field of view; a square render of a fovy camera is SERL's centred crop of a 4:3 frame), so the sim's M needs
-no crop step; the robot's crop is `symmetry.homography.learning_homography`'s. The robot base is the world origin
-in our scenes, so world xy = base xy.
+In simulation the render is already the image the policy sees: a square render of a fovy camera is SERL's
+centred crop of a 4:3 frame (the wrist cameras, peg and cable's front camera); the relocation's front camera is
+squashed, its square render the whole 4:3 frame resized to the square (SERL does not crop it,
+franka_bin_relocation.py:82-88). So the sim's M needs no crop or resize step; the robot's is
+`symmetry.homography.learning_homography`'s (`cropped=False` for the squashed one). The robot base is the world
+origin in our scenes, so world xy = base xy.
 """
 
 from __future__ import annotations
@@ -43,7 +48,8 @@ def camera_id(m: mujoco.MjModel, name: str) -> int:
 
 def render_intrinsics(m: mujoco.MjModel, cam: int, width: int, height: int) -> np.ndarray:
     """OpenCV 3x3 intrinsics of camera `cam` rendered at width x height, as MJX-Warp's `compute_ray` casts the
-    ray of pixel (px, py) through (px + 0.5) / W of the frustum's near-plane extent."""
+    ray of pixel (px, py) through (px + 0.5) / W of the frustum's near-plane extent (fx != fy where the
+    sensor's field, cropped to the image's aspect, is not of that aspect: a squashed camera)."""
     if width < 1 or height < 1:
         raise ValueError(f"resolution {width}x{height} is invalid; allowed: positive width and height")
     if int(m.cam_projection[cam]) != int(mujoco.mjtProjection.mjPROJ_PERSPECTIVE):
@@ -64,6 +70,25 @@ def render_intrinsics(m: mujoco.MjModel, cam: int, width: int, height: int) -> n
     # x_near = left + (right - left) (u + 0.5) / W with x_near = X / -Z (MuJoCo axes) = X_cv / Z_cv; y flips.
     fpx, fpy = width / (right - left), height / (top - bottom)
     return np.array([[fpx, 0.0, -left * fpx - 0.5], [0.0, fpy, top * fpy - 0.5], [0.0, 0.0, 1.0]])
+
+
+def stretch_sensor(m: mujoco.MjModel, cam: int, width: int, height: int) -> mujoco.MjModel:
+    """A copy of `m` whose camera `cam` (with `sensorsize`) renders its whole field of view (the full sensor's
+    frustum) into width x height: sensor width, focal x and principal x scaled to the image's aspect, so MuJoCo
+    crops nothing. The render is the full-sensor image resized to width x height (square pixels where the
+    field's tangents are in the image's aspect)."""
+    if width < 1 or height < 1:
+        raise ValueError(f"resolution {width}x{height} is invalid; allowed: positive width and height")
+    sw, sh = (float(v) for v in m.cam_sensorsize[cam])
+    if sh == 0.0 or int(m.cam_projection[cam]) != int(mujoco.mjtProjection.mjPROJ_PERSPECTIVE):
+        raise ValueError(f"camera {m.camera(cam).name!r} has no sensorsize; allowed: a perspective camera with a "
+                         "sensor (e.g. a squashed one)")
+    out = copy.deepcopy(m)
+    sx = (width / height) / (sw / sh)
+    out.cam_sensorsize[cam, 0] = sw * sx
+    out.cam_intrinsic[cam, 0] *= sx
+    out.cam_intrinsic[cam, 2] *= sx
+    return out
 
 
 def table_top(m: mujoco.MjModel) -> float:

@@ -39,8 +39,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from symmgrid_mjx.fake_robot.sim import BadRequest, FakeRobot, finite_number
-from symmgrid_mjx.hardware.client import TOKEN_HEADER, json_float, show_value
+from symmgrid_mjx.hardware.client import TOKEN_HEADER
 from symmgrid_mjx.robot import fr3, serl
+from symmgrid_mjx.robot.update_param import json_float, show_value
 
 MAX_BODY = 64 * 1024
 LOG_LEN, LOG_BODY_BYTES = 20000, 4096  # request log: entries kept, largest body kept in an entry

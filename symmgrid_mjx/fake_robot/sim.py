@@ -30,9 +30,13 @@ Cameras render with the simulation's own renderer, `mjx.render` (MJX-Warp, CPU o
 render context per (camera, width, height), with the shading terms `envs.render.render_features` keeps
 for the scene at the reset pose, every geom of `envs.render.RENDER_GEOM_GROUPS`, no shadows, as the env's
 `render.Cameras`. At the env's image size a square `/getimage` is the training image at the same state
-(SERL's crop and resize leave it unchanged, cropped camera or not); the kinematics it draws are those the
-last `mj_step` computed, as in the env. Contexts are built and compiled on first use (seconds on a CPU;
-`warm_cameras` does it ahead for the default size), the oldest dropped beyond `MAX_RENDER_CONTEXTS`.
+(SERL's crop and resize leave it unchanged, cropped camera or not). A squashed camera (the relocation's front,
+`envs.assets.squashed_cameras`) shows its whole frame at every size (`envs.cameras.stretch_sensor`): at 640x480
+the true 4:3 camera (square pixels), which SERL's uncropped resize turns into about the training image, at the
+square the training image itself; a fovy camera at 640x480 is the 4:3 frame whose centred crop is the training
+image. The kinematics it draws are those the last `mj_step` computed, as in the env. Contexts are built and
+compiled on first use (seconds on a CPU; `warm_cameras` does it ahead for the default size), the oldest dropped
+beyond `MAX_RENDER_CONTEXTS`.
 """
 
 from __future__ import annotations
@@ -49,10 +53,11 @@ import numpy as np
 from mujoco import mjx
 
 from symmgrid_mjx.envs import assets, host_physics, registry, render, wrench
+from symmgrid_mjx.envs import cameras as env_cameras
 from symmgrid_mjx.envs.base import controller_params
-from symmgrid_mjx.hardware.client import impedance_from_serl, impedance_to_serl, json_float, show_value
 from symmgrid_mjx.robot import controller as ctl
 from symmgrid_mjx.robot import fr3, serl
+from symmgrid_mjx.robot.update_param import impedance_from_serl, impedance_to_serl, json_float, show_value
 
 WORKSPACE_LOW = (-1.0, -1.0, -0.2)  # set_pose targets outside this box (m, base frame) are refused
 WORKSPACE_HIGH = (1.0, 1.0, 1.3)
@@ -123,6 +128,11 @@ def _make_readout(ids: assets.ModelIds, gravity: np.ndarray, gripper: str) -> An
     return readout
 
 
+def _like(old: Any, new: np.ndarray) -> Any:
+    """`new` as an mjx.Model field like `old` (a static NumPy field or a JAX array), of its dtype."""
+    return np.asarray(new, old.dtype) if isinstance(old, np.ndarray) else jnp.asarray(new, old.dtype)
+
+
 class _RenderContext:
     """One camera at one size: its MJX-Warp render context and the jitted draw (refit the BVH, render)."""
 
@@ -185,6 +195,7 @@ class FakeRobot:
         self.dt, self.image_size = physics_dt, image_size
         self.lockstep, self.steps_per_pose = bool(lockstep), steps
         self.cameras = tuple(m.camera(i).name for i in range(m.ncam))
+        self.squashed_cameras = assets.squashed_cameras(m)
         self._readout = _make_readout(self.ids, np.array(m.opt.gravity), self.task.gripper)
 
         # The reset pose as SERL's reset commands it (euler_2_quat's ry flip), as the env's `q_reset`.
@@ -319,8 +330,12 @@ class FakeRobot:
                     mx = mjx.put_model(self.m, impl="warp")
                     d0 = mjx.make_data(self.m, impl="warp")
                     self._render_model = mx, jax.vmap(lambda _: d0)(jnp.zeros(1))  # one world
-                ctx = _RenderContext(self.m, *self._render_model, camera, width, height, self._render_features,
-                                     self._warp_lock)
+                m, (mx, template) = self.m, self._render_model
+                if camera in self.squashed_cameras:  # its whole frame at any size (module doc)
+                    m = env_cameras.stretch_sensor(m, m.camera(camera).id, width, height)
+                    mx = mx.replace(**{k: _like(getattr(mx, k), getattr(m, k)) for k in ("cam_sensorsize",
+                                                                                         "cam_intrinsic")})
+                ctx = _RenderContext(m, mx, template, camera, width, height, self._render_features, self._warp_lock)
                 self._render_contexts[key] = ctx
                 if len(self._render_contexts) > MAX_RENDER_CONTEXTS:
                     self._render_contexts.popitem(last=False)
@@ -455,7 +470,7 @@ class FakeRobot:
 
     def update_params(self, body: Any) -> None:
         """Apply SERL `/update_param` names (a partial update, each value within the real controller's
-        range, `hardware.client.SERL_PARAM_RANGES`); compiles a new parameter set first."""
+        range, `robot.update_param.SERL_PARAM_RANGES`); compiles a new parameter set first."""
         if not isinstance(body, dict) or not body:
             raise BadRequest("body must be a non-empty JSON object of SERL controller parameters")
         with self.lock:

@@ -2,9 +2,8 @@
 
 Owns: `FrankaClient` (one method per route the env needs, plus our fake server's `/getimage`, `/status`
 and `/request_log`), `RobotState` (a validated `/getstate` reading), `RobotError` (one line naming the
-route and the cause), the mapping between SERL's `/update_param` names and `robot.controller.ImpedanceParams` with
-the real controller's allowed ranges (shared with the fake server; it works on the dataclass's fields, so
-this module imports no JAX), and the overflow-safe JSON number check `json_float`.
+route and the cause). SERL's `/update_param` names, their mapping to `robot.controller.ImpedanceParams` and
+the real controller's allowed ranges are `robot.update_param`'s (JAX-free, as is this module).
 Blocking calls in the caller's thread. Reads are retried a bounded number of times with exponential
 backoff; commands (`/pose`, gripper, resets, parameters) are never retried, and nothing non-finite is
 ever sent.
@@ -22,6 +21,8 @@ from collections.abc import Mapping
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+from symmgrid_mjx.robot.update_param import check_serl_params, impedance_to_serl
 
 if TYPE_CHECKING:  # annotations only: robot.controller imports JAX
     from symmgrid_mjx.robot import controller as ctl
@@ -88,27 +89,6 @@ class RobotState:
         return d | {"gripper_pos": float(self.gripper_pos)}
 
 
-def json_float(v: Any) -> float | None:
-    """`v` as a float if it is a JSON number (not a bool) that is finite as a float, else None.
-
-    Overflow-safe: a huge JSON integer (10**400) is None, not an OverflowError."""
-    if isinstance(v, bool) or not isinstance(v, int | float):
-        return None
-    try:
-        f = float(v)
-    except OverflowError:
-        return None
-    return f if math.isfinite(f) else None
-
-
-def show_value(v: Any) -> str:
-    """A short one-line rendering of a JSON value for error messages (huge integers abbreviated)."""
-    if isinstance(v, int) and not isinstance(v, bool) and v.bit_length() > 64:
-        return f"{'-' if v < 0 else ''}<integer of ~{int(v.bit_length() * 0.30103) + 1} digits>"
-    text = json.dumps(v) if isinstance(v, str | list | dict) else repr(v)
-    return text if len(text) <= 40 else text[:37] + "..."
-
-
 def _finite_array(value: Any, shape: tuple[int, ...], what: str) -> np.ndarray:
     """`value` as a float64 array of `shape` with only finite entries, else ValueError (one line)."""
     try:
@@ -140,97 +120,6 @@ def parse_state(payload: Any) -> RobotState:
         raise ValueError(f"pose quaternion has norm {norm:.3g}, expected 1")
     arrs["pose"][3:] /= norm
     return RobotState(gripper_pos=float(g[0]), **arrs)
-
-
-# ----------------------------------------------------------------------------------------------
-# SERL `/update_param` names <-> ImpedanceParams.
-
-_AXES = ("x", "y", "z")
-_SCALARS = {
-    "translational_stiffness": "translational_stiffness",
-    "rotational_stiffness": "rotational_stiffness",
-    "translational_damping": "translational_damping",
-    "rotational_damping": "rotational_damping",
-    "translational_Ki": "translational_ki",
-    "rotational_Ki": "rotational_ki",
-    "nullspace_stiffness": "nullspace_stiffness",
-    "joint1_nullspace_stiffness": "joint1_nullspace_stiffness",
-}
-_ALIASES = {"translational_ki": "translational_Ki", "rotational_ki": "rotational_Ki"}
-
-# Allowed range of every `/update_param` value: (min, max) of each `gen.add(...)` in
-# rail-berkeley/serl_franka_controllers cfg/compliance_param.cfg (1f140ef). The real dynamic_reconfigure
-# server clamps an out-of-range value silently; ours refuses it (4xx), so a mistake is seen, not hidden.
-_CLIP_RANGE = (0.0, 0.1)  # every translational_clip_* (m) and rotational_clip_* (rad)
-SERL_PARAM_RANGES: Mapping[str, tuple[float, float]] = {
-    "translational_stiffness": (0.0, 6000.0),
-    "translational_damping": (0.0, 400.0),
-    "rotational_stiffness": (0.0, 300.0),
-    "rotational_damping": (0.0, 30.0),
-    "nullspace_stiffness": (0.0, 100.0),
-    "joint1_nullspace_stiffness": (0.0, 100.0),
-    "translational_Ki": (0.0, 100.0),
-    "rotational_Ki": (0.0, 100.0),
-} | {f"{kind}_clip_{neg}{a}": _CLIP_RANGE for kind in ("translational", "rotational")
-     for neg in ("", "neg_") for a in _AXES}
-
-
-_ALLOWED_NAMES = ", ".join(_SCALARS) + ", {translational,rotational}_clip_{x,y,z,neg_x,neg_y,neg_z}"
-
-
-def serl_param_names() -> tuple[str, ...]:
-    """Every SERL `/update_param` name, scalars first, then the 12 per-axis clips."""
-    clips = tuple(f"{kind}_clip_{neg}{a}" for kind in ("translational", "rotational")
-                  for neg in ("", "neg_") for a in _AXES)
-    return tuple(_SCALARS) + clips
-
-
-def impedance_to_serl(p: ctl.ImpedanceParams) -> dict[str, float]:
-    """The `/update_param` body that sets every SERL parameter to `p`'s values."""
-    out = {serl_name: float(getattr(p, field)) for serl_name, field in _SCALARS.items()}
-    for kind in ("translational", "rotational"):
-        for neg, field in (("", f"{kind}_clip"), ("neg_", f"{kind}_clip_neg")):
-            for i, a in enumerate(_AXES):
-                out[f"{kind}_clip_{neg}{a}"] = float(getattr(p, field)[i])
-    return out
-
-
-def check_serl_params(update: Mapping[str, Any]) -> None:
-    """ValueError (one line naming the parameter, its value and what is allowed) on an unknown SERL
-    parameter name, a value that is not a finite number, or one outside `SERL_PARAM_RANGES`."""
-    for raw, v in update.items():
-        key = _ALIASES.get(raw, raw)
-        if key not in SERL_PARAM_RANGES:
-            raise ValueError(f"unknown parameter {show_value(raw)}; allowed: {_ALLOWED_NAMES}")
-        lo, hi = SERL_PARAM_RANGES[key]
-        f = json_float(v)
-        if f is None:
-            raise ValueError(f"parameter {raw!r}={show_value(v)} is not a finite number; allowed: {lo:g}..{hi:g}")
-        if not lo <= f <= hi:
-            raise ValueError(f"parameter {raw!r}={f:g} out of range; allowed: {lo:g}..{hi:g} "
-                             "(serl_franka_controllers compliance_param.cfg)")
-
-
-def impedance_from_serl(update: Mapping[str, Any], base: ctl.ImpedanceParams) -> ctl.ImpedanceParams:
-    """`base` with the SERL parameters in `update` applied (a partial update, as dynamic_reconfigure
-    does). ValueError as `check_serl_params`."""
-    check_serl_params(update)
-    fields: dict[str, Any] = {}
-    clips = {f: list(getattr(base, f)) for f in ("translational_clip", "translational_clip_neg",
-                                                 "rotational_clip", "rotational_clip_neg")}
-    for raw, v in update.items():
-        key = _ALIASES.get(raw, raw)
-        if key in _SCALARS:
-            fields[_SCALARS[key]] = float(v)
-        else:
-            kind, rest = key.split("_clip_")
-            neg = rest.startswith("neg_")
-            clips[f"{kind}_clip{'_neg' if neg else ''}"][_AXES.index(rest[-1])] = float(v)
-    fields |= {f: tuple(v) for f, v in clips.items()}
-    return dataclasses.replace(base, **fields)
-
-
-# ----------------------------------------------------------------------------------------------
 
 
 class FrankaClient:

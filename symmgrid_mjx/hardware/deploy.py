@@ -10,8 +10,13 @@ main thread; the policy is jitted (and compiled before the first episode). Argum
 included, are checked before anything heavy loads. Exit codes: 0 done, 1 robot/policy fault (safe hold
 attempted), 2 bad arguments or checkpoint, 130 interrupted.
 
+A reset-free relocation checkpoint holds a forward and a backward policy: `--direction cycle` (its
+default) runs them as SERL's reset-free loop does, each episode with the policy of its tray (`task_id`),
+starting forward and switching to the other direction after a success; `forward`/`backward` runs one.
+
     python -m symmgrid_mjx deploy --checkpoint RUN_DIR --robot URL --episodes N
         [--out FILE.jsonl] [--token T] [--max-steps K] [--task NAME] [--camera-ids wrist_1=0,wrist_2=2]
+        [--direction cycle|forward|backward]
 """
 
 from __future__ import annotations
@@ -132,6 +137,8 @@ def _main_deploy(argv: list[str] | None) -> int:
     ap.add_argument("--no-randomize-reset", action="store_true")
     ap.add_argument("--classifier", default=None, metavar="DIR",
                     help="reward classifier folder (`classifier train`): SERL's image reward on the robot's images")
+    ap.add_argument("--direction", default=None, choices=("cycle", *serl.DIRECTIONS),
+                    help="relocation: which policy runs (default cycle: forward, then the other after each success)")
     ap.add_argument("--task-params", default=None, metavar="JSON",
                     help="task parameters file (serl.load_task_params: a preset plus your target/reset poses)")
     args = ap.parse_args(argv)
@@ -153,6 +160,7 @@ def _main_deploy(argv: list[str] | None) -> int:
         ap.error(str(e))
 
     # Heavy imports after argument checks (the policy's networks, checkpoint I/O).
+    from symmgrid_mjx.checkpoint import policy_names
     from symmgrid_mjx.hardware.client import FrankaClient, RobotError
     from symmgrid_mjx.hardware.real_env import NonFiniteActionError, RealFrankaEnv, env_spec_dict
     from symmgrid_mjx.policy import check_spec_compatible, load_policy
@@ -160,10 +168,17 @@ def _main_deploy(argv: list[str] | None) -> int:
     ckpt = Path(args.checkpoint)
     try:
         policy = load_policy(ckpt)
+        # By direction (task_id): a reset-free checkpoint's policy is the forward one, "backward" the other.
+        policies = [policy] + [load_policy(ckpt, n) for n in serl.DIRECTIONS[1:] if n in policy_names(ckpt)]
     except (OSError, ValueError, KeyError) as e:
         reason = str(e).splitlines()[0] if str(e) else type(e).__name__
         print(f"deploy: error: cannot load checkpoint {str(ckpt)!r}: {reason}", file=sys.stderr)
         return 2
+    if args.direction is not None and len(policies) == 1:
+        print(f"deploy: error: --direction {args.direction} is invalid for {str(ckpt)!r}: it holds one policy; "
+              "allowed: a reset-free (forward/backward) checkpoint", file=sys.stderr)
+        return 2
+    direction = args.direction or ("cycle" if len(policies) > 1 else None)
     task = args.task or policy.spec.task
     if task not in serl.TASK_PARAMS:
         print(f"deploy: error: checkpoint task {task!r} unknown; pass --task", file=sys.stderr)
@@ -178,8 +193,9 @@ def _main_deploy(argv: list[str] | None) -> int:
               f"(checkpoint first, robot env second)", file=sys.stderr)
         return 2
 
-    # Compile the policy now: a first-step compile would stall the 10 Hz loop.
-    policy({k: np.zeros(s, d) for k, (s, d) in policy.spec.obs_dict().items()})
+    # Compile the policies now: a first-step compile would stall the 10 Hz loop.
+    for p in policies:
+        p({k: np.zeros(s, d) for k, (s, d) in p.spec.obs_dict().items()})
 
     stop = {"requested": False}
 
@@ -214,14 +230,20 @@ def _main_deploy(argv: list[str] | None) -> int:
     out = Path(args.out) if args.out else _default_out(ckpt)
     rec = EpisodeRecorder(out)
     meta = {"checkpoint": str(ckpt), "task": task, "robot": client.url}
-    print(f"deploy: task={task} robot={client.url} episodes={args.episodes} out={out}", flush=True)
+    print(f"deploy: task={task} robot={client.url} episodes={args.episodes} out={out}"
+          + (f" direction={direction}" if direction else ""), flush=True)
     code, end = 0, "limit"
+    tray = 0 if direction in (None, "cycle") else serl.DIRECTIONS.index(direction)
     try:
         for ep in range(args.episodes):
             if stop["requested"]:
                 end, code = "interrupted", 130
                 break
-            obs, info = env.reset(seed=args.seed + ep)
+            opts = {"task_id": tray} if direction else None
+            obs, info = env.reset(seed=args.seed + ep, options=opts)
+            policy = policies[tray] if direction else policies[0]
+            if direction:
+                meta = {**meta, "direction": serl.DIRECTIONS[tray]}
             rec.new_episode(obs, info)
             end = "limit"
             while True:
@@ -238,7 +260,10 @@ def _main_deploy(argv: list[str] | None) -> int:
                 break
             r = rec.finish(end, meta)
             print(f"deploy: episode {r['episode']}: steps={r['steps']} return={r['return']:g} "
-                  f"success={r['success']} overruns={r['overruns']}", flush=True)
+                  f"success={r['success']} overruns={r['overruns']}"
+                  + (f" direction={meta['direction']}" if direction else ""), flush=True)
+            if direction == "cycle" and end == "success":  # SERL's reset-free loop: the other tray next
+                tray = (tray + 1) % len(policies)
     except NonFiniteActionError as e:  # the env already held the pose and sent nothing
         end, code = "nonfinite_action", 1
         print(f"deploy: error: {e}", file=sys.stderr)

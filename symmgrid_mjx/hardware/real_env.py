@@ -28,9 +28,10 @@ import jax
 import numpy as np
 
 from symmgrid_mjx.hardware.cameras import CameraSource, OpenCVCamera, RobotImageCamera, process_frame
-from symmgrid_mjx.hardware.client import FrankaClient, RobotError, RobotState, check_serl_params, impedance_to_serl
+from symmgrid_mjx.hardware.client import FrankaClient, RobotError, RobotState
 from symmgrid_mjx.robot import controller as ctl
 from symmgrid_mjx.robot import serl
+from symmgrid_mjx.robot.update_param import check_serl_params, impedance_to_serl
 
 # SERL's wrapper math, jitted once per process (the TaskParams argument is static and hashable).
 _flat_state = jax.jit(serl.flat_state)

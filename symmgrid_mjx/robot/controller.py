@@ -2,8 +2,9 @@
 
 Owns: the controller parameters (SERL's `/update_param` fields, COMPLIANCE and PRECISION presets), the
 per-world controller memory (`ControllerState`) and one pure, jittable control cycle that runs on every
-physics substep. It transcribes `update()` of serl_franka_controllers' `src/cartesian_impedance_controller.cpp`
-(cited below as `cpp:LINE`; `h:LINE` is `include/serl_franka_controllers/cartesian_impedance_controller.h`,
+physics substep (the parameters' SERL names and ranges: `robot.update_param`). It transcribes `update()` of
+serl_franka_controllers' `src/cartesian_impedance_controller.cpp` (cited below as `cpp:LINE`; `h:LINE` is
+`include/serl_franka_controllers/cartesian_impedance_controller.h`,
 `pinv.h:LINE` is `pseudo_inversion.h`, `cfg:LINE` is `cfg/compliance_param.cfg`):
 
     tau_d = J^T (-K e - D J dq - Ki e_i) + N(J) (k_ns qe - 2 sqrt(k_ns) dqe) + coriolis     (cpp:185-200)

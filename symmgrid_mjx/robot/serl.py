@@ -48,6 +48,7 @@ STATE_SLICES: Mapping[str, slice] = _slices()
 TCP_X_INDEX = STATE_SLICES["tcp_pose"].start  # relative x of the TCP in `state`
 TCP_Y_INDEX = TCP_X_INDEX + 1
 EGOCENTRIC_PREFIX = "wrist"  # cameras on the arm; every other camera is fixed (exocentric)
+DIRECTIONS = ("forward", "backward")  # the relocation's task_id 0 and 1 (tray 0 -> 1, and back)
 REWARD_THRESHOLD: tuple[float, ...] = (0.01, 0.01, 0.01, 0.2, 0.2, 0.2)
 CONTROL_HZ = 10.0
 # The gripper the robot server reports (franka_server.py `--gripper_type`); its reading is `gripper_pose`.

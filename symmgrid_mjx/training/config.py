@@ -265,12 +265,20 @@ PROFILES: dict[str, dict[str, Any]] = {
 }
 
 
+# Per-task defaults, under the profiles: the SymmGrid paper's best grid where it differs from peg's K = 27, W = 0.3
+# (object relocation: K = 3 at W = 0.175, its Table/Fig. of the K x W sweep; K = 27 and W = 0.3 were worse).
+TASK_DEFAULTS: dict[str, dict[str, Any]] = {
+    "object_relocation": {"symmetry.K": 3, "symmetry.width": 0.175},
+}
+
+
 def resolve_profile(overrides: Mapping[str, Any], platform: str) -> TrainConfig:
-    """Defaults <- the profile for `platform` ("gpu"/"cpu", or the one `run.profile` names) <- `overrides`
-    (dotted paths). The chosen profile is recorded in `run.profile`."""
+    """Defaults <- the task's (`TASK_DEFAULTS`) <- the profile for `platform` ("gpu"/"cpu", or the one
+    `run.profile` names) <- `overrides` (dotted paths). The chosen profile is recorded in `run.profile`."""
     choice = overrides.get("run.profile", "auto")
     name = platform if choice == "auto" else choice
-    merged = {**PROFILES.get(name, {}), **overrides, "run.profile": name}
+    task = overrides.get("env.task", EnvConfig().task)
+    merged = {**TASK_DEFAULTS.get(task, {}), **PROFILES.get(name, {}), **overrides, "run.profile": name}
     return TrainConfig().with_overrides(merged)
 
 

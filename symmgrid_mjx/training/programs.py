@@ -9,6 +9,10 @@
   each with its own RNG stream, K, width and buffer capacity as data, so a run does not depend on the
   others and a grid of (K, W, seed) is one program. Fixed (exocentric) cameras' images are stored once per real
   transition and warped per sampled copy with the config's M (`transition_layout`); acting and eval never warp.
+  A reset-free task (relocation) trains P = `Env.num_policies` policies per run, one per direction
+  (`info["task_id"]`), as a second batch axis (P = 1 otherwise): each world acts with its episode's policy,
+  each episode goes whole into that policy's online buffer (`replay.insert(..., active=)`), each policy
+  has its own demo buffer and is updated once its own buffer holds `learning_starts` transitions.
 - `train_call`: `iters_per_call` iterations; this is what gets jitted and donated.
 - `eval_round`: the deterministic policy (the very `policy_apply` deploy uses), one episode per world of
   the eval env, in a `while_loop` that stops once every world's episode has ended.
@@ -54,21 +58,23 @@ class Setup:
     seeds_per_device: int
     eval_batched: BatchedEnv  # `eval_worlds` worlds per seed (the training env itself where they agree)
     eval_worlds: int
+    policies: int  # P: policies per run (one per direction of a reset-free task, else 1)
 
 
 class TrainState(struct.PyTreeNode):
     """Leading axis S (runs on this device; "seeds" when only seeds differ) on every field, except `env`:
     its S * num_worlds worlds are one flat batch, run-major (mjx.render renders one flat world batch per
-    device), and `demo`, one buffer the runs share."""
+    device); `agent`, `online` and `updates`: S * P rows, run-major (`by_policy`); and `demo`: (P,), one
+    buffer per policy that the runs share."""
 
     env: Any
     agent: rlpd.RLPDAgent
     online: replay.ReplayState
-    demo: replay.ReplayState  # no run axis
+    demo: replay.ReplayState  # (P,): no run axis
     grid: GridParams  # each run's K and width
     rng: jax.Array
     env_steps: jax.Array  # transitions collected per seed
-    updates: jax.Array  # critic updates done per seed
+    updates: jax.Array  # critic updates done per (run, policy)
 
 
 def local_devices(cfg: TrainConfig) -> list:
@@ -111,7 +117,8 @@ def make_setup(cfg: TrainConfig) -> Setup:
     # As TrainConfig decides it, now that the device count is known (see training.config).
     lowering = "patches" if per_dev > 1 else "xla"
     agent_cfg = dataclasses.replace(cfg.agent, network=dataclasses.replace(cfg.agent.network, conv_lowering=lowering))
-    return Setup(cfg, env, batched, online, demo, agent_cfg, tuple(cameras), per_dev, eval_batched, eval_worlds)
+    return Setup(cfg, env, batched, online, demo, agent_cfg, tuple(cameras), per_dev, eval_batched, eval_worlds,
+                 env.num_policies)
 
 
 def transition_layout(cfg: TrainConfig) -> TransitionLayout:
@@ -157,6 +164,21 @@ def flat_worlds(x: jax.Array) -> jax.Array:
     return x.reshape((-1,) + x.shape[2:])
 
 
+def by_policy(tree: Any, p: int) -> Any:
+    """(S * P, ...) run-major rows -> (S, P, ...)."""
+    return jax.tree.map(lambda x: x.reshape((-1, p) + x.shape[1:]), tree)
+
+
+def flat_policies(tree: Any) -> Any:
+    """(S, P, ...) -> (S * P, ...)."""
+    return jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), tree)
+
+
+def policy_keys(key: jax.Array, p: int) -> jax.Array:
+    """One key per policy of a run: the run's own key when P = 1 (so single-policy runs draw as before)."""
+    return key[None] if p == 1 else jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(p))
+
+
 def world_keys(setup: Setup, keys: jax.Array, n: int | None = None) -> jax.Array:
     """One key per seed -> n (default num_worlds) keys per seed, flattened seed-major (as a lone seed
     would split)."""
@@ -182,17 +204,23 @@ def rows_of(cfg: TrainConfig) -> Rows:
 
 def init_state(setup: Setup, rows: Rows) -> TrainState:
     """Initial state of the runs `rows` (S,), pure. Runs that share a seed share their initial worlds,
-    agent parameters and RNG stream (common random numbers across K and W)."""
-    seeds = rows.seed
+    agent parameters and RNG stream (common random numbers across K and W). A reset-free task starts
+    world w on tray w % P (forward and backward alike)."""
+    seeds, p = rows.seed, setup.policies
     keys = jax.vmap(lambda s: jax.random.split(jax.random.PRNGKey(s), 3))(seeds)
     k_env, k_agent, k_run = keys[:, 0], keys[:, 1], keys[:, 2]
-    env_state = setup.batched.reset_worlds(world_keys(setup, k_env))
+    n_all = seeds.shape[0] * setup.cfg.run.num_worlds
+    trays = jnp.arange(n_all, dtype=jnp.int32) % p if p > 1 else None
+    env_state = setup.batched.reset_worlds(world_keys(setup, k_env), trays)
     obs = by_seed(env_state.obs, seeds.shape[0])
-    agent = jax.vmap(lambda o, k: rlpd.init_agent(setup.agent_cfg, o, k))(obs, k_agent)
+    agent = jax.vmap(lambda o, k: jax.vmap(lambda kk: rlpd.init_agent(setup.agent_cfg, o, kk))(policy_keys(k, p)))(
+        obs, k_agent)
+    online = jax.vmap(lambda c: replay.init(setup.online_spec, c))(jnp.repeat(rows.capacity, p))
     zeros = jnp.zeros(seeds.shape, jnp.int32)
     return TrainState(
-        env=env_state, agent=agent, online=jax.vmap(lambda c: replay.init(setup.online_spec, c))(rows.capacity),
-        demo=replay.init(setup.demo_spec), grid=rows.grid, rng=k_run, env_steps=zeros, updates=zeros,
+        env=env_state, agent=flat_policies(agent), online=online,
+        demo=jax.vmap(lambda _: replay.init(setup.demo_spec))(jnp.arange(p)), grid=rows.grid, rng=k_run,
+        env_steps=zeros, updates=jnp.zeros(seeds.shape[0] * p, jnp.int32),
     )
 
 
@@ -208,32 +236,50 @@ def _sample_updates(setup: Setup, online: replay.ReplayState, demo: replay.Repla
 
 
 def seed_updates(setup: Setup, agents: rlpd.RLPDAgent, online: replay.ReplayState, demo: replay.ReplayState,
-                 grid: GridParams, keys: jax.Array) -> tuple[rlpd.RLPDAgent, dict[str, Any]]:
-    """`updates_per_iter` critic updates per run (leading axis S everywhere but the shared `demo`), on fresh
-    50/50 batches, in rounds of `critic_actor_ratio` (each round's batches sampled just before it, so the
-    sampled images in memory are one round's, not the whole iteration's: 56 updates of 20 runs at 128^2 would
-    otherwise hold 65 GB)."""
-    ratio = setup.agent_cfg.critic_actor_ratio
+                 grid: GridParams, keys: jax.Array) -> tuple[rlpd.RLPDAgent, jax.Array, dict[str, Any]]:
+    """`updates_per_iter` critic updates per (run, policy) (`agents`/`online` S * P rows, `demo` (P,),
+    `grid`/`keys` (S,)), on fresh 50/50 batches, in rounds of `critic_actor_ratio` (each round's batches
+    sampled just before it, so the sampled images in memory are one round's, not the whole iteration's: 56
+    updates of 20 runs at 128^2 would otherwise hold 65 GB). With P > 1, a policy whose online buffer holds
+    fewer than `learning_starts` transitions is left as it is (its direction may not have come up yet).
+    Returns the agents, which rows updated (S * P,) bool and the update info averaged over rounds and
+    policies ({name: (S,)})."""
+    p, ratio = setup.policies, setup.agent_cfg.critic_actor_ratio
     rounds = setup.cfg.run.updates_per_iter // ratio
-    round_keys = jnp.moveaxis(jax.vmap(lambda k: jax.random.split(k, rounds))(keys), 1, 0)  # (rounds, S, 2)
+    on = by_policy(online, p)
+    ready = jax.vmap(jax.vmap(lambda o: replay.size(setup.online_spec, o)))(on) >= setup.cfg.run.learning_starts
+    if p == 1:  # the host starts learning once run 0 holds learning_starts; every run inserts alike
+        ready = jnp.ones_like(ready)
+    # (rounds, S, P, 2): per policy, its rounds' keys
+    round_keys = jnp.moveaxis(jax.vmap(lambda k: jax.vmap(lambda kp: jax.random.split(kp, rounds))(
+        policy_keys(k, p)))(keys), 2, 0)
 
     def one_round(ag: rlpd.RLPDAgent, k: jax.Array):
-        batches = jax.vmap(lambda o, g, kk: _sample_updates(setup, o, demo, g, kk, ratio))(online, grid, k)
-        return jax.vmap(rlpd.update)(ag, batches)
+        def run_batches(o_s, g, k_s):  # one run's P policies; the demo buffer of each policy
+            return jax.vmap(lambda o, d, kk: _sample_updates(setup, o, d, g, kk, ratio))(o_s, demo, k_s)
 
-    agents, info = rlpd.scan_loop(one_round, agents, round_keys, rounds, setup.agent_cfg)
-    return agents, jax.tree.map(lambda v: jnp.mean(v, axis=0), info)
+        batches = jax.vmap(run_batches)(on, grid, k)
+        new, info = jax.vmap(jax.vmap(rlpd.update))(ag, batches)
+        keep = lambda a, b: jnp.where(ready.reshape(ready.shape + (1,) * (a.ndim - 2)), a, b)  # noqa: E731
+        return jax.tree.map(keep, new, ag), info
+
+    agents, info = rlpd.scan_loop(one_round, by_policy(agents, p), round_keys, rounds, setup.agent_cfg)
+    return flat_policies(agents), ready.reshape(-1), jax.tree.map(lambda v: jnp.mean(v, axis=(0, 2)), info)
 
 
 def collect_step(setup: Setup, ts: TrainState, learn: bool) -> tuple[TrainState, dict[str, Any]]:
     """One env step of every world of every run, inserted into each run's online buffer."""
-    s = ts.rng.shape[0]
+    s, p = ts.rng.shape[0], setup.policies
     n, a_dim = setup.cfg.run.num_worlds, setup.agent_cfg.network.action_dim
     keys = jax.vmap(lambda k: jax.random.split(k, 3))(ts.rng)
     rng, k_act, k_env = keys[:, 0], keys[:, 1], keys[:, 2]
     obs = by_seed(ts.env.obs, s)
     if learn:
-        actions = jax.vmap(lambda ag, o, k: pol.policy_apply(ag, o, k, deterministic=False))(ts.agent, obs, k_act)
+        def act(ag, o, k, owner):  # every policy of the run on every world; each world takes its episode's
+            a = jax.vmap(lambda a_p: pol.policy_apply(a_p, o, k, deterministic=False))(ag)  # (P, N, A)
+            return jnp.take_along_axis(a, owner[None, :, None], 0)[0]
+
+        actions = jax.vmap(act)(by_policy(ts.agent, p), obs, k_act, _owners(setup, ts.env, s))
     else:
         actions = jax.vmap(lambda k: jax.random.uniform(k, (n, a_dim), minval=-1.0, maxval=1.0))(k_act)
     new = setup.batched.step_worlds(ts.env, flat_worlds(actions), world_keys(setup, k_env))
@@ -246,11 +292,24 @@ def collect_step(setup: Setup, ts: TrainState, learn: bool) -> tuple[TrainState,
         "dones": dones, "next_observations": by_seed(new.obs, s),
         "reset_pose": by_seed(ts.env.info["reset_pose"], s), "valid": by_seed(new.info["reset_step"], s) == 0,
     }
-    online = jax.vmap(lambda st, tr: replay.insert(setup.online_spec, st, tr))(ts.online, transition)
+    # Each episode goes to the buffer of the policy acting in it; a reset step (invalid) opens the new episode's.
+    owner = _owners(setup, new, s)  # (S, N)
+
+    def insert_run(on_s, tr, own):
+        return jax.vmap(lambda st, i: replay.insert(setup.online_spec, st, tr, active=own == i))(on_s, jnp.arange(p))
+
+    online = flat_policies(jax.vmap(insert_run)(by_policy(ts.online, p), transition, owner))
     ts = ts.replace(env=new, online=online, rng=rng, env_steps=ts.env_steps + n)
     # A false positive: the reward's success where the privileged one says no (0 under the privileged reward).
-    return ts, {"done": by_seed(new.done, s), "success": success,
+    return ts, {"done": by_seed(new.done, s), "success": success, "policy": owner,
                 "false_positive": (terminated & (success < 1)).astype(jnp.float32)}
+
+
+def _owners(setup: Setup, env_state: Any, s: int) -> jax.Array:
+    """(S, N) int32: the policy of each world's episode (its `task_id` for a reset-free task, else 0)."""
+    if setup.policies == 1:
+        return jnp.zeros((s, setup.cfg.run.num_worlds), jnp.int32)
+    return by_seed(env_state.info["task_id"], s).astype(jnp.int32)
 
 
 def train_iter(setup: Setup, ts: TrainState, learn: bool) -> tuple[TrainState, dict[str, Any]]:
@@ -263,8 +322,8 @@ def train_iter(setup: Setup, ts: TrainState, learn: bool) -> tuple[TrainState, d
     if learn:
         keys = jax.vmap(jax.random.split)(ts.rng)
         ts, k_samp = ts.replace(rng=keys[:, 0]), keys[:, 1]
-        agent, upd = seed_updates(setup, ts.agent, ts.online, ts.demo, ts.grid, k_samp)
-        ts = ts.replace(agent=agent, updates=ts.updates + setup.cfg.run.updates_per_iter)
+        agent, updated, upd = seed_updates(setup, ts.agent, ts.online, ts.demo, ts.grid, k_samp)
+        ts = ts.replace(agent=agent, updates=ts.updates + setup.cfg.run.updates_per_iter * updated)
         info.update({k: jnp.mean(v, axis=tuple(range(1, jnp.ndim(v)))) for k, v in upd.items()})
     return ts, info
 
@@ -280,18 +339,21 @@ def train_call(setup: Setup, ts: TrainState, learn: bool) -> tuple[TrainState, d
 EVAL_METRICS = ("success", "goal_distance", "goal_angle")  # env metrics eval records as each episode ends
 
 
-def eval_round(setup: Setup, agents: rlpd.RLPDAgent, keys: jax.Array):
+def eval_round(setup: Setup, agents: rlpd.RLPDAgent, keys: jax.Array, policy: jax.Array):
     """One episode per world of the eval env (N = `eval_worlds` per seed) with the deterministic policy
-    (the very `policy_apply` deploy uses). Returns ({name: (S, N)}, frames): `episode_len` and, as each
+    (the very `policy_apply` deploy uses) of row `policy` (a traced int: a reset-free task's direction,
+    every world starting on that tray; 0 otherwise). Returns ({name: (S, N)}, frames): `episode_len` and, as each
     episode ended, the env metrics of `EVAL_METRICS` (success in {0, 1}; the TCP's distance (m) and
     angle error (rad) to the goal), and the frames of the first local seed's world 0 (zeros after its
     episode ends). A `while_loop` that stops once every world's episode has ended, so a policy that
     succeeds early makes evaluation cheap."""
     s, n, env = keys.shape[0], setup.eval_worlds, setup.eval_batched
     horizon = setup.env.params.max_episode_steps
+    agents = jax.tree.map(lambda x: jnp.take(x, policy, axis=1), by_policy(agents, setup.policies))
     ks = jax.vmap(lambda k: jax.random.split(k, horizon + 1))(keys)  # (S, T + 1, 2)
     step_keys = jnp.moveaxis(ks[:, 1:], 1, 0)  # (T, S, 2)
-    s0 = env.reset_worlds(world_keys(setup, ks[:, 0], n))
+    trays = jnp.full((s * n,), policy, jnp.int32) if setup.policies > 1 else None
+    s0 = env.reset_worlds(world_keys(setup, ks[:, 0], n), trays)
     frames0 = {c: jnp.zeros((horizon,) + s0.obs[c].shape[1:], s0.obs[c].dtype) for c in setup.cameras}
 
     def cond(carry):
@@ -335,8 +397,9 @@ class Trainer:
             from jax.sharding import Mesh, PartitionSpec
 
             mesh = Mesh(np.asarray(self.devices), ("runs",))
-            seeds = PartitionSpec("runs")  # every leaf leads with runs (or run-major worlds), but the demo buffer
-            state = TrainState(env=seeds, agent=seeds, online=seeds, demo=PartitionSpec(), grid=seeds, rng=seeds,
+            seeds, whole = PartitionSpec("runs"), PartitionSpec()  # every leaf leads with runs (or run-major
+            # worlds), but the demo buffers
+            state = TrainState(env=seeds, agent=seeds, online=seeds, demo=whole, grid=seeds, rng=seeds,
                                env_steps=seeds, updates=seeds)
 
             def shard(fn, in_specs, out_specs):
@@ -344,14 +407,15 @@ class Trainer:
         else:
             def shard(fn, in_specs, out_specs):
                 return fn
-            seeds = state = None
+            seeds = state = whole = None
         self.init = jax.jit(counted("init", shard(lambda rows: init_state(setup, rows), seeds, state)))
         step_specs = (state, seeds)
         self.collect = jax.jit(counted("collect", shard(lambda ts: train_call(setup, ts, False), (state,),
                                                         step_specs)), donate_argnums=0)
         self.train = jax.jit(counted("train", shard(lambda ts: train_call(setup, ts, True), (state,), step_specs)),
                              donate_argnums=0)
-        self.evaluate = jax.jit(counted("eval", shard(lambda ag, k: eval_round(setup, ag, k), (seeds,) * 2,
+        self.evaluate = jax.jit(counted("eval", shard(lambda ag, k, p: eval_round(setup, ag, k, p),
+                                                      (seeds, seeds, whole),
                                                       (seeds,) * 2)))
         self._mesh = mesh if len(self.devices) > 1 else None
         # Demos: one expert episode per eval-env world per call (one device; sharded envs collect on a fresh one).
@@ -383,7 +447,7 @@ class Trainer:
             ts = lo.out_info
         lowerers = {  # tracing stays on this thread
             "demos": (lambda: self.demo_rollout.lower(jax.random.PRNGKey(0))) if demos and self.demo_rollout else None,
-            "eval": lambda: self.evaluate.lower(ts.agent, keys),
+            "eval": lambda: self.evaluate.lower(ts.agent, keys, jnp.zeros((), jnp.int32)),
             False: lambda: self.collect.lower(ts),
             True: lambda: self.train.lower(ts),
         }
@@ -393,11 +457,23 @@ class Trainer:
                 self._compiled[k] = pool.submit(lowerers[k]().compile)
         pool.shutdown(wait=False)
 
-    def insert_demos(self, demo: replay.ReplayState, episodes: list[dict[str, Any]]) -> replay.ReplayState:
-        """The episodes loaded into the shared demo buffer (replicated over the devices when sharded)."""
+    def insert_demos(self, demo: replay.ReplayState, episodes: list[dict[str, Any]],
+                     task_ids: list[int] | None = None) -> replay.ReplayState:
+        """The episodes loaded into the shared demo buffers (P,): episode i into policy `task_ids[i]`'s
+        (default: all into policy 0's); replicated over the devices when sharded."""
+        p = self.setup.policies
         if self.setup.cfg.run.masks == "serl":  # demo files store 1 - terminated; SERL's demos 1 - done
             episodes = [dict(e, masks=1.0 - np.asarray(e["dones"], np.float32)) for e in episodes]
-        demo = replay.insert_episodes(self.setup.demo_spec, demo, episodes)
+        ids = [0] * len(episodes) if task_ids is None else [int(i) for i in task_ids]
+        if len(ids) != len(episodes) or not all(0 <= i < p for i in ids):
+            raise ValueError(f"demo task_ids={ids[:8]!r}... are invalid for {len(episodes)} episodes; allowed: one "
+                             f"per episode in 0..{p - 1}")
+        mine = [[e for e, i in zip(episodes, ids, strict=True) if i == k] for k in range(p)]
+        if p > 1 and not all(mine):
+            raise ValueError(f"demos per policy {[len(m) for m in mine]} are invalid; allowed: at least one each")
+        parts = [replay.insert_episodes(self.setup.demo_spec, jax.tree.map(lambda x, k=k: x[k], demo), mine[k])
+                 for k in range(p)]
+        demo = jax.tree.map(lambda *x: jnp.stack(x), *parts)
         if self._mesh is not None:
             from jax.sharding import NamedSharding, PartitionSpec
 
@@ -416,11 +492,12 @@ class Trainer:
             return self._compiled["demos"].result()(key)
         return self.demo_rollout(key)
 
-    def eval_call(self, agents: rlpd.RLPDAgent, keys: jax.Array):
-        """One `eval_round`; the precompiled executable when there is one."""
+    def eval_call(self, agents: rlpd.RLPDAgent, keys: jax.Array, policy: int = 0):
+        """One `eval_round` of policy row `policy`; the precompiled executable when there is one."""
+        p = jnp.asarray(policy, jnp.int32)
         if "eval" in self._compiled:
-            return self._compiled["eval"].result()(agents, keys)
-        return self.evaluate(agents, keys)
+            return self._compiled["eval"].result()(agents, keys, p)
+        return self.evaluate(agents, keys, p)
 
     def _rows(self) -> Rows:
         return jax.tree.map(jnp.asarray, rows_of(self.setup.cfg))

@@ -25,6 +25,7 @@ from symmgrid_mjx import checkpoint as ckpt
 from symmgrid_mjx import policy as pol
 from symmgrid_mjx.buffer import replay
 from symmgrid_mjx.envs import demos as dm
+from symmgrid_mjx.robot import serl
 from symmgrid_mjx.training import metrics as mt
 from symmgrid_mjx.training.config import TrainConfig
 from symmgrid_mjx.training.logs import Progress, ProgressFn
@@ -41,18 +42,26 @@ def evaluate(trainer: Trainer, agents: Any, key: jax.Array, episodes: int, recor
     """Per run, the means over exactly `episodes` deterministic episodes of `eval_round`'s stats
     ({name: (S,)}: success rate, episode length, final goal distance (m) and angle (rad)), and the
     frames of run 0, world 0 when `record`. The episodes' starts depend on the run's seed alone, so runs
-    that share a seed are evaluated on the same starts."""
-    parts: list[dict[str, np.ndarray]] = []
-    frames = None
+    that share a seed are evaluated on the same starts. With P > 1 policies (a reset-free task's
+    directions) each policy is evaluated on `episodes` episodes from its own tray: `{name}_{direction}`
+    per policy (`serl.DIRECTIONS`), and `{name}` their mean; the frames are policy 0's."""
     seeds = jnp.asarray([sd for _, _, sd in (cfg or trainer.setup.cfg).rows()], jnp.uint32)
-    for r in range(-(-episodes // trainer.setup.eval_worlds)):
-        round_key = jax.random.fold_in(key, r)
-        keys = jax.vmap(lambda sd, k=round_key: jax.random.fold_in(k, sd))(seeds)
-        stats, fr = trainer.eval_call(agents, keys)
-        if record and r == 0:
-            frames = jax.tree.map(lambda x: np.asarray(x[0]), fr)
-        parts.append({k: np.asarray(v) for k, v in stats.items()})
-    means = {k: np.concatenate([p[k] for p in parts], 1)[:, :episodes].mean(1) for k in parts[0]}
+    frames, per_policy = None, []
+    for p in range(trainer.setup.policies):
+        parts: list[dict[str, np.ndarray]] = []
+        for r in range(-(-episodes // trainer.setup.eval_worlds)):
+            round_key = jax.random.fold_in(jax.random.fold_in(key, p) if p else key, r)
+            keys = jax.vmap(lambda sd, k=round_key: jax.random.fold_in(k, sd))(seeds)
+            stats, fr = trainer.eval_call(agents, keys, p)
+            if record and r == 0 and p == 0:
+                frames = jax.tree.map(lambda x: np.asarray(x[0]), fr)
+            parts.append({k: np.asarray(v) for k, v in stats.items()})
+        per_policy.append({k: np.concatenate([x[k] for x in parts], 1)[:, :episodes].mean(1) for k in parts[0]})
+    if len(per_policy) == 1:
+        return per_policy[0], frames
+    means = {k: np.mean([m[k] for m in per_policy], 0) for k in per_policy[0]}
+    for name, m in zip(serl.DIRECTIONS, per_policy, strict=False):
+        means.update({f"{k}_{name}": v for k, v in m.items()})
     return means, frames
 
 
@@ -64,20 +73,28 @@ def _strip_schedule(cfg: TrainConfig) -> dict[str, Any]:
     return d
 
 
-def _demos(trainer: Trainer, run_dir: Path) -> list[dict[str, Any]]:
+def _demos(trainer: Trainer, run_dir: Path) -> tuple[list[dict[str, Any]], list[int] | None]:
+    """The run's demo episodes (collected by the expert and saved the first time) and each one's direction
+    (`task_ids`, a task with trays) or None."""
     path = run_dir / "demos.npz"
     if path.is_file():
-        return dm.load_demos(path)[0]
+        eps, meta = dm.load_demos(path)
+        return eps, meta.get("task_ids")
     cfg = trainer.setup.cfg
     rollout = trainer.demo_call if trainer.demo_rollout is not None else None
     eps, stats = dm.collect_demos(cfg.env, trainer.num_demos, seed=cfg.run.seed + 10_000,
                                   num_worlds=cfg.run.num_worlds, progress=False, rollout=rollout)
     dm.save_demos(path, eps, {"task": cfg.task, "image_size": cfg.env.image_size, **stats})
-    return eps
+    return eps, stats.get("task_ids")
 
 
 def _seed_slice(tree: Any, i: int) -> Any:
     return jax.tree.map(lambda x: x[i], tree)
+
+
+def _updates(ts: Any, i: int, p: int) -> int:
+    """Critic updates of run i: per policy, the most any of its P policies did (each updates on its own)."""
+    return int(np.max(np.asarray(ts.updates[i * p:(i + 1) * p])))
 
 
 def _write_config(run_dir: Path, cfg: TrainConfig) -> None:
@@ -111,6 +128,7 @@ def run(cfg: TrainConfig, *, resume: bool = False, progress_fn: ProgressFn | Non
                          + ", ".join(SCHEDULE_FIELDS))
 
     setup = trainer.setup
+    P = setup.policies  # noqa: N806 - the docs' name for the policies per run
     run_dir.mkdir(parents=True, exist_ok=True)
     _write_config(run_dir, cfg)  # setup succeeded: from here on the directory holds this run
     startup: dict[str, float] = {}
@@ -135,7 +153,7 @@ def run(cfg: TrainConfig, *, resume: bool = False, progress_fn: ProgressFn | Non
                 for i, (k, w, sd) in enumerate(cfg.rows())]
     seeds = [sd for _, _, sd in cfg.rows()]
     host = {"wall_s": 0.0, "episodes": [0] * len(seeds), "recent": [[] for _ in seeds],
-            "false_positives": [0] * len(seeds)}
+            "false_positives": [0] * len(seeds), "recent_policy": [[[] for _ in range(P)] for _ in seeds]}
     if resume:
         if ckpt.latest_checkpoint(run_dir) is None:
             raise ValueError(f"--resume {str(run_dir)!r} is invalid: it has no checkpoint yet; allowed: a run "
@@ -151,6 +169,7 @@ def run(cfg: TrainConfig, *, resume: bool = False, progress_fn: ProgressFn | Non
                          f"run) is too small for env_steps={r.env_steps}; allowed: a trainer compiled for at least as "
                          "many env steps")
     recent = [mt.RunningMean(TRAIN_WINDOW, values) for values in host["recent"]]
+    recent_policy = [[mt.RunningMean(TRAIN_WINDOW, v) for v in run] for run in host["recent_policy"]]  # P > 1 only
     episodes = list(host["episodes"])
     false_positives = list(host["false_positives"])  # steps the reward called a success the privileged one denies
     random_phase = [0, 0]  # (successes, episodes) while acting uniformly at random (before learning starts)
@@ -167,9 +186,12 @@ def run(cfg: TrainConfig, *, resume: bool = False, progress_fn: ProgressFn | Non
         state = {"agent": ts.agent, "rng": ts.rng, "env_steps": ts.env_steps, "updates": ts.updates}
         meta = {"wall_s": wall, "task": cfg.task, "K": cfg.symmetry.K, "width": cfg.symmetry.width, "seeds": seeds,
                 "runs": [list(x) for x in cfg.rows()], "episodes": episodes, "recent": [rm.values for rm in recent],
-                "false_positives": false_positives}
+                "false_positives": false_positives,
+                "recent_policy": [[rm.values for rm in run] for run in recent_policy]}
+        # Run 0's policies: policy 0 is the checkpoint's policy; a reset-free task's others by direction name.
+        others = {serl.DIRECTIONS[p]: _seed_slice(ts.agent, p).policy_params() for p in range(1, P)}
         ckpt.save_checkpoint(run_dir, int(ts.env_steps[0]), state, policy=_seed_slice(ts.agent, 0).policy_params(),
-                             spec=spec, metadata=meta)
+                             policies=others, spec=spec, metadata=meta)
 
     while True:
         steps = int(ts.env_steps[0])
@@ -182,7 +204,7 @@ def run(cfg: TrainConfig, *, resume: bool = False, progress_fn: ProgressFn | Non
             if "first_eval_s" not in startup:
                 startup["first_eval_s"] = time.perf_counter() - t0
                 report(Progress("startup", steps, [], info=dict(startup)))
-            rows = [{**rows_kws[i], "env_steps": steps, "updates": int(ts.updates[i]), "episodes": episodes[i],
+            rows = [{**rows_kws[i], "env_steps": steps, "updates": _updates(ts, i, P), "episodes": episodes[i],
                      "wall_s": wall, "robot_minutes": steps / 10.0 / 60.0,
                      **{f"eval_{k}": float(v[i]) for k, v in ev.items()}, "eval_episodes": r.eval_episodes, **clock}
                     for i in range(len(seeds))]
@@ -197,7 +219,8 @@ def run(cfg: TrainConfig, *, resume: bool = False, progress_fn: ProgressFn | Non
                 break
         if not have_demos:  # after the untrained policy's evaluation, so that comes without waiting for them
             t0 = time.perf_counter()
-            ts = ts.replace(demo=trainer.insert_demos(ts.demo, _demos(trainer, run_dir)))  # one buffer, every run
+            eps, task_ids = _demos(trainer, run_dir)
+            ts = ts.replace(demo=trainer.insert_demos(ts.demo, eps, task_ids if P > 1 else None))  # every run's
             startup["demos_s"] = time.perf_counter() - t0
             have_demos = True
         # Sizes only (a slice of the whole buffer would copy its frames); once learning, always.
@@ -215,15 +238,23 @@ def run(cfg: TrainConfig, *, resume: bool = False, progress_fn: ProgressFn | Non
             if ended.any():
                 recent[i].add(*succ[ended].tolist())
                 episodes[i] += int(ended.sum())
+                if P > 1:  # in time order within each policy's episodes
+                    owner = np.asarray(info["policy"][i])
+                    for p in range(P):
+                        recent_policy[i][p].add(*succ[ended & (owner == p)].tolist())
                 if not learn:
                     random_phase[0] += int((succ[ended] > 0).sum())
                     random_phase[1] += int(ended.sum())
-            row = {**rows_kws[i], "env_steps": int(ts.env_steps[i]), "updates": int(ts.updates[i]), "wall_s": wall,
+            row = {**rows_kws[i], "env_steps": int(ts.env_steps[i]), "updates": _updates(ts, i, P), "wall_s": wall,
                    "robot_minutes": int(ts.env_steps[i]) / 10.0 / 60.0, "episodes": episodes[i],
                    "train_success": recent[i].value if len(recent[i]) else 0.0,
                    "false_positives": false_positives[i]}
+            if P > 1:
+                row.update({f"train_success_{serl.DIRECTIONS[p]}": rm.value if len(rm) else 0.0
+                            for p, rm in enumerate(recent_policy[i])})
+                row.update({f"updates_{serl.DIRECTIONS[p]}": int(ts.updates[i * P + p]) for p in range(P)})
             row.update({k: float(np.mean(v[i])) for k, v in info.items()
-                        if k not in ("done", "success", "false_positive")})
+                        if k not in ("done", "success", "false_positive", "policy")})
             rows.append(row)
         report(Progress("train", int(ts.env_steps[0]), rows))
         if int(ts.env_steps[0]) >= next_ckpt:

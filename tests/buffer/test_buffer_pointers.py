@@ -17,10 +17,9 @@ def _spec(K=27, n=3, capacity=30, unit="real", hint=5, frame="relative"):  # F =
 def _check_all_valid(spec, st, expected_valid):
     """Exhaustive: every valid transition's obs/next frames carry its ids. Returns #wrap cases seen."""
     F, L = spec.frame_capacity, int(st.lane_limit)
-    t = int(st.t)
     wraps = 0
     for w in range(spec.num_worlds):
-        oldest = int(st.oldest[w])
+        t, oldest = int(st.t[w]), int(st.oldest[w])
         assert t - oldest == expected_valid[w]
         for j in range(oldest, t):
             s = j % L
@@ -69,6 +68,41 @@ def test_pointers_exhaustive_over_7x_capacity(max_len, run_capacity):
         assert int(size(spec, st)) == spec.capacity
     if run_capacity is not None:  # nothing was written past the run's ring
         assert not np.any(np.asarray(st.state)[:, L:]) and not np.any(np.asarray(st.valid)[:, L:])
+
+
+def test_two_buffers_share_the_worlds_episode_by_episode():
+    """Two policies' buffers over the same N worlds (relocation's forward/backward): each episode goes whole
+    to the buffer of the policy that acts in it (`insert(..., active=)`); every stored transition of either
+    buffer still carries its own frames, across many episode switches and ring wrap-arounds, and the two
+    hold exactly the transitions given to each."""
+    spec = _spec(n=3, capacity=30)
+    bufs = [init(spec), init(spec)]
+    stream = Stream(spec.num_worlds, seed=3, max_len=4)
+    owner = np.zeros(spec.num_worlds, int)  # the policy of each world's current episode
+    ids = [[[] for _ in range(spec.num_worlds)] for _ in range(2)]  # obs ids given to each buffer, per lane
+    switches = 0
+    for _ in range(8 * spec.lane_capacity):
+        tr = stream.step()
+        for p in range(2):
+            bufs[p] = insert(spec, bufs[p], tr, active=owner == p)
+            for w in np.flatnonzero(owner == p):
+                ids[p][w].append(int(tr["observations"]["state"][w, 0]))
+        flip = tr["dones"] & (stream.rng.random(spec.num_worlds) < 0.5)
+        switches += int(flip.sum())
+        owner = np.where(flip, 1 - owner, owner)
+    assert switches > 10
+    for p in range(2):
+        st = jax.device_get(bufs[p])
+        assert np.array_equal(st.t, [len(x) for x in ids[p]])  # a lane counts only what it was given
+        for w in range(spec.num_worlds):
+            held = [int(st.state[w, j % spec.lane_capacity, 0]) for j in range(int(st.oldest[w]), int(st.t[w]))]
+            assert held and held == ids[p][w][len(ids[p][w]) - len(held):]  # the newest, in order
+        expected = [int(st.t[w]) - int(st.oldest[w]) for w in range(spec.num_worlds)]
+        _check_all_valid(spec, st, expected)
+        b = jax.device_get(make_buffer(spec).sample(bufs[p], jax.random.key(p), 64))
+        assert np.array_equal(unstamp(b["observations"]["wrist_1"]), b["observations"]["state"][:, 0])
+        assert np.array_equal(unstamp(b["next_observations"]["wrist_1"]), b["next_observations"]["state"][:, 1])
+        assert set(b["observations"]["state"][:, 0].astype(int)) <= {i for lane in ids[p] for i in lane}
 
 
 @pytest.mark.parametrize("frame", ["relative", "base"])

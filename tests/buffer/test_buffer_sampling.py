@@ -189,7 +189,7 @@ def test_donation_reuses_the_state():
     old = st.frames["front"]
     st = fns.insert(st, Stream(2, seed=5).step())
     assert old.is_deleted()  # donated: the caller's old buffers are consumed, storage updated in place
-    assert int(st.t) == 3
+    assert np.array_equal(st.t, [3, 3])
 
 
 def test_sample_mixed_half_and_half():

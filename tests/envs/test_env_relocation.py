@@ -215,6 +215,16 @@ def test_reset_free_start_keeps_the_ball_and_flips_the_direction_after_success(e
                                  orl.RESET_NOISE + 1e-6)
 
 
+def test_auto_reset_is_reset_free(env, expert_runs):
+    """`step_or_reset` (what `BatchedEnv` steps with) restarts an ended world as `reset_keep_objects` does."""
+    end = expert_runs["end"]
+    keys = jax.random.split(jax.random.PRNGKey(4), WORLDS)
+    s = jax.jit(jax.vmap(env.step_or_reset))(end, jnp.zeros((WORLDS, 7)), keys)
+    want = expert_runs["reset_free"].pipeline_state.qpos
+    np.testing.assert_array_equal(np.asarray(s.pipeline_state.qpos), np.asarray(want))
+    assert np.asarray(s.info["task_id"]).tolist() == [1, 0, 1, 0] and np.all(np.asarray(s.info["reset_step"]) == 1)
+
+
 @pytest.mark.slow
 def test_scene_steps_under_warp_and_c(env, fns, reset_state):
     """Both physics paths: MJX-Warp (2 worlds, one step) and MuJoCo C (the module's env)."""

@@ -6,6 +6,7 @@ from the reset joints of the orientation SERL's reset commands."""
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 
 import jax
@@ -16,10 +17,11 @@ import pytest
 from symmgrid_mjx.envs import EnvConfig, registry
 from symmgrid_mjx.envs.base import CONTROLLERS, BatchedEnv, controller_params
 from symmgrid_mjx.fake_robot import FakeRobot, serve
-from symmgrid_mjx.hardware.client import FrankaClient, impedance_from_serl, impedance_to_serl
+from symmgrid_mjx.hardware.client import FrankaClient
 from symmgrid_mjx.hardware.real_env import RealFrankaEnv
 from symmgrid_mjx.robot import controller as ctl
 from symmgrid_mjx.robot import fr3, serl
+from symmgrid_mjx.robot.update_param import impedance_from_serl, impedance_to_serl
 
 SIZE = 32
 STEPS = 8
@@ -121,3 +123,12 @@ def test_each_task_simulates_its_own_serl_parameter_sets() -> None:
     assert set(CONTROLLERS) == {"compliance", "precision", "default"}
     with pytest.raises(ValueError, match=r"^controller='stiff' is invalid; allowed: compliance, precision, default$"):
         controller_params("stiff", serl.PEG_INSERT)
+    # The robot's names and ranges (robot.update_param): a body the real controller refuses, the sim refuses too.
+    for (key, v), why in [(("translational_clip_xy", 0.004), r'unknown parameter "translational_clip_xy"; allowed: '),
+                          (("filter_per_ms", 0.5), r'unknown parameter "filter_per_ms"; allowed: '),
+                          (("translational_stiffness", 7000.0),
+                           r"parameter 'translational_stiffness'=7000 out of range; allowed: 0\.\.6000 ")]:
+        body = ((key, v),)
+        with pytest.raises(ValueError, match=rf"^peg_insert precision_param: {why}") as e:
+            controller_params("precision", dataclasses.replace(serl.PEG_INSERT, precision_param=body))
+        assert "\n" not in str(e.value)

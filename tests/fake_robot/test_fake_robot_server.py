@@ -17,9 +17,10 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from symmgrid_mjx.fake_robot import FakeRobotProcess
-from symmgrid_mjx.hardware.client import FrankaClient, RobotError, impedance_from_serl, impedance_to_serl
+from symmgrid_mjx.hardware.client import FrankaClient, RobotError
 from symmgrid_mjx.robot import controller as ctl
 from symmgrid_mjx.robot import fr3
+from symmgrid_mjx.robot.update_param import impedance_from_serl, impedance_to_serl
 
 TOKEN = "test-token-123"  # conftest's server requires it
 

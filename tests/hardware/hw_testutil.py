@@ -50,8 +50,10 @@ def save_tiny_policy(
     image_size: int = 128,
     action_dim: int = 6,
     seed: int = 0,
+    directions: bool = False,
 ) -> Path:
-    """A random-weight conv policy checkpoint (the learner's format) with its spec; returns run_dir."""
+    """A random-weight conv policy checkpoint (the learner's format) with its spec; returns run_dir.
+    `directions`: a reset-free checkpoint, the policy (forward) and a "backward" one (other weights)."""
     from symmgrid_mjx import checkpoint as ckpt
     from symmgrid_mjx import policy as pol
     from symmgrid_mjx.agents import networks as nets
@@ -63,8 +65,30 @@ def save_tiny_policy(
     r = np.random.default_rng(seed)
     obs = {"state": r.normal(size=(1, 19)).astype(np.float32)}
     obs |= {c: r.integers(0, 256, (1, image_size, image_size, 3), dtype=np.uint8) for c in cameras}
-    p = nets.init_params(cfg, jax.random.PRNGKey(seed), obs, num_critics=2)
-    params = nets.PolicyParams(encoder=p["encoder"], actor=p["actor"], config=cfg)
+    def policy(k: int) -> nets.PolicyParams:
+        p = nets.init_params(cfg, jax.random.PRNGKey(k), obs, num_critics=2)
+        return nets.PolicyParams(encoder=p["encoder"], actor=p["actor"], config=cfg)
+
     spec = pol.spec_from_observation(obs, action_dim, task, batched=True)
-    ckpt.save_checkpoint(run_dir, 1, {"step": np.int32(1)}, policy=params, spec=spec)
+    others = {"backward": policy(seed + 1)} if directions else None
+    ckpt.save_checkpoint(run_dir, 1, {"step": np.int32(1)}, policy=policy(seed), policies=others, spec=spec)
     return run_dir
+
+
+def save_constant_classifier(folder: Path, task: str, image_size: int, cameras: tuple[str, ...],
+                             success: bool) -> Path:
+    """A reward classifier folder (`reward.save_classifier`) whose answer is always `success`: the logit
+    layer's kernel zeroed, its bias +-20."""
+    from symmgrid_mjx import reward as rw
+    from symmgrid_mjx.agents import NetworkConfig
+    from symmgrid_mjx.agents import classifier as C
+
+    net = NetworkConfig(image_keys=cameras, use_proprio=False, conv_features=(4, 4), hidden_dims=(8,),
+                        bottleneck_dim=4, num_spatial_blocks=2)
+    cfg = C.ClassifierConfig(network=net)
+    frames = {c: np.zeros((1, image_size, image_size, 3), np.uint8) for c in cameras}
+    params = jax.tree.map(np.asarray, C.init_classifier(cfg, frames, jax.random.PRNGKey(0)))
+    logit = params["params"]["logit"]
+    logit["kernel"] = np.zeros_like(logit["kernel"])
+    logit["bias"] = np.full_like(logit["bias"], 20.0 if success else -20.0)
+    return rw.save_classifier(folder, rw.ClassifierSpec(task, image_size, cfg), params)

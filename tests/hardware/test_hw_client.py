@@ -10,18 +10,15 @@ import pytest
 from hw_testutil import TOKEN, free_port, start_server
 
 from symmgrid_mjx.fake_robot import FakeRobotProcess
-from symmgrid_mjx.hardware.client import (
+from symmgrid_mjx.hardware.client import URL_FORM, FrankaClient, RobotError, parse_robot_url
+from symmgrid_mjx.robot import controller as ctl
+from symmgrid_mjx.robot.update_param import (
     SERL_PARAM_RANGES,
-    URL_FORM,
-    FrankaClient,
-    RobotError,
     check_serl_params,
     impedance_from_serl,
     impedance_to_serl,
-    parse_robot_url,
     serl_param_names,
 )
-from symmgrid_mjx.robot import controller as ctl
 
 
 @pytest.fixture(scope="module")

@@ -1,5 +1,5 @@
 """`deploy` end to end against a fake-robot process: a short recorded episode, the spec refusal, bad
-arguments, an unreachable robot, and Ctrl-C holding the pose."""
+arguments, an unreachable robot, Ctrl-C holding the pose, and relocation's forward/backward cycle."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import time
 
 import numpy as np
 import pytest
-from hw_testutil import free_port, save_tiny_policy, start_server
+from hw_testutil import free_port, save_constant_classifier, save_tiny_policy, start_server
 
 from symmgrid_mjx.fake_robot import FakeRobotProcess
 from symmgrid_mjx.hardware.client import URL_FORM, FrankaClient
@@ -148,3 +148,33 @@ def test_deploy_checks_the_robot_url_before_loading_the_policy() -> None:
                         "--episodes", "1"], capture_output=True, text=True, timeout=120, env=ENV)
     assert r.returncode == 2 and r.stdout == ""
     assert r.stderr.count("\n") == 1 and r.stderr.startswith("deploy: error: --robot 'ftp://x' is invalid")
+
+
+@pytest.mark.slow
+def test_deploy_cycles_forward_and_backward_on_relocation(runs, tmp_path) -> None:
+    """A reset-free checkpoint: each episode on its direction's tray with that direction's policy, the other
+    direction after a success (a classifier that always says success), one direction on request."""
+    srv = start_server("--task", "object_relocation", "--image-size", "32")
+    try:
+        run = save_tiny_policy(tmp_path / "reloc", task="object_relocation", cameras=("wrist_1", "front"),
+                               image_size=32, action_dim=7, directions=True)
+        clf = save_constant_classifier(tmp_path / "clf", "object_relocation", 32, ("front",), success=True)
+        out = tmp_path / "cycle" / "deploy.jsonl"
+        r = _deploy("--checkpoint", str(run), "--robot", srv.url, "--episodes", "3", "--max-steps", "3",
+                    "--classifier", str(clf), "--out", str(out))
+        assert r.returncode == 0, r.stderr
+        recs = [json.loads(x) for x in out.read_text().splitlines()]
+        assert [x["direction"] for x in recs] == ["forward", "backward", "forward"]
+        assert all(x["success"] and x["steps"] == 1 for x in recs)
+        eps = [np.load(out.parent / x["file"]) for x in recs]
+        assert eps[0]["reset_pose"][1] > eps[1]["reset_pose"][1] + 0.1  # tray 0's reset y, then tray 1's
+        out = tmp_path / "bw" / "deploy.jsonl"
+        r = _deploy("--checkpoint", str(run), "--robot", srv.url, "--episodes", "2", "--max-steps", "3",
+                    "--classifier", str(clf), "--direction", "backward", "--out", str(out))
+        assert r.returncode == 0, r.stderr
+        assert [json.loads(x)["direction"] for x in out.read_text().splitlines()] == ["backward"] * 2
+    finally:
+        srv.stop()
+    r = _deploy("--checkpoint", str(runs["good"]), "--robot", "http://127.0.0.1:9/", "--episodes", "1",
+                "--direction", "forward")
+    assert r.returncode == 2 and "holds one policy" in r.stderr and len(r.stderr.strip().splitlines()) == 1

@@ -47,7 +47,7 @@ def trained(tmp_path_factory):
     demo = {"observations": obs, "actions": jnp.zeros((1, 6)), "rewards": jnp.ones(1), "masks": jnp.zeros(1),
             "dones": jnp.ones(1, bool), "next_observations": obs,
             "reset_pose": jnp.array([[0.5, 0, 0.2, 1, 0, 0, 0.0]])}
-    ts = ts.replace(demo=replay.insert(trainer.setup.demo_spec, ts.demo, demo))
+    ts = ts.replace(demo=jax.vmap(lambda d: replay.insert(trainer.setup.demo_spec, d, demo))(ts.demo))
     ts, info = trainer.train(ts)
     ts, _ = trainer.train(ts)  # donates the first call's state
     jax.block_until_ready(ts.env_steps)

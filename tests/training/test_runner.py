@@ -146,7 +146,7 @@ def test_seeds_vmapped_together_equal_seeds_run_alone(tiny_run, multi_seed_train
 
     def drive(trainer, seeds):  # `alone` reuses the run's precompiled programs (a plain jit call would recompile)
         ts = trainer.initial_state(seeds)
-        ts = ts.replace(demo=replay.insert(trainer.setup.demo_spec, ts.demo, one))
+        ts = ts.replace(demo=jax.vmap(lambda d: replay.insert(trainer.setup.demo_spec, d, one))(ts.demo))
         ts, _ = trainer.step(ts, False)
         ts, _ = trainer.step(ts, True)
         return ts

@@ -40,7 +40,7 @@ def one_train_call(trainer) -> dict:
     from symmgrid_mjx.buffer import replay
 
     ts = trainer.initial_state()
-    ts = ts.replace(demo=replay.insert(trainer.setup.demo_spec, ts.demo, one_transition()))
+    ts = ts.replace(demo=jax.vmap(lambda d: replay.insert(trainer.setup.demo_spec, d, one_transition()))(ts.demo))
     ts, _ = trainer.train(ts)  # policy steps of every world (inserted online) + the seeds' updates
     return {"state": np.asarray(ts.env.obs["state"]).tolist(),
             "critic": [float(np.asarray(x).sum()) for x in jax.tree.leaves(ts.agent.critic)],

@@ -43,6 +43,7 @@ FINGERTIP_BELOW_TCP = 0.002
 class ObjectRelocationTask(Task):
     scene = "object_relocation"
     tool = None
+    reset_free = True
     homography_plane_z = FLOOR_Z  # the front camera's warp is exact on the trays' floor, where the ball rests
 
     def __init__(self, m: mujoco.MjModel, params: serl.TaskParams) -> None:
