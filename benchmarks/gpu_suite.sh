@@ -1,15 +1,16 @@
 #!/usr/bin/env bash
 # The GPU benchmarks, from any directory on a machine with one NVIDIA GPU:
-#   bash benchmarks/gpu_suite.sh [env|learner|buffer|study|prestudy|classifier|cable ...]     (default: all)
+#   bash benchmarks/gpu_suite.sh [env|learner|buffer|study|prestudy|classifier|cable|relocation ...] (default: all)
 # Each mode writes benchmarks/results/<benchmark>_<gpu>.json (e.g. env_throughput_h100.json; the study also
 # its _curves.png, and its run dirs under runs/); then RESULTS.md is regenerated from every JSON there.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-[ $# -gt 0 ] || set -- env learner buffer study prestudy classifier cable
+[ $# -gt 0 ] || set -- env learner buffer study prestudy classifier cable relocation
 for mode in "$@"; do
   case $mode in
-    env|learner|buffer|study|prestudy|classifier|cable) ;;
-    *) echo "unknown mode $mode; allowed: env, learner, buffer, study, prestudy, classifier, cable" >&2; exit 2 ;;
+    env|learner|buffer|study|prestudy|classifier|cable|relocation) ;;
+    *) echo "unknown mode $mode; allowed: env, learner, buffer, study, prestudy, classifier, cable, relocation" >&2
+       exit 2 ;;
   esac
 done
 GPU=$(nvidia-smi --query-gpu=name --format=csv,noheader | head -1)
@@ -60,6 +61,20 @@ for mode in "$@"; do
       fi
       [ -f runs/clf_cable128/classifier/classifier.json ] || python benchmarks/reward_classifier.py \
         --task cable_route --image-size 128 --per-class 1000 --episodes 1000 --out runs/clf_cable128 --device-tag "$TAG" ;;
+    relocation)  # object relocation, reset-free forward/backward from the wrist and the warped front camera: K x W =
+                 # {1,3,9,27} x {0.175,0.3}, 3 seeds (K = 1 once per seed: 21 runs, each two policies), the robot's
+                 # regime to 10,000 env steps, in 3 programs of 7 runs (resumable: rerun the same line); then
+                 # its front-camera reward classifier on 1,000 fresh episodes
+      if [ -f runs/relocation_study/study.json ]; then
+        python benchmarks/prestudy.py --study-dir runs/relocation_study --resume --name object_relocation_study \
+          --device-tag "$TAG"
+      else
+        python benchmarks/prestudy.py --study-dir runs/relocation_study --name object_relocation_study --device-tag "$TAG" \
+          -- --task object_relocation --K 1,3,9,27 --width 0.175,0.3 --seeds 3 --parallel-runs 7
+      fi
+      [ -f runs/clf_reloc128/classifier/classifier.json ] || python benchmarks/reward_classifier.py \
+        --task object_relocation --image-size 128 --per-class 1000 --episodes 1000 --out runs/clf_reloc128 \
+        --device-tag "$TAG" ;;
   esac
 done
 python benchmarks/report.py

@@ -86,7 +86,8 @@ def bench(overrides: dict[str, Any], seeds: int, calls: int) -> dict[str, Any]:
 
     def updates_only(ts: programs.TrainState, key: jax.Array):
         def body(agent, k):
-            agent, info = programs.seed_updates(setup, agent, ts.online, ts.demo, ts.grid, jax.random.split(k, seeds))
+            keys = jax.random.split(k, seeds)
+            agent, _, info = programs.seed_updates(setup, agent, ts.online, ts.demo, ts.grid, keys)
             return agent, info["critic_loss"]
         n = run.iters_per_call
         return rlpd.scan_loop(body, ts.agent, jax.random.split(key, n), n, setup.agent_cfg)
@@ -95,7 +96,7 @@ def bench(overrides: dict[str, Any], seeds: int, calls: int) -> dict[str, Any]:
     keys = iter(jax.random.split(jax.random.PRNGKey(1), calls + 1))
     upd_first, upd_t = _timed(lambda: upd(box["ts"], next(keys)), calls)
     ekeys = jax.random.split(jax.random.PRNGKey(2), seeds)
-    eval_first, eval_t = _timed(lambda: trainer.evaluate(box["ts"].agent, ekeys), max(1, calls // 2))
+    eval_first, eval_t = _timed(lambda: trainer.eval_call(box["ts"].agent, ekeys), max(1, calls // 2))
     med = statistics.median
     n_upd = seeds * run.updates_per_iter * run.iters_per_call
     train_ms, collect_ms, upd_ms = 1e3 * med(train_t), 1e3 * med(collect_t), 1e3 * med(upd_t)

@@ -98,7 +98,8 @@ class TensorBoardLog:
 
 
 def plot_curves(run_dir: Path, rows: Sequence[dict[str, Any]]) -> None:
-    """`learning_curve.png`: success against env steps and wall-clock, final goal distance and angle."""
+    """`learning_curve.png`: success against env steps and wall-clock (each direction too, where the run has
+    two policies), final goal distance and angle."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -126,6 +127,10 @@ def plot_curves(run_dir: Path, rows: Sequence[dict[str, Any]]) -> None:
                         label=f"train s{sd} (running 50)")
             if ev:
                 ax.plot([r[xkey] for r in ev], [r["eval_success"] for r in ev], "o-", color=c, label=f"eval s{sd}")
+                for way, style in (("forward", "^--"), ("backward", "v:")):  # a reset-free task's two policies
+                    if f"eval_success_{way}" in ev[0]:
+                        ax.plot([r[xkey] for r in ev], [r[f"eval_success_{way}"] for r in ev], style, color=c,
+                                alpha=0.7, ms=4, label=f"eval {way} s{sd}")
         ax.set_xlabel(xlabel)
         ax.set_ylabel("success rate")
         ax.set_ylim(-0.02, 1.02)
@@ -199,8 +204,11 @@ class RunLogger:
         cm = [round(100 * r["eval_goal_distance"], 1) for r in p.rows]
         deg = [round(float(np.degrees(r["eval_goal_angle"])), 1) for r in p.rows]
         self.bar.set_postfix(eval=f"{sr.mean():.2f}")
-        self.log(f"eval @ {p.env_steps} env steps, {p.rows[0]['wall_s']:.0f} s: success {np.round(sr, 2).tolist()}, "
-                 f"final goal distance {cm} cm, angle {deg} deg ({p.rows[0]['eval_episodes']} episodes per seed)")
+        ways = [k.removeprefix("eval_success_") for k in p.rows[0] if k.startswith("eval_success_")]
+        by_way = "".join(f", {w} {[round(r[f'eval_success_{w}'], 2) for r in p.rows]}" for w in ways)
+        self.log(f"eval @ {p.env_steps} env steps, {p.rows[0]['wall_s']:.0f} s: success {np.round(sr, 2).tolist()}"
+                 f"{by_way}, final goal distance {cm} cm, angle {deg} deg ({p.rows[0]['eval_episodes']} episodes "
+                 "per seed" + (" and direction)" if ways else ")"))
 
     def close(self) -> None:
         if self.metrics is None:
