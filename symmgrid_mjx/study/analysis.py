@@ -2,6 +2,11 @@
 robot-equivalent minutes to a success threshold, the bootstrap CI of the nAUC ratio, one summary row per
 (K, W), the paper's numbers for a side-by-side, and the CSV/JSON/markdown tables. NumPy only.
 
+A reset-free task (object relocation: a forward and a backward policy per run) adds, where its runs have
+them, per-direction eval curves and the training-success curve; its rows then gain the final eval success
+per direction and the env steps to the task's training-success threshold (`TRAIN_CRITERIA`: relocation 60%,
+as the paper). Runs without them (peg, cable) give the rows they always gave.
+
 Conventions:
 - nAUC, standard form (the one to report): trapezoid of the success curve over [x0, x_end] in env steps,
   divided by (x_end - x0) * 1.0; one value per seed.
@@ -9,7 +14,8 @@ Conventions:
   seed-mean curve over learner steps divided by x_end * max(y).
 - Learner steps = critic updates / critic_actor_ratio (one per actor update, SERL's `update_steps`).
 - SEM = std(ddof=1) / sqrt(n); 0.0 for n = 1; None for n = 0.
-- A threshold is reached at the first eval point with success >= threshold (no interpolation).
+- A threshold is reached at the first eval point with success >= threshold (no interpolation); a
+  training-success threshold at the first train row whose running success (last 50 episodes) >= it.
 """
 
 from __future__ import annotations
@@ -19,6 +25,7 @@ import dataclasses
 import io
 import json
 import math
+import re
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -43,11 +50,21 @@ CONTROL_HZ = 10.0  # SERL's env rate: one env step = 0.1 s of robot time
 SERL_RESET_S = 3.5
 
 
+EVAL_FIELDS = ("env_steps", "learner_steps", "success", "episodes")
+TRAIN_FIELDS = ("train_env_steps", "train_success", "train_episodes")
+_DIRECTION_NAME = re.compile(r"[a-z][a-z0-9]*")
+
+
 @dataclasses.dataclass(frozen=True, eq=False)  # arrays: no element-wise ==
 class RunCurve:
     """One run's evaluation curve: K, width (m), seed, and per eval point the env steps, learner steps
     (critic updates / critic_actor_ratio), eval success in [0, 1], cumulative training episodes and, where
-    recorded, the wall-clock since the run's program started (compile included), seconds."""
+    recorded, the wall-clock since the run's program started (compile included), seconds.
+
+    Where the run has them: `direction_success`, per policy of a reset-free task (name -> eval success at
+    the same eval points; `success` is then their mean, as the runner logs it), and the training-success
+    curve: per train row the env steps, the running training success (mean over the last 50 training
+    episodes, every direction) and the cumulative training episodes (all three, or none)."""
 
     K: int
     width: float
@@ -57,6 +74,10 @@ class RunCurve:
     success: np.ndarray
     episodes: np.ndarray
     wall_s: np.ndarray | None = None
+    direction_success: Mapping[str, np.ndarray] | None = None
+    train_env_steps: np.ndarray | None = None
+    train_success: np.ndarray | None = None
+    train_episodes: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         if isinstance(self.K, bool) or not isinstance(self.K, int | np.integer) or self.K < 1:
@@ -68,38 +89,85 @@ class RunCurve:
         object.__setattr__(self, "K", int(self.K))
         object.__setattr__(self, "width", float(self.width))
         object.__setattr__(self, "seed", int(self.seed))
+        self._set_curve(EVAL_FIELDS + (("wall_s",) if self.wall_s is not None else ()), "env_steps")
+        _check_success(self.success, self.label)
+        self._set_directions()
+        given = [name for name in TRAIN_FIELDS if getattr(self, name) is not None]
+        if given and len(given) < len(TRAIN_FIELDS):
+            raise ValueError(f"{self.label}: the training curve has {', '.join(given)} only; allowed: all of "
+                             f"{', '.join(TRAIN_FIELDS)}, or none")
+        if given:
+            self._set_curve(TRAIN_FIELDS, "train_env_steps")
+            _check_success(self.train_success, f"{self.label} train_success")
+
+    def _set_curve(self, names: Sequence[str], lead: str) -> None:
+        """Arrays of one curve: non-empty, finite, equal lengths; all but the success rates non-decreasing
+        and >= 0."""
         n = None
-        for name in ("env_steps", "learner_steps", "success", "episodes", "wall_s"):
-            if name == "wall_s" and self.wall_s is None:
-                continue
+        for name in names:
             a = _array(getattr(self, name), f"{self.label} {name}")
             if n is not None and a.size != n:
-                raise ValueError(f"{self.label}: {name} has {a.size} points but env_steps has {n}; "
+                raise ValueError(f"{self.label}: {name} has {a.size} points but {lead} has {n}; "
                                  "allowed: equal lengths")
             n = a.size
-            if name != "success" and np.any(np.diff(a) < 0):
+            if not name.endswith("success") and np.any(np.diff(a) < 0):
                 raise ValueError(f"{self.label}: {name} decreases; allowed: non-decreasing values")
-            if name != "success" and a[0] < 0:
+            if not name.endswith("success") and a[0] < 0:
                 raise ValueError(f"{self.label}: {name}[0]={a[0]:g}; allowed: >= 0")
             object.__setattr__(self, name, a)
-        _check_success(self.success, self.label)
+
+    def _set_directions(self) -> None:
+        d = self.direction_success
+        if d is None:
+            return
+        if not isinstance(d, Mapping) or not d:
+            raise ValueError(f"{self.label}: direction_success={d!r} is invalid; allowed: a non-empty mapping "
+                             "direction name -> eval success, or None")
+        out = {}
+        for name, v in d.items():
+            if not (isinstance(name, str) and _DIRECTION_NAME.fullmatch(name)):
+                raise ValueError(f"{self.label}: direction name {name!r} is invalid; allowed: lower-case letters "
+                                 "and digits, starting with a letter (e.g. forward)")
+            a = _array(v, f"{self.label} direction_success[{name!r}]")
+            if a.size != self.env_steps.size:
+                raise ValueError(f"{self.label}: direction_success[{name!r}] has {a.size} points but env_steps has "
+                                 f"{self.env_steps.size}; allowed: equal lengths")
+            _check_success(a, f"{self.label} direction_success[{name!r}]")
+            out[name] = a
+        object.__setattr__(self, "direction_success", out)
 
     @property
     def label(self) -> str:
         return f"run K={self.K} W={self.width} seed={self.seed}"
 
+    @property
+    def directions(self) -> tuple[str, ...]:
+        """The policies' names with an eval curve of their own (a reset-free task's), in order; () if none."""
+        return tuple(self.direction_success or ())
+
+    @property
+    def has_train_curve(self) -> bool:
+        return self.train_env_steps is not None
+
     @classmethod
     def from_mapping(cls, d: Mapping[str, Any]) -> RunCurve:
-        """From a dict with the field names as keys (e.g. a JSON record)."""
-        missing = [f.name for f in dataclasses.fields(cls) if f.name not in d and f.name != "wall_s"]
+        """From a dict with the field names as keys (e.g. a JSON record); the optional fields may be absent."""
+        optional = {"wall_s", "direction_success", *TRAIN_FIELDS}
+        missing = [f.name for f in dataclasses.fields(cls) if f.name not in d and f.name not in optional]
         if missing:
             raise ValueError(f"run record lacks {', '.join(missing)}; allowed: a mapping with "
-                             f"{', '.join(f.name for f in dataclasses.fields(cls))}")
+                             f"{', '.join(f.name for f in dataclasses.fields(cls) if f.name not in optional)} "
+                             f"(optional: {', '.join(sorted(optional))})")
         return cls(**{f.name: d[f.name] for f in dataclasses.fields(cls) if f.name in d})
 
     def to_dict(self) -> dict[str, Any]:
-        keys = ("env_steps", "learner_steps", "success", "episodes") + (("wall_s",) if self.wall_s is not None else ())
-        return {"K": self.K, "width": self.width, "seed": self.seed, **{k: getattr(self, k).tolist() for k in keys}}
+        """The record `from_mapping` reads back; optional fields only where the run has them."""
+        keys = EVAL_FIELDS + (("wall_s",) if self.wall_s is not None else ())
+        keys += TRAIN_FIELDS if self.has_train_curve else ()
+        out = {"K": self.K, "width": self.width, "seed": self.seed, **{k: getattr(self, k).tolist() for k in keys}}
+        if self.direction_success is not None:
+            out["direction_success"] = {k: v.tolist() for k, v in self.direction_success.items()}
+        return out
 
 
 def as_curve(run: RunCurve | Mapping[str, Any]) -> RunCurve:
@@ -224,6 +292,46 @@ def wallclock_to_threshold(run: RunCurve | Mapping[str, Any], threshold: float =
     return None if i is None or c.wall_s is None else float(c.wall_s[i])
 
 
+# Per task, a criterion on the running training success (train rows' `train_success`, the mean over the last
+# 50 training episodes) besides the eval threshold every task has (the study's, 90%): the paper reports
+# object relocation's "60% training success reached at 10,000 env steps (SERL) vs 5,851 (SymmGrid)". Tasks
+# without an entry (peg, cable) have no training criterion; their rows stay as they were.
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainCriterion:
+    """Env steps to a running training success >= `threshold`, counted only at train rows with at least
+    `min_episodes` training episodes (0: the logged running mean as it is, however few episodes it holds)."""
+
+    threshold: float
+    min_episodes: int = 0
+
+
+TRAIN_CRITERIA: dict[str, TrainCriterion] = {"object_relocation": TrainCriterion(threshold=0.6)}
+
+
+def train_steps_to_threshold(run: RunCurve | Mapping[str, Any], threshold: float = 0.6, min_episodes: int = 0,
+                             until: float | None = None) -> float | None:
+    """Env steps at the first train row whose running training success >= `threshold` with at least
+    `min_episodes` training episodes by then, at or before `until` env steps (default: the whole curve);
+    None if never reached."""
+    c = as_curve(run)
+    i = _train_crossing(c, threshold, min_episodes, until)
+    return None if i is None else float(c.train_env_steps[i])
+
+
+def _train_crossing(c: RunCurve, threshold: float, min_episodes: int, until: float | None) -> int | None:
+    if not c.has_train_curve:
+        raise ValueError(f"{c.label} has no training-success curve; allowed: a run with train_env_steps, "
+                         "train_success and train_episodes (the train rows' env_steps, train_success, episodes)")
+    if isinstance(min_episodes, bool) or not isinstance(min_episodes, int | np.integer) or min_episodes < 0:
+        raise ValueError(f"min_episodes={min_episodes!r} is invalid; allowed: an integer >= 0")
+    if until is not None and not math.isfinite(until):
+        raise ValueError(f"until={until!r} is invalid; allowed: a finite number of env steps, or None")
+    i = _crossing(c.train_env_steps, np.where(c.train_episodes >= min_episodes, c.train_success, 0.0), threshold)
+    return None if i is None or (until is not None and c.train_env_steps[i] > until) else i
+
+
 # ---------------------------------------------------------------------------------------------------------
 # Statistics
 
@@ -275,6 +383,19 @@ SCALAR_COLUMNS = (
     "nauc_paper", "nauc_paper_ratio", "final_success_mean", "final_success_sem",
     "success_at_env_steps", "success_at_mean", "success_at_sem",
 )
+# Only in rows whose runs have them: per direction d (a reset-free task's policies, `RunCurve.direction_success`)
+# its final eval success (and at `success_at`), and steps to the training-success threshold (`train_threshold`).
+DIRECTION_COLUMNS = ("final_success_{d}_mean", "final_success_{d}_sem", "success_at_{d}_mean", "success_at_{d}_sem")
+TRAIN_COLUMNS = ("train_threshold", "train_min_episodes", "train_steps_to_threshold_mean",
+                 "train_steps_to_threshold_sem", "train_n_reached")
+
+
+def scalar_columns(rows: Sequence[Mapping[str, Any]]) -> list[str]:
+    """The scalar keys the rows have, in table order: SCALAR_COLUMNS, then per direction DIRECTION_COLUMNS,
+    then TRAIN_COLUMNS."""
+    dirs = list(dict.fromkeys(d for r in rows for d in r.get("directions", ())))
+    cols = [*SCALAR_COLUMNS, *(c.format(d=d) for d in dirs for c in DIRECTION_COLUMNS), *TRAIN_COLUMNS]
+    return [c for c in cols if any(c in r for r in rows)]
 
 
 def _key(width: float) -> float:
@@ -282,20 +403,28 @@ def _key(width: float) -> float:
 
 
 def _truncate(c: RunCurve, lo: float, hi: float) -> RunCurve:
+    """The eval curve (and per-direction curves) inside [lo, hi]; the training curve as it is."""
     keep = (c.env_steps >= lo) & (c.env_steps <= hi)
-    keys = ("env_steps", "learner_steps", "success", "episodes") + (("wall_s",) if c.wall_s is not None else ())
-    return dataclasses.replace(c, **{k: getattr(c, k)[keep] for k in keys})
+    keys = EVAL_FIELDS + (("wall_s",) if c.wall_s is not None else ())
+    dirs = None if c.direction_success is None else {d: v[keep] for d, v in c.direction_success.items()}
+    return dataclasses.replace(c, **{k: getattr(c, k)[keep] for k in keys}, direction_success=dirs)
 
 
 def summarize(runs: Iterable[RunCurve | Mapping[str, Any]], threshold: float = 0.9,
               reset_s: float = SERL_RESET_S, budget: float | None = None, success_at: float | None = None,
-              n_boot: int = 10_000, level: float = 0.95, bootstrap_seed: int = 0) -> list[dict[str, Any]]:
+              n_boot: int = 10_000, level: float = 0.95, bootstrap_seed: int = 0,
+              train_threshold: float | None = None, train_min_episodes: int = 0) -> list[dict[str, Any]]:
     """One row per (K, W), sorted by W then K. Every run is cut to a common env-step span: from the latest
     first eval point to `budget` (default: the earliest last eval point of all runs). Row keys:
     SCALAR_COLUMNS plus `seeds` and `per_seed` (each seed's figures). Standard-form nAUC ratio vs K=1 at the
     same W with its bootstrap CI (1.0 without CI on K=1 rows; None where there is no K=1 row or its mean
     nAUC is 0); the paper-form ratio is one number per (K, W), no CI. `success_at`: also report success at
-    the last eval point at or before that many env steps."""
+    the last eval point at or before that many env steps.
+
+    Runs with per-direction eval curves (all or none, the same names) add `directions` and DIRECTION_COLUMNS
+    per name. `train_threshold` (every run then needs its training curve; `TRAIN_CRITERIA` has the task's)
+    adds TRAIN_COLUMNS: env steps to that running training success (`train_steps_to_threshold`, up to the
+    span's end, at rows with >= `train_min_episodes` episodes), mean +- SEM over the seeds that reached it."""
     curves = [as_curve(r) for r in runs]
     if not curves:
         raise ValueError("summarize: no runs; allowed: a non-empty list of runs")
@@ -304,6 +433,14 @@ def summarize(runs: Iterable[RunCurve | Mapping[str, Any]], threshold: float = 0
         if (c.K, _key(c.width), c.seed) in seen:
             raise ValueError(f"summarize: {c.label} appears twice; allowed: each (K, width, seed) once")
         seen.add((c.K, _key(c.width), c.seed))
+        if c.directions != curves[0].directions:
+            raise ValueError(f"summarize: {c.label} has directions {list(c.directions)} but {curves[0].label} "
+                             f"{list(curves[0].directions)}; allowed: the same per-direction eval curves in every run")
+        if train_threshold is not None and not c.has_train_curve:
+            raise ValueError(f"summarize: {c.label} has no training-success curve; allowed: train_threshold=None, "
+                             "or runs with train_env_steps, train_success and train_episodes")
+    if train_threshold is not None and not (math.isfinite(train_threshold) and 0 < train_threshold <= 1):
+        raise ValueError(f"train_threshold={train_threshold!r} is invalid; allowed: 0 < train_threshold <= 1, or None")
     start = max(float(c.env_steps[0]) for c in curves)
     end = min(float(c.env_steps[-1]) for c in curves)
     if budget is not None:
@@ -316,10 +453,11 @@ def summarize(runs: Iterable[RunCurve | Mapping[str, Any]], threshold: float = 0
                          " allowed: runs evaluated over a common span")
     if success_at is not None and not (math.isfinite(success_at) and start <= success_at <= end):
         raise ValueError(f"success_at={success_at!r} is invalid; allowed: {start:g} <= success_at <= {end:g}")
+    train = None if train_threshold is None else TrainCriterion(float(train_threshold), train_min_episodes)
     groups: dict[tuple[int, float], list[RunCurve]] = {}
     for c in curves:
         groups.setdefault((c.K, _key(c.width)), []).append(c)
-    rows = {key: _row(sorted(g, key=lambda c: c.seed), threshold, reset_s, start, end, success_at)
+    rows = {key: _row(sorted(g, key=lambda c: c.seed), threshold, reset_s, start, end, success_at, train)
             for key, g in sorted(groups.items(), key=lambda kv: (kv[0][1], kv[0][0]))}
     for (_, w), row in rows.items():
         row["ci_level"] = level
@@ -328,15 +466,17 @@ def summarize(runs: Iterable[RunCurve | Mapping[str, Any]], threshold: float = 0
 
 
 def _row(group: list[RunCurve], threshold: float, reset_s: float, start: float, end: float,
-         success_at: float | None) -> dict[str, Any]:
+         success_at: float | None, train: TrainCriterion | None) -> dict[str, Any]:
     per_seed, cut = [], []
+    dirs = group[0].directions
     for full in group:
         c = _truncate(full, start, end)
         if c.env_steps.size < 2:
             raise ValueError(f"{c.label} has {c.env_steps.size} eval point(s) in [{start:g}, {end:g}]; "
                              "allowed: >= 2")
         cut.append(c)
-        per_seed.append({
+        at = c.env_steps <= success_at if success_at is not None else None
+        rec = {
             "seed": c.seed,
             "steps_to_threshold": steps_to_threshold(c.env_steps, c.success, threshold),
             "robot_minutes_to_threshold": robot_minutes_to_threshold(c, threshold, reset_s),
@@ -344,8 +484,17 @@ def _row(group: list[RunCurve], threshold: float, reset_s: float, start: float, 
             "nauc_standard": nauc_standard(full.env_steps, full.success, start, end),
             "nauc_paper": _nauc_paper_or_none(c.learner_steps, c.success),
             "final_success": float(c.success[-1]),
-            **({"success_at": float(c.success[c.env_steps <= success_at][-1])} if success_at is not None else {}),
-        })
+            **({"success_at": float(c.success[at][-1])} if at is not None else {}),
+        }
+        for d in dirs:
+            rec[f"final_success_{d}"] = float(c.direction_success[d][-1])
+            if at is not None:
+                rec[f"success_at_{d}"] = float(c.direction_success[d][at][-1])
+        if train is not None:
+            i = _train_crossing(full, train.threshold, train.min_episodes, end)
+            rec["train_steps_to_threshold"] = None if i is None else float(full.train_env_steps[i])
+            rec["train_episodes_at_threshold"] = None if i is None else float(full.train_episodes[i])
+        per_seed.append(rec)
     steps = mean_sem(p["steps_to_threshold"] for p in per_seed)
     minutes = mean_sem(p["robot_minutes_to_threshold"] for p in per_seed)
     wall = mean_sem(p["wallclock_to_threshold_s"] for p in per_seed)
@@ -353,7 +502,7 @@ def _row(group: list[RunCurve], threshold: float, reset_s: float, start: float, 
     final = mean_sem(p["final_success"] for p in per_seed)
     at = mean_sem(p["success_at"] for p in per_seed) if success_at is not None else (None, None)
     mx, my = seed_mean_curve([c.learner_steps for c in cut], [c.success for c in cut])
-    return {
+    row = {
         "K": group[0].K, "width": group[0].width, "n_seeds": len(group), "threshold": threshold, "reset_s": reset_s,
         "span_start": start, "span_end": end,
         "steps_to_threshold_mean": steps[0], "steps_to_threshold_sem": steps[1],
@@ -365,8 +514,22 @@ def _row(group: list[RunCurve], threshold: float, reset_s: float, start: float, 
         "nauc_paper": _nauc_paper_or_none(mx, my), "nauc_paper_ratio": None,
         "final_success_mean": final[0], "final_success_sem": final[1],
         "success_at_env_steps": success_at, "success_at_mean": at[0], "success_at_sem": at[1],
-        "seeds": [c.seed for c in group], "per_seed": per_seed,
     }
+    if dirs:
+        row["directions"] = list(dirs)
+    for d in dirs:
+        fm, fs = mean_sem(p[f"final_success_{d}"] for p in per_seed)
+        row.update({f"final_success_{d}_mean": fm, f"final_success_{d}_sem": fs})
+        if success_at is not None:
+            am, asem = mean_sem(p[f"success_at_{d}"] for p in per_seed)
+            row.update({f"success_at_{d}_mean": am, f"success_at_{d}_sem": asem})
+    if train is not None:
+        tm, ts = mean_sem(p["train_steps_to_threshold"] for p in per_seed)
+        row.update(train_threshold=train.threshold, train_min_episodes=train.min_episodes,
+                   train_steps_to_threshold_mean=tm, train_steps_to_threshold_sem=ts,
+                   train_n_reached=sum(p["train_steps_to_threshold"] is not None for p in per_seed))
+    row.update(seeds=[c.seed for c in group], per_seed=per_seed)
+    return row
 
 
 def _nauc_paper_or_none(x: ArrayLike, y: ArrayLike) -> float | None:
@@ -408,9 +571,13 @@ class PaperResult:
     threshold: float | None = None  # eval success the times refer to
     serl_minutes: float | None = None
     symmgrid_minutes: float | None = None
-    success_at_env_steps: float | None = None
-    serl_success: float | None = None
-    symmgrid_success: float | None = None
+    success_at_env_steps: float | None = None  # the env steps the success figures are at (the runs' end)
+    direction_success: tuple[tuple[str, float, float], ...] = ()  # (policy, SERL, SymmGrid) eval success
+    train_threshold: float | None = None  # running training success (last 50 episodes) the steps refer to
+    serl_train_steps: float | None = None
+    symmgrid_train_steps: float | None = None
+    serl_nauc: float | None = None  # each method's own nAUC (the authors' script: the paper form)
+    symmgrid_nauc: float | None = None
     note: str = ""
 
     @property
@@ -425,9 +592,12 @@ PAPER_PEG = PaperResult("peg_insert", K=27, width=0.30, nauc_ratio=1.22, thresho
                         symmgrid_minutes=15.9, note="training 100% at 18.5 min avg vs 26")
 PAPER_CABLE = PaperResult("cable_route", K=27, width=0.30, nauc_ratio=1.09, threshold=0.932, serl_minutes=18.5,
                           symmgrid_minutes=17.0)
+# Relocation, 3 seeds each, SERL = K 1 vs SymmGrid K 3, W 0.175: forward/backward eval success at 10k env steps,
+# env steps to 60% training success, each method's nAUC (0.494 / 0.191 = 2.59, the ratio the spec lists).
 PAPER_RELOCATION = PaperResult("object_relocation", K=3, width=0.175, nauc_ratio=2.59, success_at_env_steps=10_000,
-                               serl_success=0.747, symmgrid_success=0.993,
-                               note="forward policy; 60% train success at 10k steps vs 5851")
+                               direction_success=(("forward", 0.747, 0.993), ("backward", 0.793, 0.953)),
+                               train_threshold=0.6, serl_train_steps=10_000, symmgrid_train_steps=5_851,
+                               serl_nauc=0.191, symmgrid_nauc=0.494, note="3 seeds; reset-free, forward and backward")
 PAPER = {p.task: p for p in (PAPER_PEG, PAPER_CABLE, PAPER_RELOCATION)}
 
 
@@ -437,8 +607,9 @@ def _ratio(a: float | None, b: float | None) -> float | None:
 
 def paper_comparison(rows: Sequence[Mapping[str, Any]], task: str) -> list[dict[str, Any]]:
     """Side by side: the paper's SERL and SymmGrid figures against our K=1 and K=paper's K rows at the
-    paper's W, each with its ratio (time: SERL / SymmGrid; success and nAUC: SymmGrid / SERL). Our times
-    are robot-equivalent minutes (means over the seeds that reached the threshold, `ours_note`)."""
+    paper's W, each with its ratio (time and steps: SERL / SymmGrid; success and nAUC: SymmGrid / SERL). Our
+    times are robot-equivalent minutes, our steps env steps (means over the seeds that reached the threshold,
+    `ours_note`); our per-direction success is the final eval (at the rows' span end, `ours_note`)."""
     if task not in PAPER:
         raise ValueError(f"task={task!r} has no paper figures; allowed: {', '.join(sorted(PAPER))}")
     p = PAPER[task]
@@ -454,6 +625,9 @@ def paper_comparison(rows: Sequence[Mapping[str, Any]], task: str) -> list[dict[
         out.append({"quantity": quantity, "paper_serl": ps, "paper_symmgrid": pk, "paper_ratio": pr,
                     "ours_K1": o1, f"ours_K{p.K}": ok, "ours_ratio": orat, "ours_note": note})
 
+    def reached(n: str) -> str:
+        return f"reached {base[n]}/{base['n_seeds']} (K=1), {ours[n]}/{ours['n_seeds']} (K={p.K})"
+
     if p.threshold is not None:
         for r in (base, ours):
             if not math.isclose(r["threshold"], p.threshold):
@@ -461,26 +635,39 @@ def paper_comparison(rows: Sequence[Mapping[str, Any]], task: str) -> list[dict[
                                  f"{p.threshold:g}; allowed: summarize(runs, threshold={p.threshold:g})")
         m1, mk = base["robot_minutes_to_threshold_mean"], ours["robot_minutes_to_threshold_mean"]
         add(f"minutes to eval {100 * p.threshold:g}% (SERL/SymmGrid)", p.serl_minutes, p.symmgrid_minutes,
-            p.speedup, m1, mk, _ratio(m1, mk),
-            f"robot-equivalent; reached {base['n_reached']}/{base['n_seeds']} (K=1), "
-            f"{ours['n_reached']}/{ours['n_seeds']} (K={p.K})")
+            p.speedup, m1, mk, _ratio(m1, mk), "robot-equivalent; " + reached("n_reached"))
         s1, sk = base["steps_to_threshold_mean"], ours["steps_to_threshold_mean"]
         add(f"env steps to eval {100 * p.threshold:g}% (SERL/SymmGrid)", None, None, None, s1, sk, _ratio(s1, sk))
-    if p.success_at_env_steps is not None:
-        if base["success_at_env_steps"] is None or not math.isclose(base["success_at_env_steps"],
-                                                                    p.success_at_env_steps):
-            raise ValueError(f"rows lack success at {p.success_at_env_steps:g} env steps; allowed: "
-                             f"summarize(runs, success_at={p.success_at_env_steps:g})")
-        a1, ak = base["success_at_mean"], ours["success_at_mean"]
-        add(f"eval success at {p.success_at_env_steps:g} env steps (SymmGrid/SERL)", p.serl_success,
-            p.symmgrid_success, _ratio(p.symmgrid_success, p.serl_success), a1, ak, _ratio(ak, a1))
-    add("nAUC ratio, paper form (the paper's figure)", None, None, p.nauc_ratio, base["nauc_paper"],
-        ours["nauc_paper"], ours["nauc_paper_ratio"], "trapezoid of the seed mean over learner steps / (x_end max y)")
+    for d, ps, pk in p.direction_success:
+        key = f"final_success_{d}_mean"
+        if key not in base or key not in ours:
+            raise ValueError(f"rows lack {key}; allowed: rows of runs with per-direction eval curves "
+                             f"(metrics with eval_success_{d})")
+        a1, ak = base[key], ours[key]
+        add(f"{d} eval success at {p.success_at_env_steps:g} env steps (SymmGrid/SERL)", ps, pk, _ratio(pk, ps),
+            a1, ak, _ratio(ak, a1), f"ours: the final eval, at {base['span_end']:g} env steps; mean over seeds")
+    if p.train_threshold is not None:
+        for r in (base, ours):
+            if r.get("train_threshold") is None or not math.isclose(r["train_threshold"], p.train_threshold):
+                raise ValueError(f"rows lack env steps to {100 * p.train_threshold:g}% training success; allowed: "
+                                 f"summarize(runs, train_threshold={p.train_threshold:g}) on runs with training curves")
+        t1, tk = base["train_steps_to_threshold_mean"], ours["train_steps_to_threshold_mean"]
+        add(f"env steps to {100 * p.train_threshold:g}% training success (SERL/SymmGrid)", p.serl_train_steps,
+            p.symmgrid_train_steps, _ratio(p.serl_train_steps, p.symmgrid_train_steps), t1, tk, _ratio(t1, tk),
+            "running mean of the last 50 training episodes; " + reached("train_n_reached"))
+    add("nAUC ratio, paper form (the paper's figure)", p.serl_nauc, p.symmgrid_nauc, p.nauc_ratio,
+        base["nauc_paper"], ours["nauc_paper"], ours["nauc_paper_ratio"],
+        "trapezoid of the seed mean over learner steps / (x_end max y)" + _of_directions(ours))
     ci = ("" if ours["nauc_ratio_lo"] is None else
           f"{100 * ours['ci_level']:g}% bootstrap CI [{ours['nauc_ratio_lo']:.3f}, {ours['nauc_ratio_hi']:.3f}]")
     add("nAUC ratio, standard form", None, None, None, base["nauc_standard_mean"], ours["nauc_standard_mean"],
-        ours["nauc_ratio"], ci)
+        ours["nauc_ratio"], ci + _of_directions(ours))
     return out
+
+
+def _of_directions(row: Mapping[str, Any]) -> str:
+    dirs = row.get("directions")
+    return f"; of the eval success averaged over {' and '.join(dirs)}" if dirs else ""
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -506,7 +693,7 @@ def write_table(rows: Sequence[Mapping[str, Any]], path_csv: str | Path, path_js
     "inf"), each written atomically."""
     if not rows:
         raise ValueError("write_table: no rows; allowed: a non-empty list of summary rows")
-    cols = [c for c in SCALAR_COLUMNS if any(c in r for r in rows)]
+    cols = scalar_columns(rows)
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(cols)
@@ -528,32 +715,48 @@ def _num(v: float | None, fmt: str = ".3f") -> str:
     return "-" if v is None else f"{v:{fmt}}"
 
 
+def _fig(v: float | None) -> str:
+    """A figure of the comparison: 4 significant digits, whole numbers from 1,000 up (10000, not 1e+04)."""
+    return "-" if v is None else f"{v:.0f}" if abs(v) >= 1000 else f"{v:.4g}"
+
+
 def _md(header: Sequence[str], body: Iterable[Sequence[str]]) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     return "\n".join(lines + ["| " + " | ".join(r) + " |" for r in body])
 
 
 def format_table(rows: Sequence[Mapping[str, Any]]) -> str:
-    """The summary rows as a markdown table (means ± SEM over seeds)."""
+    """The summary rows as a markdown table (means ± SEM over seeds); per-direction final success and steps
+    to the training-success threshold as extra columns where the rows have them."""
     if not rows:
         raise ValueError("format_table: no rows; allowed: a non-empty list of summary rows")
     pct = f"{100 * rows[0]['threshold']:g}%"
     ci = f"{100 * rows[0].get('ci_level', 0.95):g}%"
+    dirs = list(dict.fromkeys(d for r in rows for d in r.get("directions", ())))
+    train = next((r["train_threshold"] for r in rows if r.get("train_threshold") is not None), None)
     header = ["K", "W (m)", "seeds", f"env steps to {pct} (reached)", f"robot min to {pct}",
               f"wall-clock s to {pct}", "nAUC", f"nAUC ratio vs K=1 [{ci} CI]", "nAUC, paper form", "ratio, paper form",
-              "final success"]
+              "final success" + (f" ({' and '.join(dirs)} mean)" if dirs else "")]
+    header += [f"final {d} success" for d in dirs]
+    header += [] if train is None else [f"env steps to {100 * train:g}% training success (reached)"]
     body = []
     for r in rows:
         ratio = _num(r["nauc_ratio"])
         if r["nauc_ratio_lo"] is not None:
             ratio += f" [{r['nauc_ratio_lo']:.3f}, {r['nauc_ratio_hi']:.3f}]"
-        body.append([str(r["K"]), f"{r['width']:g}", str(r["n_seeds"]),
-                     f"{_pm(r['steps_to_threshold_mean'], r['steps_to_threshold_sem'], '.0f')} "
-                     f"({r['n_reached']}/{r['n_seeds']})",
-                     _pm(r["robot_minutes_to_threshold_mean"], r["robot_minutes_to_threshold_sem"], ".1f"),
-                     _pm(r.get("wallclock_to_threshold_s_mean"), r.get("wallclock_to_threshold_s_sem"), ".0f"),
-                     _pm(r["nauc_standard_mean"], r["nauc_standard_sem"], ".3f"), ratio, _num(r["nauc_paper"]),
-                     _num(r["nauc_paper_ratio"]), _pm(r["final_success_mean"], r["final_success_sem"], ".2f")])
+        cells = [str(r["K"]), f"{r['width']:g}", str(r["n_seeds"]),
+                 f"{_pm(r['steps_to_threshold_mean'], r['steps_to_threshold_sem'], '.0f')} "
+                 f"({r['n_reached']}/{r['n_seeds']})",
+                 _pm(r["robot_minutes_to_threshold_mean"], r["robot_minutes_to_threshold_sem"], ".1f"),
+                 _pm(r.get("wallclock_to_threshold_s_mean"), r.get("wallclock_to_threshold_s_sem"), ".0f"),
+                 _pm(r["nauc_standard_mean"], r["nauc_standard_sem"], ".3f"), ratio, _num(r["nauc_paper"]),
+                 _num(r["nauc_paper_ratio"]), _pm(r["final_success_mean"], r["final_success_sem"], ".2f")]
+        cells += [_pm(r.get(f"final_success_{d}_mean"), r.get(f"final_success_{d}_sem"), ".2f") for d in dirs]
+        if train is not None:
+            cells.append("-" if r.get("train_threshold") is None else
+                         f"{_pm(r['train_steps_to_threshold_mean'], r['train_steps_to_threshold_sem'], '.0f')} "
+                         f"({r['train_n_reached']}/{r['n_seeds']})")
+        body.append(cells)
     return _md(header, body)
 
 
@@ -564,6 +767,6 @@ def format_comparison(rows: Sequence[Mapping[str, Any]]) -> str:
     k_col = next(k for k in rows[0] if k.startswith("ours_K") and k != "ours_K1")
     header = ["quantity", "paper SERL", "paper SymmGrid", "paper ratio", "ours K=1", f"ours K={k_col[6:]}",
               "ours ratio", "note"]
-    return _md(header, ([r["quantity"], _num(r["paper_serl"], ".4g"), _num(r["paper_symmgrid"], ".4g"),
-                         _num(r["paper_ratio"]), _num(r["ours_K1"], ".4g"), _num(r[k_col], ".4g"),
+    return _md(header, ([r["quantity"], _fig(r["paper_serl"]), _fig(r["paper_symmgrid"]),
+                         _num(r["paper_ratio"]), _fig(r["ours_K1"]), _fig(r[k_col]),
                          _num(r["ours_ratio"]), r["ours_note"]] for r in rows))

@@ -1,11 +1,12 @@
 """Figures of the K x width pre-study: the K x W heatmap of a summary value (the nAUC ratio vs K=1 by
-default, its CI beneath) and the seed-mean eval-success curves per W with SEM bands. PNGs, written
+default, its CI beneath) and the seed-mean eval-success curves per W with SEM bands (a reset-free task: a
+row per direction and one of training success beneath). PNGs, written
 atomically (temp file in the same folder, then os.replace); matplotlib's Agg backend."""
 
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -138,39 +139,69 @@ def _mean_band(xs: list[np.ndarray], ys: list[np.ndarray]) -> tuple[np.ndarray, 
     return grid, v.mean(axis=0), sem
 
 
+def _panels(cs: list[RunCurve], x: str, reset_s: float, train_threshold: float | None
+            ) -> list[tuple[str, Callable[[RunCurve], tuple[np.ndarray, np.ndarray]], float | None]]:
+    """The rows of panels: (y label, a run's (x, y), the dashed line or None). Eval success first; then each
+    policy's own eval success where every run has it; then the training success where every run has it
+    (its x: env steps or robot minutes; no learner steps are logged per train row)."""
+    dirs = cs[0].directions if all(c.directions == cs[0].directions for c in cs) else ()
+    out = [("eval success (mean of directions)" if dirs else "eval success (seed mean ± SEM)",
+            lambda c: (_x(c, x, reset_s), c.success), None)]
+    out += [(f"{d} eval success", lambda c, d=d: (_x(c, x, reset_s), c.direction_success[d]), None) for d in dirs]
+    if x != "learner_steps" and all(c.has_train_curve for c in cs):
+        def train_xy(c: RunCurve) -> tuple[np.ndarray, np.ndarray]:
+            tx = c.train_env_steps if x == "env_steps" else np.array(
+                [robot_minutes(s, e, reset_s) for s, e in zip(c.train_env_steps, c.train_episodes, strict=True)])
+            return tx, c.train_success
+
+        out.append(("training success (last 50 ep.)", train_xy, train_threshold))
+    return out
+
+
 def curves(runs: Iterable[RunCurve | Mapping[str, Any]], path: str | Path, x: str = "env_steps",
            threshold: float | None = 0.9, reset_s: float = SERL_RESET_S,
-           figsize: tuple[float, float] | None = None, dpi: int = 110, title: str | None = None) -> Path:
+           figsize: tuple[float, float] | None = None, dpi: int = 110, title: str | None = None,
+           train_threshold: float | None = None) -> Path:
     """One panel per W, one line per K: seed-mean eval success with ± SEM bands against `x` (env_steps,
     learner_steps or robot_minutes, the last with `reset_s` per episode); a dashed line at `threshold`.
-    Returns the path."""
+    Runs with per-direction eval curves (a reset-free task's policies) add a row of panels per direction;
+    runs with training curves a row of training success (dashed at `train_threshold`; not against learner
+    steps). Returns the path."""
     if x not in CURVE_X:
         raise ValueError(f"x={x!r} is invalid; allowed: {', '.join(CURVE_X)}")
     cs = [as_curve(r) for r in runs]
     if not cs:
         raise ValueError("curves: no runs; allowed: a non-empty list of runs")
     _check_dpi(dpi, figsize)
+    if train_threshold is not None and not (math.isfinite(train_threshold) and 0 < train_threshold <= 1):
+        raise ValueError(f"train_threshold={train_threshold!r} is invalid; allowed: 0 < train_threshold <= 1, or None")
     plt = _pyplot()
     ws = sorted({round(c.width, 9) for c in cs})
     ks = sorted({c.K for c in cs})
-    fig, axes = plt.subplots(1, len(ws), figsize=figsize or (4.2 * len(ws) + 0.6, 3.6), sharey=True, squeeze=False)
-    for ax, w in zip(axes[0], ws, strict=True):
-        for i, K in enumerate(ks):
-            group = [c for c in cs if c.K == K and round(c.width, 9) == w]
-            if not group:
-                continue
-            grid, m, sem = _mean_band([_x(c, x, reset_s) for c in group], [c.success for c in group])
-            color = f"C{i % 10}"
-            ax.plot(grid, m, color=color, lw=1.5, label=f"K={K}" + (" (SERL)" if K == 1 else "") + f", n={len(group)}")
-            ax.fill_between(grid, m - sem, m + sem, color=color, alpha=0.2, lw=0)
-        if threshold is not None:
-            ax.axhline(threshold, color="0.5", lw=0.8, ls="--")
-        ax.set_title(f"W = {w:g} m", fontsize=10)
-        ax.set_xlabel(CURVE_X[x])
-        ax.set_ylim(-0.02, 1.02)
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8, loc="lower right")
-    axes[0][0].set_ylabel("eval success (seed mean ± SEM)")
+    panels = _panels(cs, x, reset_s, train_threshold)
+    size = figsize or (4.2 * len(ws) + 0.6, 3.6 if len(panels) == 1 else 2.8 * len(panels) + 0.6)
+    fig, axes = plt.subplots(len(panels), len(ws), figsize=size, sharey=True, squeeze=False)
+    for row, (ylabel, xy, line) in enumerate(panels):
+        for ax, w in zip(axes[row], ws, strict=True):
+            for i, K in enumerate(ks):
+                group = [c for c in cs if c.K == K and round(c.width, 9) == w]
+                if not group:
+                    continue
+                grid, m, sem = _mean_band(*zip(*(xy(c) for c in group), strict=True))
+                color = f"C{i % 10}"
+                ax.plot(grid, m, color=color, lw=1.5,
+                        label=f"K={K}" + (" (SERL)" if K == 1 else "") + f", n={len(group)}")
+                ax.fill_between(grid, m - sem, m + sem, color=color, alpha=0.2, lw=0)
+            line = threshold if row == 0 else line
+            if line is not None:
+                ax.axhline(line, color="0.5", lw=0.8, ls="--")
+            if row == 0:
+                ax.set_title(f"W = {w:g} m" + ("; seed mean ± SEM" if len(panels) > 1 else ""), fontsize=10)
+                ax.legend(fontsize=8, loc="lower right")
+            ax.set_xlabel(CURVE_X[x])
+            ax.set_ylim(-0.02, 1.02)
+            ax.grid(alpha=0.3)
+        axes[row][0].set_ylabel(ylabel, **({"fontsize": 9} if len(panels) > 1 else {}))
     if title:
         fig.suptitle(title, fontsize=11)
     fig.tight_layout()

@@ -1,6 +1,7 @@
 """A finished study's results, from its programs' metrics: table, JSON, CSV, heatmap and curves.
 
-`write_results(study_dir)` reads every program's `metrics.jsonl` (evaluation rows), rebuilds each run's
+`write_results(study_dir)` reads every program's `metrics.jsonl` (evaluation rows; a reset-free task's
+per-direction eval keys and, for a task with a training-success criterion, its train rows), rebuilds each run's
 curve, summarises it with `study.analysis` and writes `results.json`, `results.csv`, `table.md`,
 `heatmap.png` and `curves.png` atomically into the study directory. Host-side NumPy; nothing is jitted.
 """
@@ -15,13 +16,16 @@ from typing import Any
 import numpy as np
 
 from symmgrid_mjx.fileio import atomic_write
+from symmgrid_mjx.robot import serl
 from symmgrid_mjx.study import analysis, plots
 from symmgrid_mjx.study.grid import StudyConfig
 from symmgrid_mjx.training.config import TrainConfig
 
 
-def load_curves(study_dir: str | Path) -> list[analysis.RunCurve]:
-    """Each finished run's evaluation curve (padding rows of the last program dropped)."""
+def load_curves(study_dir: str | Path, train_curves: bool = False) -> list[analysis.RunCurve]:
+    """Each finished run's evaluation curve (padding rows of the last program dropped), with its policies'
+    own eval curves where the rows have them (`eval_success_<direction>`, a reset-free task) and, with
+    `train_curves`, its training-success curve (the train rows' env_steps, train_success, episodes)."""
     study_dir = Path(study_dir)
     d = json.loads((study_dir / "study.json").read_text())
     ratio = TrainConfig.from_dict(d["train"]).agent.critic_actor_ratio
@@ -33,15 +37,24 @@ def load_curves(study_dir: str | Path) -> list[analysis.RunCurve]:
         meta = json.loads(done.read_text())
         rows = [json.loads(x) for x in (pdir / "metrics.jsonl").read_text().splitlines() if x.strip()]
         ev = [r for r in rows if "eval_success" in r]
+        tr = [r for r in rows if "train_success" in r and "eval_success" not in r] if train_curves else []
         for i, (k, w, sd) in enumerate(meta["runs"][: meta["real_runs"]]):
             mine = sorted((r for r in ev if r.get("run") == i), key=lambda r: r["env_steps"])
+            train = sorted((r for r in tr if r.get("run") == i), key=lambda r: r["env_steps"])
+            dirs = [x for x in serl.DIRECTIONS if mine and all(f"eval_success_{x}" in r for r in mine)]
             out.append(analysis.RunCurve(
                 K=int(k), width=float(w), seed=int(sd),
                 env_steps=np.array([r["env_steps"] for r in mine], np.float64),
                 learner_steps=np.array([r["updates"] / ratio for r in mine], np.float64),
                 success=np.array([r["eval_success"] for r in mine], np.float64),
                 episodes=np.array([r["episodes"] for r in mine], np.float64),
-                wall_s=np.array([r["wall_s"] for r in mine], np.float64)))
+                wall_s=np.array([r["wall_s"] for r in mine], np.float64),
+                direction_success={x: np.array([r[f"eval_success_{x}"] for r in mine], np.float64)
+                                   for x in dirs} or None,
+                **({} if not train else {
+                    "train_env_steps": np.array([r["env_steps"] for r in train], np.float64),
+                    "train_success": np.array([r["train_success"] for r in train], np.float64),
+                    "train_episodes": np.array([r["episodes"] for r in train], np.float64)})))
     return out
 
 
@@ -53,28 +66,44 @@ def with_baselines(curves: list[analysis.RunCurve], widths: tuple[float, ...]) -
     return out
 
 
+def _curve_record(c: analysis.RunCurve) -> dict[str, Any]:
+    """A run's curve as results.json lists it (per-direction and training curves only where it has them)."""
+    out = {"K": c.K, "width": c.width, "seed": c.seed, "env_steps": c.env_steps.tolist(),
+           "learner_steps": c.learner_steps.tolist(), "success": c.success.tolist(),
+           "episodes": c.episodes.tolist(), "wall_s": c.wall_s.tolist()}
+    if c.direction_success is not None:
+        out["direction_success"] = {k: v.tolist() for k, v in c.direction_success.items()}
+    if c.has_train_curve:
+        out.update({k: getattr(c, k).tolist() for k in analysis.TRAIN_FIELDS})
+    return out
+
+
 def write_results(study_dir: str | Path) -> dict[str, Any]:
-    """Summarise the study's finished runs into its directory; returns the results dict (also results.json)."""
+    """Summarise the study's finished runs into its directory; returns the results dict (also results.json).
+    A task with a training-success criterion (`analysis.TRAIN_CRITERIA`: object relocation) also reads the
+    training curves and reports the env steps to it."""
     study_dir = Path(study_dir)
     d = json.loads((study_dir / "study.json").read_text())
     study = StudyConfig.from_dict(d["study"])
     cfg = TrainConfig.from_dict(d["train"])
-    curves = load_curves(study_dir)
-    rows = analysis.summarize(with_baselines(curves, study.width), threshold=study.threshold) if curves else []
+    crit = analysis.TRAIN_CRITERIA.get(study.task)
+    curves = load_curves(study_dir, train_curves=crit is not None)
+    if crit is not None and not all(c.has_train_curve for c in curves):
+        crit = None  # a run without train rows (none trained): no training criterion to report
+    train_kw = {} if crit is None else {"train_threshold": crit.threshold, "train_min_episodes": crit.min_episodes}
+    runs = with_baselines(curves, study.width)
+    rows = analysis.summarize(runs, threshold=study.threshold, **train_kw) if curves else []
     try:  # at the paper's own threshold where it differs from the study's (cable: 93.2%)
         ref = analysis.PAPER.get(study.task)
         at = ref.threshold if ref is not None and ref.threshold is not None else study.threshold
         paper = analysis.paper_comparison(rows if at == study.threshold else analysis.summarize(
-            with_baselines(curves, study.width), threshold=at), study.task)
+            runs, threshold=at, **train_kw), study.task)
     except ValueError as e:  # a grid without the paper's (K, W) or K = 1, or a task the paper did not run
         paper = {"unavailable": str(e)}
     result = {
         "task": study.task, "regime": study.regime, "study": study.to_dict(), "runs": len(curves),
         "runs_planned": len(study.runs()), "env_steps": cfg.run.env_steps, "wallclock_s": float(d["wall_s"]),
-        "programs": d.get("programs", {}), "grid": rows,
-        "curves": [{"K": c.K, "width": c.width, "seed": c.seed, "env_steps": c.env_steps.tolist(),
-                    "learner_steps": c.learner_steps.tolist(), "success": c.success.tolist(),
-                    "episodes": c.episodes.tolist(), "wall_s": c.wall_s.tolist()} for c in curves],
+        "programs": d.get("programs", {}), "grid": rows, "curves": [_curve_record(c) for c in curves],
         "paper": paper, "train_config": d["train"], "study_dir": str(study_dir),
     }
     analysis.write_table(rows, study_dir / "results.csv", study_dir / "grid.json")
@@ -83,5 +112,5 @@ def write_results(study_dir: str | Path) -> dict[str, Any]:
     atomic_write(study_dir / "results.json", lambda tmp: Path(tmp).write_text(json.dumps(result, indent=1)))
     if curves:
         plots.heatmap(rows, study_dir / "heatmap.png")
-        plots.curves(with_baselines(curves, study.width), study_dir / "curves.png")
+        plots.curves(runs, study_dir / "curves.png", train_threshold=None if crit is None else crit.threshold)
     return result

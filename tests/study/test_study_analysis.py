@@ -193,20 +193,113 @@ def test_paper_comparison() -> None:
         an.paper_comparison(rows, "pcb")
 
 
+def _relocation(K_of: dict[int, int] | None = None) -> list[an.RunCurve]:
+    """`_synthetic`'s W=0.3 runs as a relocation grid (K 1 and 3 at W 0.175, 10,000 env steps): forward = the
+    run's curve, backward = 0.8 of it, success their mean; a training curve every 500 env steps that reaches
+    60% at 2000 + 1000 * seed env steps (K=1) or 1000 earlier (K=3), 25 env steps per episode."""
+    runs = []
+    ts = np.arange(500, 10_001, 500.0)
+    for c in (c for c in _synthetic() if c.width == 0.3):
+        K = (K_of or {1: 1, 9: 3})[c.K]
+        fw, bw = c.success, 0.8 * c.success
+        cross = 2000 + 1000 * c.seed - 1000 * (K > 1)
+        runs.append(an.RunCurve(K=K, width=0.175, seed=c.seed, env_steps=c.env_steps * 2.5,
+                                learner_steps=c.learner_steps, success=(fw + bw) / 2, episodes=c.episodes,
+                                direction_success={"forward": fw, "backward": bw}, train_env_steps=ts,
+                                train_success=np.where(ts >= cross, 0.6, 0.59), train_episodes=ts / 25))
+    return runs
+
+
+def test_train_steps_to_threshold() -> None:
+    run = an.RunCurve(K=1, width=0.3, seed=0, env_steps=[0, 1000], learner_steps=[0, 10], success=[0.0, 0.5],
+                      episodes=[0, 10], train_env_steps=[30, 60, 90, 120, 150, 180],
+                      train_success=[0.0, 1.0, 0.5, 0.59, 0.6, 0.9], train_episodes=[0, 1, 2, 5, 9, 12])
+    # the running mean of 1 episode counts as logged; requiring 10 episodes moves the crossing to 180
+    assert an.train_steps_to_threshold(run) == 60.0
+    assert an.train_steps_to_threshold(run, min_episodes=3) == 150.0
+    assert an.train_steps_to_threshold(run, min_episodes=10) == 180.0
+    assert an.train_steps_to_threshold(run, threshold=0.95, min_episodes=2) is None  # 1.0 came at 1 episode
+    assert an.train_steps_to_threshold(run, min_episodes=3, until=149) is None
+    assert an.train_steps_to_threshold(run.to_dict(), min_episodes=3, until=150) == 150.0
+    assert an.TRAIN_CRITERIA["object_relocation"].threshold == 0.6  # the paper's relocation criterion
+    assert set(an.TRAIN_CRITERIA) == {"object_relocation"}  # peg and cable: the eval threshold only
+    with pytest.raises(ValueError, match="has no training-success curve"):
+        an.train_steps_to_threshold({k: v for k, v in run.to_dict().items() if not k.startswith("train_")})
+
+
+def test_run_curve_directions_and_training_round_trip() -> None:
+    run = _relocation()[4]
+    d = json.loads(json.dumps(run.to_dict()))
+    assert set(d["direction_success"]) == {"forward", "backward"}
+    back = an.RunCurve.from_mapping(d)
+    assert back.directions == ("forward", "backward") and back.has_train_curve
+    for name in ("success", "train_env_steps", "train_success", "train_episodes"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(run, name))
+    np.testing.assert_array_equal(back.direction_success["backward"], run.direction_success["backward"])
+    plain = _synthetic()[0]  # no optional curves: the record is the one it always was
+    assert set(plain.to_dict()) == {"K", "width", "seed", "env_steps", "learner_steps", "success", "episodes"}
+    assert plain.directions == () and not plain.has_train_curve
+
+
+def test_summarize_directions_and_training_success() -> None:
+    runs = _relocation()
+    rows = an.summarize(runs, n_boot=10, train_threshold=0.6, success_at=7000)
+    for row in rows:
+        group = [c for c in runs if c.K == row["K"]]
+        assert row["directions"] == ["forward", "backward"]
+        for d in ("forward", "backward"):
+            final = [c.direction_success[d][-1] for c in group]
+            assert row[f"final_success_{d}_mean"] == pytest.approx(np.mean(final))
+            assert row[f"final_success_{d}_sem"] == pytest.approx(np.std(final, ddof=1) / np.sqrt(3))
+            at = [c.direction_success[d][c.env_steps <= 7000][-1] for c in group]  # the eval at 5000
+            assert row[f"success_at_{d}_mean"] == pytest.approx(np.mean(at))
+        cross = [2000 + 1000 * s - 1000 * (row["K"] > 1) for s in (0, 1, 2)]
+        assert [p["train_steps_to_threshold"] for p in row["per_seed"]] == cross
+        assert [p["train_episodes_at_threshold"] for p in row["per_seed"]] == [x / 25 for x in cross]
+        assert row["train_steps_to_threshold_mean"] == pytest.approx(np.mean(cross))
+        assert row["train_steps_to_threshold_sem"] == pytest.approx(np.std(cross, ddof=1) / np.sqrt(3))
+        assert row["train_n_reached"] == 3 and row["train_threshold"] == 0.6
+    # a budget cuts the training curve too: by 2500 env steps only K=1 seed 0 and K=3 seeds 0, 1 crossed
+    cut = an.summarize(runs, n_boot=10, train_threshold=0.6, budget=2500)
+    assert [r["train_n_reached"] for r in cut] == [1, 2]
+    assert [p["train_steps_to_threshold"] for p in cut[0]["per_seed"]] == [2000.0, None, None]
+    # at least 100 episodes (2500 env steps): the crossings before it move there
+    late = an.summarize(runs, n_boot=10, train_threshold=0.6, train_min_episodes=100)
+    assert [p["train_steps_to_threshold"] for p in late[1]["per_seed"]] == [2500.0, 2500.0, 3000.0]
+    md = an.format_table(rows).splitlines()
+    assert "final forward success" in md[0] and "env steps to 60% training success (reached)" in md[0]
+    assert md[0].count("|") == md[2].count("|")
+    # without train_threshold, rows have per-direction keys only; without directions, neither
+    plain = an.summarize(runs, n_boot=10)
+    assert "train_threshold" not in plain[0] and "final_success_forward_mean" in plain[0]
+    assert not set(an.summarize(_synthetic(), n_boot=10)[0]) - set(an.SCALAR_COLUMNS) - {"seeds", "per_seed"}
+
+
 def test_paper_comparison_relocation() -> None:
-    runs = [an.RunCurve(**{**c.to_dict(), "K": 3 if c.K == 9 else 1, "width": 0.175,
-                            "env_steps": c.env_steps * 3}) for c in _synthetic() if c.width == 0.3]
-    with pytest.raises(ValueError, match="success_at=10000"):
+    assert an.PAPER_RELOCATION.nauc_ratio == pytest.approx(an.PAPER_RELOCATION.symmgrid_nauc
+                                                           / an.PAPER_RELOCATION.serl_nauc, abs=0.005)
+    runs = _relocation()
+    with pytest.raises(ValueError, match="train_threshold=0.6"):
         an.paper_comparison(an.summarize(runs, n_boot=10), "object_relocation")
-    rows = an.summarize(runs, success_at=10_000, n_boot=10)
+    eval_only = [an.RunCurve.from_mapping({k: v for k, v in c.to_dict().items() if k != "direction_success"})
+                 for c in runs]
+    with pytest.raises(ValueError, match="rows lack final_success_forward_mean"):
+        an.paper_comparison(an.summarize(eval_only, n_boot=10, train_threshold=0.6), "object_relocation")
+    rows = an.summarize(runs, n_boot=10, train_threshold=0.6)
     comp = an.paper_comparison(rows, "object_relocation")
-    assert [r["quantity"].split(",")[0] for r in comp] == ["eval success at 10000 env steps (SymmGrid/SERL)",
-                                                           "nAUC ratio", "nAUC ratio"]
-    at = comp[0]
-    assert at["paper_ratio"] == pytest.approx(0.993 / 0.747)
-    k1 = [c.success[3] for c in runs if c.K == 1]  # the eval at 9000 env steps, the last <= 10000
-    assert at["ours_K1"] == pytest.approx(np.mean(k1))
-    assert at["ours_ratio"] == pytest.approx(at["ours_K3"] / at["ours_K1"])
+    assert [r["quantity"].split(" (")[0] for r in comp] == [
+        "forward eval success at 10000 env steps", "backward eval success at 10000 env steps",
+        "env steps to 60% training success", "nAUC ratio, paper form", "nAUC ratio, standard form"]
+    fwd, bwd, train, paper_form, _ = comp
+    assert fwd["paper_ratio"] == pytest.approx(0.993 / 0.747) and bwd["paper_ratio"] == pytest.approx(0.953 / 0.793)
+    assert fwd["ours_K1"] == pytest.approx(np.mean([c.direction_success["forward"][-1] for c in runs if c.K == 1]))
+    assert bwd["ours_ratio"] == pytest.approx(bwd["ours_K3"] / bwd["ours_K1"])
+    assert (train["paper_serl"], train["paper_symmgrid"]) == (10_000, 5_851)
+    assert (train["ours_K1"], train["ours_K3"]) == (pytest.approx(3000.0), pytest.approx(2000.0))
+    assert train["ours_ratio"] == pytest.approx(1.5)  # SERL / SymmGrid, as the paper's 10000 / 5851
+    assert (paper_form["paper_serl"], paper_form["paper_symmgrid"]) == (0.191, 0.494)
+    md = an.format_comparison(comp)
+    assert "| 10000 | 5851 |" in md and "1e+04" not in md
 
 
 def test_paper_comparison_missing_rows() -> None:
@@ -258,6 +351,22 @@ def test_tables(tmp_path) -> None:
      "width=-0.3 is invalid"),
     (lambda: an.RunCurve.from_mapping({"K": 1}), "lacks width, seed"),
     (lambda: an.format_table([]), "no rows"),
+    (lambda: an.RunCurve(**{**_relocation()[0].to_dict(), "direction_success": {"forward": [0.5]}}),
+     r"direction_success\['forward'\] has 1 points but env_steps has 5"),
+    (lambda: an.RunCurve(**{**_relocation()[0].to_dict(), "direction_success": {"Fwd": [0.0] * 5}}),
+     "direction name 'Fwd' is invalid"),
+    (lambda: an.RunCurve(**{**_relocation()[0].to_dict(), "direction_success": {"forward": [0, 0, 0, 0, 2.0]}}),
+     r"2 is outside \[0, 1\]"),
+    (lambda: an.RunCurve(**{**_relocation()[0].to_dict(), "direction_success": {}}), "direction_success={} is invalid"),
+    (lambda: an.RunCurve(**{**_relocation()[0].to_dict(), "train_episodes": None}),
+     "the training curve has train_env_steps, train_success only"),
+    (lambda: an.RunCurve(**{**_relocation()[0].to_dict(), "train_env_steps": [30, 20] * 10}),
+     "train_env_steps decreases"),
+    (lambda: an.RunCurve(**{**_relocation()[0].to_dict(), "train_success": [1.2] * 20}), r"1.2 is outside \[0, 1\]"),
+    (lambda: an.summarize(_synthetic()[:1] + _relocation()[:1]), "has directions"),
+    (lambda: an.summarize(_synthetic(), train_threshold=0.6), "has no training-success curve"),
+    (lambda: an.summarize(_relocation(), train_threshold=0.0), "train_threshold=0.0 is invalid"),
+    (lambda: an.summarize(_relocation(), train_threshold=0.6, train_min_episodes=-1), "min_episodes=-1 is invalid"),
 ])
 def test_errors(call, match) -> None:
     with pytest.raises(ValueError, match=match) as e:

@@ -64,6 +64,30 @@ def test_curves_one_seed_and_overwrite(tmp_path) -> None:
     assert _read(path).size == (120, 90)
 
 
+def _relocation_runs() -> list[an.RunCurve]:
+    ts = np.arange(100, 4001, 100.0)
+    return [an.RunCurve(**{**c.to_dict(), "direction_success": {"forward": c.success, "backward": c.success / 2},
+                           "success": c.success * 0.75}, train_env_steps=ts,
+                        train_success=np.clip(ts / 4000 * c.K ** 0.3, 0, 1), train_episodes=ts / 20)
+            for c in _runs() if c.width != 0.1]
+
+
+@pytest.mark.parametrize("x", list(plots.CURVE_X))
+def test_curves_with_directions_and_training(tmp_path, x) -> None:
+    """A row of panels per direction and, except against learner steps, one of training success."""
+    runs = _relocation_runs()
+    plots.curves(_runs(), tmp_path / "one.png", x=x, dpi=30)
+    path = plots.curves(runs, tmp_path / "c.png", x=x, dpi=30, train_threshold=0.6)
+    rows = 3 if x == "learner_steps" else 4
+    w1, h1 = _read(tmp_path / "one.png").size
+    w, h = _read(path).size
+    assert h == pytest.approx(30 * (2.8 * rows + 0.6), abs=2) and h1 == pytest.approx(30 * 3.6, abs=2)
+    assert w == pytest.approx(30 * (4.2 * 2 + 0.6), abs=2)  # the two widths of these runs
+    im = np.asarray(_read(path).convert("L"), np.float64)
+    band = im[int(h * (rows - 1) / rows) + 10:, :]  # the last row of panels is drawn, not blank
+    assert band.std() > 0
+
+
 @pytest.mark.parametrize(("call", "match"), [
     (lambda p: plots.heatmap([], p), "no rows"),
     (lambda p: plots.heatmap([{"K": 1}], p, value="nope"), "value='nope' is invalid; allowed: nauc_ratio"),
@@ -71,6 +95,7 @@ def test_curves_one_seed_and_overwrite(tmp_path) -> None:
     (lambda p: plots.curves(_runs(), p, x="wall_s"), "x='wall_s' is invalid; allowed: env_steps"),
     (lambda p: plots.curves(_runs(), p, dpi=0), "dpi=0 is invalid"),
     (lambda p: plots.curves(_runs(), p, figsize=(0, 3)), r"figsize=\(0, 3\) is invalid"),
+    (lambda p: plots.curves(_runs(), p, train_threshold=1.5), "train_threshold=1.5 is invalid"),
 ])
 def test_errors(tmp_path, call, match) -> None:
     with pytest.raises(ValueError, match=match) as e:
