@@ -206,6 +206,13 @@ class Policy:
         return np.asarray(out, np.float32)
 
 
+def load_policies(run_dir_or_ckpt: str | os.PathLike) -> list[Policy]:
+    """The checkpoint's policies by direction (`task_id`): [forward, backward] for a reset-free run's
+    checkpoint (its policy and its "backward" one), else [its policy]."""
+    names = ckpt.policy_names(run_dir_or_ckpt)
+    return [load_policy(run_dir_or_ckpt)] + [load_policy(run_dir_or_ckpt, n) for n in ("backward",) if n in names]
+
+
 def load_policy(run_dir_or_ckpt: str | os.PathLike, name: str | None = None) -> Policy:
     """Load the policy of a checkpoint dir, or of a run dir's latest checkpoint; `name`: one of its further
     named policies instead (`checkpoint.policy_names`; relocation: "backward")."""

@@ -1,6 +1,6 @@
 """`deploy`: run a trained policy at 10 Hz on a robot (or the fake robot) and record every episode.
 
-Owns the deployment loop: load the checkpoint through `symmgrid_mjx.policy.load_policy`, refuse one
+Owns the deployment loop: load the checkpoint through `symmgrid_mjx.policy.load_policies`, refuse one
 whose observation/action spec differs from the robot env's (exit 2, one line), run `RealFrankaEnv`
 episodes, and record each (observations, actions, rewards, success) as it goes: one `.npz` per episode
 written atomically next to a JSONL index that is flushed and fsynced per episode. Ctrl-C (SIGINT) stops
@@ -160,16 +160,14 @@ def _main_deploy(argv: list[str] | None) -> int:
         ap.error(str(e))
 
     # Heavy imports after argument checks (the policy's networks, checkpoint I/O).
-    from symmgrid_mjx.checkpoint import policy_names
     from symmgrid_mjx.hardware.client import FrankaClient, RobotError
     from symmgrid_mjx.hardware.real_env import NonFiniteActionError, RealFrankaEnv, env_spec_dict
-    from symmgrid_mjx.policy import check_spec_compatible, load_policy
+    from symmgrid_mjx.policy import check_spec_compatible, load_policies
 
     ckpt = Path(args.checkpoint)
     try:
-        policy = load_policy(ckpt)
-        # By direction (task_id): a reset-free checkpoint's policy is the forward one, "backward" the other.
-        policies = [policy] + [load_policy(ckpt, n) for n in serl.DIRECTIONS[1:] if n in policy_names(ckpt)]
+        policies = load_policies(ckpt)  # by direction (task_id); one for a task that is not reset-free
+        policy = policies[0]
     except (OSError, ValueError, KeyError) as e:
         reason = str(e).splitlines()[0] if str(e) else type(e).__name__
         print(f"deploy: error: cannot load checkpoint {str(ckpt)!r}: {reason}", file=sys.stderr)

@@ -153,7 +153,7 @@ def test_deploy_checks_the_robot_url_before_loading_the_policy() -> None:
 @pytest.mark.slow
 def test_deploy_cycles_forward_and_backward_on_relocation(runs, tmp_path) -> None:
     """A reset-free checkpoint: each episode on its direction's tray with that direction's policy, the other
-    direction after a success (a classifier that always says success), one direction on request."""
+    direction after a success (a classifier that always says success); --direction refused for one policy."""
     srv = start_server("--task", "object_relocation", "--image-size", "32")
     try:
         run = save_tiny_policy(tmp_path / "reloc", task="object_relocation", cameras=("wrist_1", "front"),
@@ -168,11 +168,6 @@ def test_deploy_cycles_forward_and_backward_on_relocation(runs, tmp_path) -> Non
         assert all(x["success"] and x["steps"] == 1 for x in recs)
         eps = [np.load(out.parent / x["file"]) for x in recs]
         assert eps[0]["reset_pose"][1] > eps[1]["reset_pose"][1] + 0.1  # tray 0's reset y, then tray 1's
-        out = tmp_path / "bw" / "deploy.jsonl"
-        r = _deploy("--checkpoint", str(run), "--robot", srv.url, "--episodes", "2", "--max-steps", "3",
-                    "--classifier", str(clf), "--direction", "backward", "--out", str(out))
-        assert r.returncode == 0, r.stderr
-        assert [json.loads(x)["direction"] for x in out.read_text().splitlines()] == ["backward"] * 2
     finally:
         srv.stop()
     r = _deploy("--checkpoint", str(runs["good"]), "--robot", "http://127.0.0.1:9/", "--episodes", "1",

@@ -31,15 +31,12 @@ def _demo_transition(reset_y: jax.Array) -> dict:
 
 @pytest.fixture(scope="module")
 def collected(trainer):
-    """Four collect calls (120 steps of every world: one time-limit end each, random actions), from a state
-    whose run 1 starts every world forward (so its backward policy sees nothing)."""
+    """Four collect calls (120 steps of every world: one time-limit end each, random actions) from the
+    initial state, whose worlds start on trays 0, 1, 0, 1 in every run."""
     ts = trainer.initial_state()
-    setup = trainer.setup
-    assert setup.policies == 2
-    trays = np.array([0, 1, 0, 1] + [0] * WORLDS, np.int32)
-    env = setup.batched.reset_worlds(programs.world_keys(setup, jax.random.split(jax.random.PRNGKey(5), SEEDS)),
-                                     jnp.asarray(trays))
-    ts = ts.replace(env=env)
+    assert trainer.setup.policies == 2
+    trays = np.tile(np.arange(WORLDS) % 2, SEEDS).astype(np.int32)
+    assert np.array_equal(np.asarray(ts.env.info["task_id"]), trays)
     for _ in range(4):
         ts, info = trainer.step(ts, False)
     return ts, info, trays
@@ -68,14 +65,17 @@ def test_a_policy_learns_only_once_its_own_buffer_is_ready(trainer, collected):
     ts, _, _ = collected
     demo = jax.vmap(lambda d, y: replay.insert(trainer.setup.demo_spec, d, _demo_transition(y)))(
         ts.demo, jnp.asarray([0.025, -0.2]))
-    ts = ts.replace(demo=demo)
+    # Run 1's backward buffer emptied: the train call's own steps (30 x 2 worlds) stay under learning_starts.
+    empty = replay.init(trainer.setup.online_spec, trainer.setup.cfg.run.online_capacity)
+    online = jax.tree.map(lambda x, e: jnp.asarray(x).at[3].set(e), ts.online, empty)
+    ts = ts.replace(demo=demo, online=online)
     before = jax.device_get(ts.agent.critic)
     ts = jax.tree.map(jnp.copy, ts)
     ts, _ = trainer.step(ts, True)
     changed = [not all(np.array_equal(np.asarray(a)[r], np.asarray(b)[r])
                        for a, b in zip(jax.tree.leaves(before), jax.tree.leaves(ts.agent.critic), strict=True))
                for r in range(SEEDS * 2)]
-    assert changed == [True, True, True, False]  # run 1's backward policy has no data of its own
+    assert changed == [True, True, True, False]  # run 1's backward policy has too little data of its own
     assert np.asarray(ts.updates).tolist() == [240, 240, 240, 0]
 
 
