@@ -20,6 +20,7 @@ import numpy as np
 
 from symmgrid_mjx import checkpoint as ckpt
 from symmgrid_mjx.agents import networks as nets
+from symmgrid_mjx.robot import serl
 
 SPEC_FORMAT = 1
 
@@ -210,7 +211,8 @@ def load_policies(run_dir_or_ckpt: str | os.PathLike) -> list[Policy]:
     """The checkpoint's policies by direction (`task_id`): [forward, backward] for a reset-free run's
     checkpoint (its policy and its "backward" one), else [its policy]."""
     names = ckpt.policy_names(run_dir_or_ckpt)
-    return [load_policy(run_dir_or_ckpt)] + [load_policy(run_dir_or_ckpt, n) for n in ("backward",) if n in names]
+    return [load_policy(run_dir_or_ckpt)] + [load_policy(run_dir_or_ckpt, n) for n in serl.DIRECTIONS[1:]
+                                             if n in names]
 
 
 def load_policy(run_dir_or_ckpt: str | os.PathLike, name: str | None = None) -> Policy:

@@ -212,6 +212,8 @@ def insert(spec: ReplaySpec, state: ReplayState, transition: Mapping[str, Any],
     slot = state.t % lane
     f0 = state.frame_next
     def keep(new: jnp.ndarray, old: jnp.ndarray) -> jnp.ndarray:  # per lane: the new value where active
+        if active is None:  # every lane: a plain write
+            return new
         return jnp.where(on.reshape((n,) + (1,) * (jnp.ndim(new) - 1)), new, old)
 
     def put_frame(buf: jnp.ndarray, i: jnp.ndarray, v: Any) -> jnp.ndarray:

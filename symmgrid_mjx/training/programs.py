@@ -247,9 +247,10 @@ def seed_updates(setup: Setup, agents: rlpd.RLPDAgent, online: replay.ReplayStat
     p, ratio = setup.policies, setup.agent_cfg.critic_actor_ratio
     rounds = setup.cfg.run.updates_per_iter // ratio
     on = by_policy(online, p)
-    ready = jax.vmap(jax.vmap(lambda o: replay.size(setup.online_spec, o)))(on) >= setup.cfg.run.learning_starts
     if p == 1:  # the host starts learning once run 0 holds learning_starts; every run inserts alike
-        ready = jnp.ones_like(ready)
+        ready = jnp.ones((grid.K.shape[0], 1), bool)
+    else:
+        ready = jax.vmap(jax.vmap(lambda o: replay.size(setup.online_spec, o)))(on) >= setup.cfg.run.learning_starts
     # (rounds, S, P, 2): per policy, its rounds' keys
     round_keys = jnp.moveaxis(jax.vmap(lambda k: jax.vmap(lambda kp: jax.random.split(kp, rounds))(
         policy_keys(k, p)))(keys), 2, 0)
