@@ -24,6 +24,7 @@ from typing import Any, Literal
 import jax.numpy as jnp
 
 from symmgrid_mjx.fileio import atomic_write
+from symmgrid_mjx.robot import update_param
 
 # Flattened `state` after SERL's FlattenObservation: keys sorted alphabetically.
 STATE_FIELDS: tuple[tuple[str, int], ...] = (
@@ -93,10 +94,13 @@ def _check_numbers(name: str, v: Any, sizes: tuple[int, ...]) -> None:
 
 
 def _check_param_set(name: str, v: Any) -> None:
-    ok = isinstance(v, tuple) and v and all(
-        isinstance(kv, tuple) and len(kv) == 2 and isinstance(kv[0], str) and _finite(kv[1]) for kv in v)
+    ok = isinstance(v, tuple) and v and all(isinstance(kv, tuple) and len(kv) == 2 for kv in v)
     if not ok:
-        raise ValueError(f"{name}={v!r} is invalid; allowed: SERL /update_param names with finite numbers")
+        raise ValueError(f"{name}={v!r} is invalid; allowed: SERL /update_param (name, value) pairs")
+    try:  # the robot's own names and ranges (robot/update_param.py), so a task file fails at load, not on the robot
+        update_param.check_serl_params(dict(v))
+    except ValueError as e:
+        raise ValueError(f"{name}: {e}") from None
 
 
 @dataclasses.dataclass(frozen=True)

@@ -170,7 +170,8 @@ def test_each_task_has_its_serl_controller_params_lift_and_gripper() -> None:
     assert [p.reset_gripper_cmd for p in serl.TASK_PARAMS.values()] == [-1, -1, 1]  # close, close, open
     assert serl.get_task_params("cable_route", "fractalserl").reset_gripper_cmd == 0  # their reset leaves it
     assert serl.OBJECT_RELOCATION.uncropped_cameras == ("front",) and not serl.PEG_INSERT.uncropped_cameras
-    with pytest.raises(ValueError, match=r"^compliance_param=.* is invalid; allowed: SERL /update_param names"):
+    with pytest.raises(ValueError, match=r"^compliance_param: parameter 'translational_stiffness'=nan is not a "
+                                         r"finite number; allowed: 0\.\.6000$"):
         dataclasses.replace(serl.PEG_INSERT, compliance_param=(("translational_stiffness", float("nan")),))
 
 
@@ -246,6 +247,10 @@ def test_task_params_file_round_trip(tmp_path) -> None:
     ('{"name": "peg_insert", "reset_pose": [0, 0, "z", 0, 0, 0]}', r"reset_pose_override=.* is invalid"),
     ('{"name": "object_relocation", "task_id": 3}', r"task_id=3 is invalid; allowed: None or 0..1"),
     ('{"name": "peg_insert", "compliance_param": [1]}', r"compliance_param=\[1\] is invalid; allowed: an object"),
+    ('{"name": "peg_insert", "precision_param": {"filter_per_ms": 1}}', r"precision_param: unknown parameter "
+                                                                       r'"filter_per_ms"; allowed: translational_'),
+    ('{"name": "peg_insert", "compliance_param": {"rotational_clip_x": 0.5}}', r"compliance_param: parameter "
+                                                                             r"'rotational_clip_x'=0.5 out of range"),
 ])
 def test_bad_task_params_files_are_refused_in_one_line(tmp_path, text: str, why: str) -> None:
     f = tmp_path / "bad.json"
