@@ -108,6 +108,35 @@ def homography_fidelity(d: Doc) -> Rows:
              "rendered truth"] for r in d.get("rows", [])]
 
 
+def homography_fidelity_relocation(d: Doc) -> Rows:
+    return [[r.get("K"), num(r.get("W")), f"{r.get('copies')} x {r.get('states')}", num(r.get("mae_all")),
+             num(r.get("mae_ball")), num(r.get("mae_trays")), num(r.get("mae_plane")), num(r.get("mae_table")),
+             num(r.get("mae_arm")), num(r.get("border_replicate_frac")), num(r.get("objects_border_frac")),
+             "rendered truth"] for r in d.get("rows", [])]
+
+
+def buffer_turnover(d: Doc) -> Rows:
+    """The relocation JSON's buffer turnover: virtual capacity per K; real capacity (the same for every K) at the
+    largest K only. Baseline: K = 1 of the same unit, stream and policy."""
+    t = d.get("buffer_turnover") or {}
+    rows_in = [r for r in t.get("rows", []) if r.get("received")]
+    k_max = max((r["K"] for r in rows_in), default=None)
+    base = {(r["capacity_unit"], r["stream"], r["policy"]): r for r in rows_in if r["K"] == 1}
+    rows = []
+    for r in rows_in:
+        if r["capacity_unit"] == "real" and r["K"] != k_max:
+            continue
+        b = base.get((r["capacity_unit"], r["stream"], r["policy"]))
+        ref = "baseline" if r["K"] == 1 or b is None else (
+            f"K=1: {num(b['evicted_frac'])} evicted, mean age {num(b['mean_age_steps'])}")
+        share = t.get("streams", {}).get(r["stream"], {}).get("share_of_steps", {}).get(r["policy"])
+        rows.append([r["capacity_unit"], f"{r['stream'].replace('_', ' ')} ({r['policy']}: {num(share)} of steps)",
+                     r["K"] if r["capacity_unit"] == "virtual" else f"{r['K']} (any K)", num(r["real_capacity"]),
+                     num(r["received"]), num(r["evicted_frac"]), num(r["mean_age_steps"]),
+                     num(r["oldest_age_steps"]), ref])
+    return rows
+
+
 def learner_throughput(d: Doc) -> Rows:
     groups: dict[tuple, Doc] = {}
     for r in d.get("rows", []):  # the baseline: the row marked so, else the first of its (res, dtype, batch, U)
@@ -291,6 +320,14 @@ KINDS: dict[str, tuple[str, str, str, Callable[[Doc], Rows]]] = {
                             "moved; grey levels 0-255; table = pixels on the table plane.", "K;W m;MAE all;"
                             "PSNR all dB;MAE table;PSNR table dB;MAE off-table;border-replicated share",
                             homography_fidelity),
+    "homography_fidelity_relocation": (
+        "Homography fidelity and buffer turnover, object relocation", "The relocation's squashed front camera and "
+        "the M training warps it with (exact on the trays' floor), at both reset states (ball in tray 0, in tray 1), "
+        "every copy of each grid; warped against renders with the camera moved by -D; grey levels 0-255. Ball, trays: "
+        "pixels where the truth or the warped image shows them (segmentation render); tray floor: the truth's pixels "
+        "on the homography plane; table, arm: the truth's; replicated: source outside the image (share of all "
+        "pixels; of ball and tray pixels).", "K;W m;copies x states;MAE all;MAE ball;MAE trays;MAE tray floor;"
+        "MAE table;MAE arm;border-replicated share;share of ball+tray px replicated", homography_fidelity_relocation),
     "wrist_translation": ("Wrist images under a copy's translation", "The scene rendered with the robot and "
                           "the task's objects moved by grid offsets D_k (K = 27, W = 0.3 m) against the untranslated "
                           "render, at states of expert episodes; grey levels 0-255 (docs/SYMMETRY.md).",
@@ -339,12 +376,36 @@ KINDS: dict[str, tuple[str, str, str, Callable[[Doc], Rows]]] = {
 }
 
 
+# kind: further tables of the same JSONs in the kind's section, each (what one row measures, columns, renderer)
+EXTRA_TABLES: dict[str, list[tuple[str, str, Callable[[Doc], Rows]]]] = {
+    "homography_fidelity_relocation": [(
+        "Buffer turnover in the `robot` regime (3.6M virtual entries = 3.6M / K^2 real per policy, FIFO, one world, "
+        "the loop's 10,020 env steps), each policy its own buffer: the project's `buffer.replay` fed the owner stream "
+        "of the scripted expert run reset-free (every episode a success: the directions alternate) or of a forward "
+        "policy that never succeeds (every step forward's); age = env steps from insert to the end, over the held "
+        "samplable transitions; real = `--capacity-unit real`.",
+        "capacity unit;owner stream (policy: share of steps);K;real capacity;transitions received;evicted share;"
+        "mean age at end (steps);oldest held (steps)", buffer_turnover)],
+}
+
+
 def kind_of(path: Path, d: Doc) -> str:
     return d.get("benchmark") or max((k for k in KINDS if path.name.startswith(k)), key=len, default=path.stem)
 
 
 def cell(v: Any) -> str:
     return str(v).replace("|", "\\|").replace("\n", " ")
+
+
+def _table_rows(f: Path, d: Doc, fn: Callable[[Doc], Rows], rel: str) -> list[str]:
+    """One JSON's rows of a table: device, date (and commit), the renderer's cells, the command on the first."""
+    date = str(d.get("date", "-"))[:10] + (f", {d['git_commit']}" if d.get("git_commit") else "")
+    lines = []
+    for i, row in enumerate(fn(d)):
+        cmd = f"`{d['command']}` (`{rel}/{f.name}`)" if i == 0 and d.get("command") else (
+            f"`{rel}/{f.name}`" if i == 0 else "same run")
+        lines.append("| " + " | ".join(cell(c) for c in [d.get("device", "-"), date, *row, cmd]) + " |")
+    return lines
 
 
 def render(results: Path, out: Path) -> str:
@@ -368,12 +429,13 @@ def render(results: Path, out: Path) -> str:
                   "| " + " | ".join(map(cell, head)) + " |", "|" + "---|" * len(head)]
         figures = []
         for f, d in by_kind[kind]:
-            date = str(d.get("date", "-"))[:10] + (f", {d['git_commit']}" if d.get("git_commit") else "")
-            for i, row in enumerate(fn(d)):
-                cmd = f"`{d['command']}` (`{rel}/{f.name}`)" if i == 0 and d.get("command") else (
-                    f"`{rel}/{f.name}`" if i == 0 else "same run")
-                lines.append("| " + " | ".join(cell(c) for c in [d.get("device", "-"), date, *row, cmd]) + " |")
+            lines += _table_rows(f, d, fn, rel)
             figures += [(f, name) for name in d.get("figures", [])]
+        for intro_x, cols_x, fn_x in EXTRA_TABLES.get(kind, []):
+            head = ["device", "date", *cols_x.split(";"), "baseline (same run)", "command"]
+            lines += ["", intro_x, "", "| " + " | ".join(map(cell, head)) + " |", "|" + "---|" * len(head)]
+            for f, d in by_kind[kind]:
+                lines += _table_rows(f, d, fn_x, rel)
         for f, name in figures:
             if not (results / name).is_file():
                 raise SystemExit(f"{f.name} names figure {name!r}, which is not in {results}")
