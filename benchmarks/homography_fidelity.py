@@ -11,6 +11,7 @@ One displacement per world, so a chunk of the grid renders in one `mjx.render` c
 mask is the set of pixels whose rendered planar depth (a depth render from our own render context)
 equals the analytic depth of the z = 0 plane along that pixel's ray (within --plane-tol m); the median
 residual on it cross-checks M's intrinsics, pixel-centre convention and pose against the renderer.
+Border-replicated = pixels whose source H(D)^-1 q lies outside the image (`warp_sources`, as the relocation mode).
 
     timeout 300 python benchmarks/homography_fidelity.py --device-tag cpu
 Writes benchmarks/results/homography_fidelity_<device-tag>.json (atomically), the 3x3 shift picture
@@ -185,6 +186,28 @@ def plane_depth(k_intr: np.ndarray, r_wc: np.ndarray, t_wc: np.ndarray, res: int
     return np.where(s > 0, s, np.inf)
 
 
+SOURCE_TOL_PX = 1e-6  # a source this close outside the image reads the edge pixel anyway (bilinear taps clamp)
+
+
+def warp_sources(m: np.ndarray, t: np.ndarray, res: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each output pixel's source under each copy's H(D)^-1, in float64, and whether it lies inside the image.
+
+    H(D)^-1 = M T(-D) M^-1 = I - (M[:, :2] D) (M^-1)[2, :] (the rank-1 form the warp uses): exactly the identity at
+    D = 0, so the untranslated copy replicates nothing (inverting M T(D) M^-1 numerically instead leaves roundoff
+    that counts ~1% of edge pixels as outside even at D = 0). Returns sx, sy (n, H W) and inside (n, H, W); the
+    border-replicated pixels are ~inside."""
+    t = np.asarray(t, np.float64).reshape(-1, 2)
+    n = len(t)
+    vv, uu = np.meshgrid(np.arange(res, dtype=np.float64), np.arange(res, dtype=np.float64), indexing="ij")
+    pix = np.stack([uu.ravel(), vv.ravel(), np.ones(res * res)], 0)
+    hinv64 = np.eye(3) - (t @ m[:, :2].T)[:, :, None] * np.linalg.inv(m)[2][None, None, :]
+    src = hinv64 @ pix  # (n, 3, H W)
+    sx, sy = src[:, 0] / src[:, 2], src[:, 1] / src[:, 2]
+    lo, hi = -SOURCE_TOL_PX, res - 1 + SOURCE_TOL_PX
+    inside = ((sx >= lo) & (sx <= hi) & (sy >= lo) & (sy <= hi)).reshape(n, res, res)
+    return sx, sy, inside
+
+
 def psnr(mse: float) -> float:
     return float("inf") if mse <= 0 else float(10.0 * np.log10(255.0**2 / mse))
 
@@ -229,8 +252,6 @@ def evaluate(rend: Renderer, groups: list[Any], m: np.ndarray, geom: tuple[np.nd
         raise RuntimeError("the renderer is not deterministic at D = 0; fidelity numbers would be noise")
 
     # Warp and compare, group by group.
-    vv, uu = np.meshgrid(np.arange(res, dtype=np.float64), np.arange(res, dtype=np.float64), indexing="ij")
-    pix = np.stack([uu.ravel(), vv.ravel(), np.ones(res * res)], 0)
     warp = jax.jit(warp_images)
     rows: list[dict[str, Any]] = []
     per_copy: list[dict[str, Any]] = []
@@ -247,11 +268,7 @@ def evaluate(rend: Renderer, groups: list[Any], m: np.ndarray, geom: tuple[np.nd
         src_table = np.asarray(warp(jnp.broadcast_to(jnp.asarray(base_mask, jnp.float32)[..., None], (n, res, res, 1)),
                                     jnp.asarray(hinv)))[..., 0] > 1.0 - 1e-6
         t_warp += time.perf_counter() - t0
-        hinv64 = np.stack([np.linalg.inv(m @ np.array([[1, 0, dx], [0, 1, dy], [0, 0, 1.0]]) @ np.linalg.inv(m))
-                           for dx, dy in t])
-        src = hinv64 @ pix
-        sx, sy = src[:, 0] / src[:, 2], src[:, 1] / src[:, 2]
-        inside = ((sx >= 0) & (sx <= res - 1) & (sy >= 0) & (sy <= res - 1)).reshape(n, res, res)
+        _, _, inside = warp_sources(m, t, res)
         border = ~inside
         plane = table_mask(tdep, zplane[None])
         valid = plane & src_table & inside  # both ends on the table, inside the image: H is exact there
@@ -304,7 +321,6 @@ def evaluate(rend: Renderer, groups: list[Any], m: np.ndarray, geom: tuple[np.nd
 RELOCATION = "object_relocation"
 MASKS = ("all", "ball", "trays", "objects", "plane", "plane_exact", "offplane", "table", "arm", "border")
 MAX_COPIES_PER_CHUNK = 243  # copies compared at once (bounds the host memory of one K = 27 grid)
-SOURCE_TOL_PX = 1e-6  # a source this close outside the image reads the edge pixel anyway (bilinear taps clamp)
 
 
 def geom_classes(m: Any) -> dict[str, np.ndarray]:
@@ -365,16 +381,7 @@ def compare_chunk(img0: np.ndarray, seg0: np.ndarray, plane0: np.ndarray, truth:
     warped = np.asarray(warp(jnp.broadcast_to(jnp.asarray(img0), (n,) + img0.shape), hinv))
     src_plane = np.asarray(warp(jnp.broadcast_to(jnp.asarray(plane0, jnp.float32)[..., None], (n, res, res, 1)),
                                 hinv))[..., 0] > 1.0 - 1e-6
-    vv, uu = np.meshgrid(np.arange(res, dtype=np.float64), np.arange(res, dtype=np.float64), indexing="ij")
-    pix = np.stack([uu.ravel(), vv.ravel(), np.ones(res * res)], 0)
-    # Each output pixel's source, float64, by the rank-1 form the warp uses: H(D)^-1 = I - (M[:, :2] D) (M^-1)[2, :]
-    # (exactly the identity at D = 0, so the untranslated copy replicates nothing; the peg mode's inv(M T M^-1)
-    # leaves roundoff that counts ~1% of edge pixels as outside even at D = 0, kept there so its JSON reproduces).
-    hinv64 = np.eye(3) - (t @ m[:, :2].T)[:, :, None] * np.linalg.inv(m)[2][None, None, :]
-    src = hinv64 @ pix  # (n, 3, H W)
-    sx, sy = src[:, 0] / src[:, 2], src[:, 1] / src[:, 2]
-    lo, hi = -SOURCE_TOL_PX, res - 1 + SOURCE_TOL_PX
-    inside = ((sx >= lo) & (sx <= hi) & (sy >= lo) & (sy <= hi)).reshape(n, res, res)
+    sx, sy, inside = warp_sources(m, t, res)  # each output pixel's source (float64), inside the image
     xi = np.clip(np.rint(sx), 0, res - 1).astype(np.int64)
     yi = np.clip(np.rint(sy), 0, res - 1).astype(np.int64)
     wseg = seg0[yi, xi].reshape(n, res, res)  # what the warped image shows there (nearest, edge-replicated)

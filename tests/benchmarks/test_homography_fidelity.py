@@ -1,5 +1,6 @@
-"""benchmarks/homography_fidelity.py's buffer-turnover logic: the owner streams it builds and the project's replay
-buffer it drives (FIFO eviction and ages as a plain count says, per policy)."""
+"""benchmarks/homography_fidelity.py's border-replicated count (each pixel's warp source, none outside the image at
+D = 0) and its buffer-turnover logic: the owner streams it builds and the project's replay buffer it drives (FIFO
+eviction and ages as a plain count says, per policy)."""
 
 from __future__ import annotations
 
@@ -49,3 +50,39 @@ def test_simulated_buffers_evict_first_in_first_out_per_policy() -> None:
     held = [t for t in range(60, 100) if s["valid"][t]]
     assert f27["mean_age_steps"] == pytest.approx(np.mean([150 - t for t in held]))
     assert f27["oldest_age_steps"] == 90
+
+
+def _tilted_camera_homography(res: int) -> np.ndarray:
+    """M of a camera 0.7 m above the table looking down at (0.3, 0, 0) from x = 1 m (like the peg's front camera)."""
+    from symmgrid_mjx.symmetry.homography import camera_plane_homography, intrinsics_from_fovy, mujoco_camera_to_opencv
+
+    pos = np.array([1.0, 0.0, 0.7])
+    f = np.array([0.3, 0.0, 0.0]) - pos
+    f /= np.linalg.norm(f)
+    x = np.cross(f, [0.0, 0.0, 1.0])
+    x /= np.linalg.norm(x)
+    xmat = np.stack([x, np.cross(x, f), -f], 1)  # MuJoCo camera axes as columns: it looks along its -z
+    r_wc, t_wc = mujoco_camera_to_opencv(pos, xmat.ravel())
+    return camera_plane_homography(intrinsics_from_fovy(45.0, res, res), r_wc, t_wc, 0.0)
+
+
+def test_zero_shift_replicates_no_pixel_and_sources_are_the_warps() -> None:
+    """D = 0 maps every pixel to itself (numerically inverting M T M^-1 put 7 of these 64 x 64 edge pixels outside);
+    a shift replicates a border, at the sources the training's H(D)^-1 gives."""
+    import jax.numpy as jnp
+
+    from symmgrid_mjx.symmetry.homography import inverse_shift_homographies
+
+    res = 64
+    m = _tilted_camera_homography(res)
+    d = np.array([[0.0, 0.0], [0.05, 0.0], [0.0, -0.05]])
+    sx, sy, inside = hf.warp_sources(m, d, res)
+    assert inside.shape == (3, res, res)
+    assert int((~inside[0]).sum()) == 0
+    vv, uu = np.meshgrid(np.arange(res, dtype=np.float64), np.arange(res, dtype=np.float64), indexing="ij")
+    assert np.array_equal(sx[0], uu.ravel()) and np.array_equal(sy[0], vv.ravel())
+    assert (~inside[1:]).sum((1, 2)).min() > 0  # a real shift does replicate a border
+    hinv = np.asarray(inverse_shift_homographies(m, jnp.asarray(d)), np.float64)
+    src = hinv @ np.stack([uu.ravel(), vv.ravel(), np.ones(res * res)], 0)
+    np.testing.assert_allclose(src[:, 0] / src[:, 2], sx, atol=1e-3)
+    np.testing.assert_allclose(src[:, 1] / src[:, 2], sy, atol=1e-3)
