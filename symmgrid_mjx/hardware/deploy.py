@@ -161,7 +161,7 @@ def _main_deploy(argv: list[str] | None) -> int:
 
     # Heavy imports after argument checks (the policy's networks, checkpoint I/O).
     from symmgrid_mjx.hardware.client import FrankaClient, RobotError
-    from symmgrid_mjx.hardware.real_env import NonFiniteActionError, RealFrankaEnv, env_spec_dict
+    from symmgrid_mjx.hardware.real_env import POSE_REWARD_TASKS, NonFiniteActionError, RealFrankaEnv, env_spec_dict
     from symmgrid_mjx.policy import check_spec_compatible, load_policies
 
     ckpt = Path(args.checkpoint)
@@ -180,6 +180,10 @@ def _main_deploy(argv: list[str] | None) -> int:
     task = args.task or policy.spec.task
     if task not in serl.TASK_PARAMS:
         print(f"deploy: error: checkpoint task {task!r} unknown; pass --task", file=sys.stderr)
+        return 2
+    if args.classifier is None and task not in POSE_REWARD_TASKS:
+        print(f"deploy: error: --classifier is required for task {task!r}: SERL rewards it with a learned image "
+              "classifier; allowed: a `classifier train` folder", file=sys.stderr)
         return 2
     if args.image_size is None:  # the size the policy was trained at (its spec's first camera)
         sizes = [shape[0] for key, (shape, _) in policy.spec.obs_dict().items() if key != "state"]

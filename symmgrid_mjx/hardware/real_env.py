@@ -57,6 +57,7 @@ JOINT_RESET_CYCLE = 200  # franka_env.py:106 `self.joint_reset_cycle = 200`
 LIFT_S = 1.0  # franka_peg_insert.py:30 (and cable, bin) `interpolate_move(reset_pose, timeout=1)`
 RESET_MOVE_S = 1.5  # franka_env.py:314, 317 `interpolate_move(reset_pose, timeout=1.5)`
 HOLD_S = 0.5  # franka_peg_insert.py:24 `time.sleep(0.5)` after commanding the measured pose
+POSE_REWARD_TASKS = ("peg_insert",)  # SERL rewards these by the pose; cable and bin by an image classifier
 PRECISION_S = 0.5  # franka_env.py:295 after /update_param PRECISION_PARAM
 JOINT_RESET_S = 0.5  # franka_env.py:301 after /jointreset
 RESET_OPTIONS = ("task_id", "joint_reset")
@@ -152,7 +153,7 @@ class RealFrankaEnv(gym.Env):
         if isinstance(joint_reset_period, bool) or not isinstance(joint_reset_period, int) or joint_reset_period < 0:
             raise ValueError(f"joint_reset_period={joint_reset_period!r} is invalid; allowed: an integer >= 0 "
                              f"(0: never; SERL: {JOINT_RESET_CYCLE})")
-        if reward_fn is None and task != "peg_insert":
+        if reward_fn is None and task not in POSE_REWARD_TASKS:
             raise ValueError(f"task {task!r} has a learned-classifier reward in SERL; pass reward_fn")
         self.compliance = _param_body(compliance, self.task.compliance_param, "compliance")
         self.precision = _param_body(precision, self.task.precision_param, "precision")
