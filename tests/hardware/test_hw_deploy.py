@@ -88,6 +88,10 @@ def test_deploy_bad_args_and_unreachable_robot(runs, tmp_path, capsys) -> None:
     assert rc == 2 and err.strip().count("\n") == 0 and "--episodes 0" in err
     rc, err = deploy("--checkpoint", str(tmp_path / "missing"), "--robot", "http://127.0.0.1:1/", "--episodes", "1")
     assert rc == 2 and "cannot load checkpoint" in err
+    cable = save_tiny_policy(tmp_path / "cable", task="cable_route", image_size=32)
+    rc, err = deploy("--checkpoint", str(cable), "--robot", "http://127.0.0.1:1/", "--episodes", "1")
+    assert rc == 2 and err.strip().count("\n") == 0
+    assert err.startswith("deploy: error: --classifier is required for task 'cable_route'"), err
     rc, err = deploy("--checkpoint", str(runs["good"]), "--robot", f"http://127.0.0.1:{free_port()}/",
                      "--episodes", "1", "--timeout", "0.3")
     assert rc == 1
