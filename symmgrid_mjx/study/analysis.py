@@ -46,7 +46,10 @@ CONTROL_HZ = 10.0  # SERL's env rate: one env step = 0.1 s of robot time
 #     interpolate_move(reset_pose, timeout=1.5): int(1.5 * 10) = 15 poses x sleep(1/10) (l.314/317)  1.5 s
 # = 3.5 s. Excluded: HTTP latency, the one-off 0.6 s gripper close on the first reset (l.396; GripperCloseEnv
 # sends 0 afterwards, so it never toggles), the joint reset every 200 resets (l.106, 328: sleep 0.5 plus a
-# blocking /jointreset), and any human intervention. Cable routing's go_to_rest has the same sleeps (3.5 s).
+# blocking /jointreset), and any human intervention. Cable routing's go_to_rest has the same sleeps (3.5 s), and
+# so has bin relocation's (bin_relocation_env/franka_bin_relocation.py:139-158: sleep 0.5, the 0.05 m lift in 1 s,
+# then FrankaEnv.go_to_rest), plus 0.6 s (franka_env.py:403-404) when the gripper is closed and must open: never
+# after a success (the ball released), so a reset-free run's robot minutes are low by at most 0.6 s per failure.
 SERL_RESET_S = 3.5
 
 
