@@ -21,3 +21,18 @@ def peg_batched(peg_env):
 @pytest.fixture(scope="session")
 def peg_reset_state(peg_batched):
     return peg_batched.reset(jax.random.PRNGKey(0))
+
+
+@pytest.fixture(scope="session")
+def c_rendered():
+    """`c_rendered(task)`: the task with its cameras at 32^2 under impl="c", NUM_WORLDS worlds, built on first
+    use and kept, so test_env_tasks, test_host_physics and the task files' image tests share one compiled
+    `reset` and `step` per task (each compile is 10-20 s on 2 cores)."""
+    made = {}
+
+    def get(task: str) -> BatchedEnv:
+        if task not in made:
+            made[task] = BatchedEnv(make_env(EnvConfig(task=task, image_size=32, impl="c"), num_worlds=NUM_WORLDS))
+        return made[task]
+
+    return get

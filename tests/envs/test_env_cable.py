@@ -11,7 +11,7 @@ import pytest
 from mujoco import mjx
 from scipy.spatial.transform import Rotation as R
 
-from symmgrid_mjx.envs import BatchedEnv, EnvConfig, assets, get_task, make_env
+from symmgrid_mjx.envs import EnvConfig, assets, get_task, make_env
 from symmgrid_mjx.envs.base import Env
 from symmgrid_mjx.envs.experts import cable_route_expert
 from symmgrid_mjx.envs.tasks import cable_route as cr
@@ -78,7 +78,7 @@ def test_scene_steps_under_warp_and_c(env, fns, reset_state):
     assert warp.backend == "mjx-warp" and env.backend == "mujoco-c"
     keys = jax.random.split(jax.random.PRNGKey(0), 2)
     act = jnp.zeros((2, 6)).at[:, 2].set(0.5)
-    sw = jax.jit(jax.vmap(warp.step))(jax.vmap(warp.reset)(keys), act)
+    sw = jax.jit(jax.vmap(warp.step))(jax.jit(jax.vmap(warp.reset))(keys), act)  # jitted reset: 17 -> 7 s
     sc = fns[1](reset_state, jnp.zeros((WORLDS, 6)).at[:, 2].set(0.5))
     for s in (sw, sc):
         assert np.all(np.isfinite(np.asarray(s.pipeline_state.qpos)))
@@ -187,14 +187,14 @@ def test_expert_routes_the_cable(env, fns):
 
 
 @pytest.mark.slow
-def test_images_change_when_the_arm_moves():
-    be = BatchedEnv(make_env(EnvConfig(task="cable_route", image_size=32, impl="c"), num_worlds=2))
+def test_images_change_when_the_arm_moves(c_rendered):
+    be = c_rendered("cable_route")  # 32^2, impl="c" (test_env_tasks' compiled env)
     assert be.env.observation_size == {"state": (19,), "wrist_1": (32, 32, 3), "wrist_2": (32, 32, 3)}
     s = be.reset(jax.random.PRNGKey(0))
     img0 = {c: np.asarray(s.obs[c]).astype(int) for c in ("wrist_1", "wrist_2")}
     assert all(v.std() > 5 for v in img0.values())  # fingers, cable, table: not blank
     for i in range(4):
-        s = be.step(s, jnp.zeros((2, 6)).at[:, 2].set(1.0), jax.random.PRNGKey(i))  # EE +z: down
+        s = be.step(s, jnp.zeros((be.num_worlds, 6)).at[:, 2].set(1.0), jax.random.PRNGKey(i))  # EE +z: down
     for c in ("wrist_1", "wrist_2"):
         assert np.abs(np.asarray(s.obs[c]).astype(int) - img0[c]).mean() > 1.0, c
 

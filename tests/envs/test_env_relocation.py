@@ -232,7 +232,7 @@ def test_scene_steps_under_warp_and_c(env, fns, reset_state):
     assert warp.backend == "mjx-warp" and env.backend == "mujoco-c"
     keys = jax.random.split(jax.random.PRNGKey(0), 2)
     act = jnp.zeros((2, 7)).at[:, 2].set(0.5).at[:, 6].set(-1.0)
-    sw = jax.jit(jax.vmap(warp.step))(jax.vmap(warp.reset)(keys, TRAYS[:2]), act)
+    sw = jax.jit(jax.vmap(warp.step))(jax.jit(jax.vmap(warp.reset))(keys, TRAYS[:2]), act)
     sc = fns[1](jax.tree.map(jnp.copy, reset_state), jnp.zeros((WORLDS, 7)).at[:, 2].set(0.5).at[:, 6].set(-1.0))
     for s in (sw, sc):
         assert np.all(np.isfinite(np.asarray(s.pipeline_state.qpos)))
@@ -243,14 +243,14 @@ def test_scene_steps_under_warp_and_c(env, fns, reset_state):
 
 
 @pytest.mark.slow
-def test_images_change_when_the_arm_moves():
-    be = BatchedEnv(make_env(EnvConfig(task="object_relocation", image_size=32, impl="c"), num_worlds=2))
+def test_images_change_when_the_arm_moves(c_rendered):
+    be = c_rendered("object_relocation")  # 32^2, impl="c" (test_env_tasks' compiled env)
     assert be.env.observation_size == {"state": (19,), "wrist_1": (32, 32, 3), "front": (32, 32, 3)}
     s = be.reset(jax.random.PRNGKey(0))
     img0 = {c: np.asarray(s.obs[c]).astype(int) for c in ("wrist_1", "front")}
     assert all(v.std() > 5 for v in img0.values())  # trays, ball, fingers: not blank
     for i in range(4):
-        s = be.step(s, jnp.zeros((2, 7)).at[:, 2].set(1.0), jax.random.PRNGKey(i))  # EE +z: down
+        s = be.step(s, jnp.zeros((be.num_worlds, 7)).at[:, 2].set(1.0), jax.random.PRNGKey(i))  # EE +z: down
     for c in ("wrist_1", "front"):
         assert np.abs(np.asarray(s.obs[c]).astype(int) - img0[c]).mean() > 0.5, c
 

@@ -1,20 +1,22 @@
-"""Every registered task builds, resets and steps with its cameras (2 worlds, 16x16, impl="c")."""
+"""Every registered task builds, resets and steps with its cameras (4 worlds, 32x32, impl="c": the session's
+`c_rendered` envs, whose compiled programs the task files' image tests reuse)."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from symmgrid_mjx.envs import BatchedEnv, EnvConfig, available_tasks, get_task, make_env
+from symmgrid_mjx.envs import available_tasks, get_task
 
-WORLDS, RES = 2, 16
+WORLDS, RES = 4, 32  # conftest.NUM_WORLDS, the image size of `c_rendered`
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("task", available_tasks())
-def test_task_resets_and_steps(task):
-    env = make_env(EnvConfig(task=task, image_size=RES, impl="c"), num_worlds=WORLDS)
-    be = BatchedEnv(env)
+def test_task_resets_and_steps(task, c_rendered):
+    be = c_rendered(task)
+    env = be.env
+    assert env.config.task == task and env.config.image_size == RES and be.num_worlds == WORLDS
     s = be.reset(jax.random.PRNGKey(0))
     act = jax.random.uniform(jax.random.PRNGKey(1), (WORLDS, env.action_size), minval=-1.0, maxval=1.0)
     for i in range(2):

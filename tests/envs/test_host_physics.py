@@ -7,15 +7,16 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
-from symmgrid_mjx.envs import BatchedEnv, EnvConfig, make_env
 from symmgrid_mjx.envs.host_physics import HostPhysics
 
 NUM_WORLDS = 4  # matches conftest.NUM_WORLDS
 
 
 @pytest.fixture(scope="module")
-def c_batched():
-    return BatchedEnv(make_env(EnvConfig(task="peg_insert", image_size=32, impl="c"), num_worlds=NUM_WORLDS))
+def c_batched(c_rendered):
+    be = c_rendered("peg_insert")  # 32^2, impl="c", NUM_WORLDS worlds: test_env_tasks' env too
+    assert be.num_worlds == NUM_WORLDS and be.env.config.image_size == 32
+    return be
 
 
 def _moving_data(env, n: int) -> tuple[mujoco.MjData, list[np.ndarray]]:

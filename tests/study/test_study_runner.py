@@ -10,23 +10,31 @@ import pytest
 from symmgrid_mjx import cli
 from symmgrid_mjx.study import StudyConfig, run_study, train_config
 from symmgrid_mjx.study import report as study_report
+from symmgrid_mjx.training import programs
 
 TINY = {"env.cameras": (), "run.num_worlds": 2, "run.batch_size": 32, "run.updates_per_iter": 8,
         "run.steps_per_update": 4, "run.env_steps": 96, "run.eval_every": 48, "run.eval_episodes": 4,
-        "run.learning_starts": 16, "run.online_capacity": 2000, "run.demo_capacity": 400, "run.num_demos": 2}
+        "run.learning_starts": 16, "run.online_capacity": 2000, "run.demo_capacity": 400, "run.num_demos": 2,
+        "agent.network.hidden_dims": (64, 64)}  # 64-wide MLPs (SERL's 256): each program's updates ~3x faster
 STUDY = StudyConfig(task="peg_reach", K=(1, 3), width=(0.05, 0.1), seeds=2, parallel_runs=3)
 
 
 @pytest.fixture(scope="module")
 def tiny_study(tmp_path_factory):
+    """The study, and the one `Trainer` it compiled (caught where run_study builds it), for the resume test."""
     d = tmp_path_factory.mktemp("study") / "s"
     base = train_config(STUDY, TINY, "cpu")
-    result = run_study(STUDY, base, d, progress=False, log=lambda s: None)
-    return d, base, result
+    made = []
+    build = programs.Trainer
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(programs, "Trainer", lambda setup: made.append(build(setup)) or made[-1])
+        result = run_study(STUDY, base, d, progress=False, log=lambda s: None)
+    assert len(made) == 1  # one compile for both programs
+    return d, base, result, made[0]
 
 
 def test_every_run_is_trained_in_one_compile_and_summarised(tiny_study):
-    d, base, result = tiny_study
+    d, base, result, _ = tiny_study
     state = json.loads((d / "study.json").read_text())
     assert len(STUDY.programs()) == 2 and result["runs"] == len(STUDY.runs()) == 6
     assert state["trace_counts"]["train"] == 1  # both programs ran the same executable
@@ -44,7 +52,7 @@ def test_every_run_is_trained_in_one_compile_and_summarised(tiny_study):
 
 def test_k_and_w_are_per_run_data(tiny_study):
     """Runs of one program that share a seed start alike but differ once K changes the sampled copies."""
-    d, _, result = tiny_study
+    d, _, result, _ = tiny_study
     by = {(c["K"], c["width"], c["seed"]): c for c in result["curves"]}
     assert by[(1, 0.05, 0)]["success"][0] == by[(3, 0.05, 0)]["success"][0]  # same seed: same untrained policy
     rows = [json.loads(x) for x in (d / "programs" / "p000" / "metrics.jsonl").read_text().splitlines()]
@@ -52,8 +60,8 @@ def test_k_and_w_are_per_run_data(tiny_study):
     assert losses[1] != losses[3]
 
 
-def test_a_killed_study_resumes_without_redoing_finished_programs(tiny_study, tmp_path):
-    d0, base, result = tiny_study
+def test_a_killed_study_resumes_without_redoing_finished_programs(tiny_study, tmp_path, monkeypatch):
+    d0, base, result, trainer = tiny_study
     d = tmp_path / "s"
     shutil.copytree(d0, d)
     p0 = (d / "programs" / "p000" / "metrics.jsonl").read_bytes()
@@ -64,7 +72,13 @@ def test_a_killed_study_resumes_without_redoing_finished_programs(tiny_study, tm
         (d / name).unlink()
     with pytest.raises(ValueError, match="already holds a study"):
         run_study(STUDY, base, d, progress=False, log=lambda s: None)
+    # The resumed study builds its Trainer for p001; it gets the first study's compiled one (the programs differ
+    # only in K, W and seed, which are data; runner.run refuses a trainer of another config), saving a compile.
+    # That a fresh compile gives the same results is the two-process test's (two new processes).
+    setups = []
+    monkeypatch.setattr(programs, "Trainer", lambda setup: setups.append(setup) or trainer)
     again = run_study(STUDY, base, d, resume=True, progress=False, log=lambda s: None)
+    assert [s.cfg.run.run_dir for s in setups] == [str(p1)]  # one Trainer, for the unfinished program only
     assert (d / "programs" / "p000" / "metrics.jsonl").read_bytes() == p0  # kept, not retrained
     assert (p1 / "done.json").is_file()
     assert [c["success"] for c in again["curves"]] == [c["success"] for c in result["curves"]]  # seeded: same
@@ -104,7 +118,7 @@ def test_two_processes_split_the_grid_and_give_the_one_process_results(tiny_stud
     import subprocess
     import sys
 
-    _, _, result = tiny_study
+    _, _, result, _ = tiny_study
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
         port = sock.getsockname()[1]
@@ -135,7 +149,7 @@ def test_the_benchmark_record_renders_in_results_md(tiny_study, tmp_path):
     sys.path.insert(0, str(root / "benchmarks"))
     import prestudy
 
-    d, _, _ = tiny_study
+    d, _, _, _ = tiny_study
     out = prestudy.record(d, "cpu", ["--K", "1,3"], out=tmp_path / "results" / "prestudy_peg_reach_cpu.json")
     doc = json.loads(out.read_text())
     assert {"device", "regime", "runs", "env_steps", "wallclock_s"} <= set(doc) and doc["runs"] == 6

@@ -15,7 +15,8 @@ WORLDS, SEEDS = 4, 2
 CFG = {"env.task": "object_relocation", "env.cameras": (), "env.impl": "c", "run.num_worlds": WORLDS,
        "run.num_seeds": SEEDS, "run.batch_size": 16, "run.updates_per_iter": 8, "run.iters_per_call": 30,
        "run.learning_starts": 100, "run.online_capacity": 2000, "run.env_steps": 480, "run.demo_capacity": 300,
-       "run.eval_episodes": WORLDS, "symmetry.K": 3, "symmetry.width": 0.175}
+       "run.eval_episodes": WORLDS, "symmetry.K": 3, "symmetry.width": 0.175,
+       "agent.network.hidden_dims": (64, 64)}  # SERL's 256 wide: its one train call 63 -> 31 s alone
 
 
 @pytest.fixture(scope="module")

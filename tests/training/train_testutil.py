@@ -14,7 +14,10 @@ TINY = {"env.task": "peg_reach", "env.cameras": (), "run.num_worlds": 8, "symmet
         "run.batch_size": 64, "run.updates_per_iter": 8, "run.iters_per_call": 2, "run.learning_starts": 240,
         "run.eval_episodes": 8, "run.eval_every": 320, "run.env_steps": 960, "run.checkpoint_every": 320,
         "run.online_capacity": 4000, "run.demo_capacity": 500, "run.num_demos": 4,
-        "run.seed": 1}  # a seed whose untrained policy fails (seed 0's initial actions happen to pass the goal)
+        "run.seed": 1,  # a seed whose untrained policy fails (seed 0's initial actions happen to pass the goal)
+        # 64-wide MLPs (SERL's 256): the tiny run's train calls ~2x faster on CPU; seeds 1, 2 and 3 each still
+        # reached 1.0 eval success by 960 env steps.
+        "agent.network.hidden_dims": (64, 64)}
 NUM_SEEDS = 4  # the multi-seed trainer's (test_runner: vmapped = alone; test_sharding: 4 devices = 1 device)
 
 
