@@ -123,12 +123,13 @@ def test_each_task_simulates_its_own_serl_parameter_sets() -> None:
     assert set(CONTROLLERS) == {"compliance", "precision", "default"}
     with pytest.raises(ValueError, match=r"^controller='stiff' is invalid; allowed: compliance, precision, default$"):
         controller_params("stiff", serl.PEG_INSERT)
-    # The robot's names and ranges (robot.update_param): a body the real controller refuses, the sim refuses too.
+    # The robot's names and ranges (robot.update_param): a body the real controller refuses, the task's params
+    # refuse already (so neither the sim nor the robot client ever sees it).
     for (key, v), why in [(("translational_clip_xy", 0.004), r'unknown parameter "translational_clip_xy"; allowed: '),
                           (("filter_per_ms", 0.5), r'unknown parameter "filter_per_ms"; allowed: '),
                           (("translational_stiffness", 7000.0),
                            r"parameter 'translational_stiffness'=7000 out of range; allowed: 0\.\.6000 ")]:
         body = ((key, v),)
-        with pytest.raises(ValueError, match=rf"^peg_insert precision_param: {why}") as e:
+        with pytest.raises(ValueError, match=rf"^precision_param: {why}") as e:
             controller_params("precision", dataclasses.replace(serl.PEG_INSERT, precision_param=body))
         assert "\n" not in str(e.value)
