@@ -1,7 +1,10 @@
 """Process-wide test settings, set before imports: headless MuJoCo rendering (osmesa), quiet Warp, and a
 cheaper XLA:CPU compile; and the xdist groups (which tests share a worker) and the order they start in."""
 
+import atexit
 import os
+import shutil
+import tempfile
 from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "osmesa")
@@ -10,6 +13,14 @@ os.environ.setdefault("MUJOCO_GL", "osmesa")
 os.environ["XLA_FLAGS"] = " ".join(filter(None, [os.environ.get("XLA_FLAGS", ""),
                                                  "--xla_backend_optimization_level=0"]))
 os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
+# A JAX compilation cache for the suite's child processes (fake-robot servers and `deploy`, to which
+# tests/hardware and tests/fake_robot pass it as JAX_COMPILATION_CACHE_DIR): a dozen of them compile the same
+# controller, render and policy programs; a server started after the first one of its kind took ~14 instead of
+# ~21 s of CPU. Made by the first process (the xdist controller: its workers inherit it), removed when it exits.
+# The test processes themselves do not use it.
+if not os.environ.get("SYMMGRID_TEST_JAX_CACHE"):
+    os.environ["SYMMGRID_TEST_JAX_CACHE"] = tempfile.mkdtemp(prefix="symmgrid_test_jax_cache_")
+    atexit.register(shutil.rmtree, os.environ["SYMMGRID_TEST_JAX_CACHE"], True)
 
 try:
     import warp as wp
@@ -20,11 +31,15 @@ except ImportError:  # pragma: no cover - warp is a hard dependency
 
 # Long files that share no session fixture with the rest of their folder: each is a group of its own, so
 # the two workers can balance (a folder's group runs on one worker from start to end).
-OWN_GROUP = ("training/test_classifier.py", "training/test_fixed_camera.py", "envs/test_env_brax.py")
-# Rough seconds of the longest groups on 2 cores with a cold compile cache (the CI run); the others count
-# SECONDS_PER_TEST per test. Longest first: a long group handed out last would leave the other worker idle.
-GROUP_SECONDS = {"training": 300, "study": 280, "envs": 250, "hardware": 250, "training/test_classifier.py": 130,
-                 "agents": 150, "envs/test_env_brax.py": 120, "training/test_fixed_camera.py": 100}
+OWN_GROUP = ("training/test_classifier.py", "training/test_fixed_camera.py", "training/test_reset_free.py",
+             "envs/test_env_brax.py", "envs/test_env_exit.py")
+# Rough seconds of the groups on 2 cores with a cold compile cache (a full `-n 2` run; both workers busy, so each
+# test's time includes the other worker's share); the others count SECONDS_PER_TEST per test. Longest first: a
+# long group handed out last would leave the other worker idle.
+GROUP_SECONDS = {"envs": 340, "training": 260, "hardware": 240, "study": 230, "fake_robot": 155, "agents": 120,
+                 "symmetry": 100, "buffer": 100, "training/test_reset_free.py": 90, "training/test_classifier.py": 80,
+                 "training/test_fixed_camera.py": 75, "envs/test_env_brax.py": 60, "robot": 58,
+                 "envs/test_env_exit.py": 42}
 SECONDS_PER_TEST = 1.5
 
 

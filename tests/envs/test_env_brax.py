@@ -69,11 +69,11 @@ def test_brax_ppo_trains_a_few_iterations(reach_env, monkeypatch):
     evals = []
     make_policy, params, metrics = ppo.train(
         environment=reach_env, num_timesteps=80, episode_length=20, num_envs=4, batch_size=4,
-        num_minibatches=1, unroll_length=5, num_updates_per_batch=1, num_evals=2, num_eval_envs=4,
+        num_minibatches=1, unroll_length=5, num_updates_per_batch=1, num_evals=1, num_eval_envs=4,
         network_factory=factory, normalize_observations=True, use_pmap_on_reset=False, seed=0,
         progress_fn=lambda step, m: evals.append((step, m)),
-    )
-    assert params is not None and len(evals) == 2 and evals[-1][0] >= 80
+    )  # num_evals=1: the one training epoch, then one eval (brax's step-0 eval compiled its evaluator anew: 15 s)
+    assert params is not None and len(evals) == 1 and evals[-1][0] >= 80
     for _, m in evals:
         assert "eval/episode_reward" in m
         assert all(np.all(np.isfinite(np.asarray(v))) for v in m.values()), m

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import http.client
 import json
+import os
 import re
 import time
 import urllib.parse
@@ -28,7 +29,8 @@ from symmgrid_mjx.fake_robot import FakeRobotProcess
 from symmgrid_mjx.hardware.client import FrankaClient
 from symmgrid_mjx.hardware.real_env import RealFrankaEnv
 
-HEADLESS = {"MUJOCO_GL": "osmesa", "PYOPENGL_PLATFORM": "osmesa", "JAX_PLATFORMS": "cpu", "SYMMGRID_ROBOT_TOKEN": ""}
+HEADLESS = {"MUJOCO_GL": "osmesa", "PYOPENGL_PLATFORM": "osmesa", "JAX_PLATFORMS": "cpu", "SYMMGRID_ROBOT_TOKEN": "",
+            "JAX_COMPILATION_CACHE_DIR": os.environ.get("SYMMGRID_TEST_JAX_CACHE", "")}  # tests/conftest.py's
 
 # envs/peg_env/config.py (PegEnvConfig)
 TARGET_POSE = np.array([0.5906439143742067, 0.07771711953459341, 0.0937835826958042, 3.1099675, 0.0146619,

@@ -4,6 +4,7 @@ the learner's format (symmgrid_mjx.checkpoint)."""
 
 from __future__ import annotations
 
+import os
 import socket
 import time
 from pathlib import Path
@@ -15,7 +16,9 @@ from symmgrid_mjx.fake_robot import FakeRobotProcess
 
 TOKEN = "test-token-123"
 HEADLESS = {"MUJOCO_GL": "osmesa", "PYOPENGL_PLATFORM": "osmesa", "JAX_PLATFORMS": "cpu",
-            "SYMMGRID_ROBOT_TOKEN": ""}  # a token in the caller's environment must not leak in
+            "SYMMGRID_ROBOT_TOKEN": "",  # a token in the caller's environment must not leak in
+            # the suite's compilation cache for child processes (tests/conftest.py): servers share compiles
+            "JAX_COMPILATION_CACHE_DIR": os.environ.get("SYMMGRID_TEST_JAX_CACHE", "")}
 
 
 def start_server(*args: str, env: dict[str, str] | None = None) -> FakeRobotProcess:

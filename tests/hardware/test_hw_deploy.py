@@ -19,9 +19,12 @@ from symmgrid_mjx.hardware.client import URL_FORM, FrankaClient
 from symmgrid_mjx.hardware.deploy import main_deploy
 
 DEPLOY = [sys.executable, "-m", "symmgrid_mjx.hardware.deploy"]
-ENV = dict(os.environ, JAX_PLATFORMS="cpu")
+ENV = dict(os.environ, JAX_PLATFORMS="cpu",  # the suite's cache for child processes: each deploy compiles the policy
+           JAX_COMPILATION_CACHE_DIR=os.environ.get("SYMMGRID_TEST_JAX_CACHE", ""))
 
 
+# The tests that need no `server` come first: the module's server (started by its first user) simulates in
+# real time, about half a core even while idle, so it is not kept running through them.
 @pytest.fixture(scope="module")
 def server():
     srv = start_server()
@@ -39,6 +42,79 @@ def runs(tmp_path_factory):
 
 def _deploy(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
     return subprocess.run([*DEPLOY, *args], capture_output=True, text=True, timeout=timeout, env=ENV)
+
+
+@pytest.mark.parametrize("url", ["ftp://x", "http://127.0.0.1:99999/", "http://:5000/", "127.0.0.1:5000"])
+def test_deploy_refuses_a_bad_robot_url_in_one_line(url: str, tmp_path, capsys) -> None:
+    rc = main_deploy(["--checkpoint", str(tmp_path / "missing"), "--robot", url, "--episodes", "1"])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert err.count("\n") == 1 and err.startswith(f"deploy: error: --robot {url!r} is invalid (")
+    assert err.rstrip().endswith(f"allowed: {URL_FORM}")
+
+
+def test_deploy_checks_the_robot_url_before_loading_the_policy() -> None:
+    code = ("import sys; from symmgrid_mjx.hardware.deploy import main_deploy; "
+            "rc = main_deploy(['--checkpoint', 'x', '--robot', 'http://127.0.0.1:99999/', '--episodes', '1']); "
+            "print(rc, sorted(m for m in ('symmgrid_mjx.policy', 'symmgrid_mjx.checkpoint', 'flax', 'orbax') "
+            "if m in sys.modules))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=ENV)
+    assert r.stdout.split() == ["2", "[]"], r.stderr
+    # The user's command: one line on stderr, exit 2, no traceback.
+    r = subprocess.run([sys.executable, "-m", "symmgrid_mjx", "deploy", "--checkpoint", "x", "--robot", "ftp://x",
+                        "--episodes", "1"], capture_output=True, text=True, timeout=120, env=ENV)
+    assert r.returncode == 2 and r.stdout == ""
+    assert r.stderr.count("\n") == 1 and r.stderr.startswith("deploy: error: --robot 'ftp://x' is invalid")
+
+
+def test_deploy_bad_args_and_unreachable_robot(runs, tmp_path, capsys) -> None:
+    """In this process (the command's own process is checked above and below): main_deploy is `python -m`'s."""
+    def deploy(*args: str) -> tuple[int, str]:
+        handler = signal.getsignal(signal.SIGINT)  # deploy installs its Ctrl-C handler before connecting
+        try:
+            rc = main_deploy(list(args))
+        finally:
+            signal.signal(signal.SIGINT, handler)
+        return rc, capsys.readouterr().err
+
+    rc, err = deploy("--checkpoint", str(runs["good"]), "--robot", "http://127.0.0.1:1/", "--episodes", "0")
+    assert rc == 2 and err.strip().count("\n") == 0 and "--episodes 0" in err
+    rc, err = deploy("--checkpoint", str(tmp_path / "missing"), "--robot", "http://127.0.0.1:1/", "--episodes", "1")
+    assert rc == 2 and "cannot load checkpoint" in err
+    cable = save_tiny_policy(tmp_path / "cable", task="cable_route", image_size=32)
+    rc, err = deploy("--checkpoint", str(cable), "--robot", "http://127.0.0.1:1/", "--episodes", "1")
+    assert rc == 2 and err.strip().count("\n") == 0
+    assert err.startswith("deploy: error: --classifier is required for task 'cable_route'"), err
+    rc, err = deploy("--checkpoint", str(runs["good"]), "--robot", f"http://127.0.0.1:{free_port()}/",
+                     "--episodes", "1", "--timeout", "0.3")
+    assert rc == 1
+    assert err.strip().splitlines()[-1].startswith("deploy: error: robot http://127.0.0.1:")
+    assert "connection refused" in err and "Traceback" not in err
+
+
+@pytest.mark.slow
+def test_deploy_cycles_forward_and_backward_on_relocation(runs, tmp_path) -> None:
+    """A reset-free checkpoint: each episode on its direction's tray with that direction's policy, the other
+    direction after a success (a classifier that always says success); --direction refused for one policy."""
+    srv = start_server("--task", "object_relocation", "--image-size", "32")
+    try:
+        run = save_tiny_policy(tmp_path / "reloc", task="object_relocation", cameras=("wrist_1", "front"),
+                               image_size=32, action_dim=7, directions=True)
+        clf = save_constant_classifier(tmp_path / "clf", "object_relocation", 32, ("front",), success=True)
+        out = tmp_path / "cycle" / "deploy.jsonl"
+        r = _deploy("--checkpoint", str(run), "--robot", srv.url, "--episodes", "3", "--max-steps", "3",
+                    "--classifier", str(clf), "--out", str(out))
+        assert r.returncode == 0, r.stderr
+        recs = [json.loads(x) for x in out.read_text().splitlines()]
+        assert [x["direction"] for x in recs] == ["forward", "backward", "forward"]
+        assert all(x["success"] and x["steps"] == 1 for x in recs)
+        eps = [np.load(out.parent / x["file"]) for x in recs]
+        assert eps[0]["reset_pose"][1] > eps[1]["reset_pose"][1] + 0.1  # tray 0's reset y, then tray 1's
+    finally:
+        srv.stop()
+    r = _deploy("--checkpoint", str(runs["good"]), "--robot", "http://127.0.0.1:9/", "--episodes", "1",
+                "--direction", "forward")
+    assert r.returncode == 2 and "holds one policy" in r.stderr and len(r.stderr.strip().splitlines()) == 1
 
 
 def test_deploy_one_short_episode_is_recorded(server: FakeRobotProcess, runs, tmp_path) -> None:
@@ -74,31 +150,6 @@ def test_deploy_refuses_a_mismatched_checkpoint(server: FakeRobotProcess, runs, 
     assert not (tmp_path / "x.jsonl").exists()
 
 
-def test_deploy_bad_args_and_unreachable_robot(runs, tmp_path, capsys) -> None:
-    """In this process (the command's own process is checked above and below): main_deploy is `python -m`'s."""
-    def deploy(*args: str) -> tuple[int, str]:
-        handler = signal.getsignal(signal.SIGINT)  # deploy installs its Ctrl-C handler before connecting
-        try:
-            rc = main_deploy(list(args))
-        finally:
-            signal.signal(signal.SIGINT, handler)
-        return rc, capsys.readouterr().err
-
-    rc, err = deploy("--checkpoint", str(runs["good"]), "--robot", "http://127.0.0.1:1/", "--episodes", "0")
-    assert rc == 2 and err.strip().count("\n") == 0 and "--episodes 0" in err
-    rc, err = deploy("--checkpoint", str(tmp_path / "missing"), "--robot", "http://127.0.0.1:1/", "--episodes", "1")
-    assert rc == 2 and "cannot load checkpoint" in err
-    cable = save_tiny_policy(tmp_path / "cable", task="cable_route", image_size=32)
-    rc, err = deploy("--checkpoint", str(cable), "--robot", "http://127.0.0.1:1/", "--episodes", "1")
-    assert rc == 2 and err.strip().count("\n") == 0
-    assert err.startswith("deploy: error: --classifier is required for task 'cable_route'"), err
-    rc, err = deploy("--checkpoint", str(runs["good"]), "--robot", f"http://127.0.0.1:{free_port()}/",
-                     "--episodes", "1", "--timeout", "0.3")
-    assert rc == 1
-    assert err.strip().splitlines()[-1].startswith("deploy: error: robot http://127.0.0.1:")
-    assert "connection refused" in err and "Traceback" not in err
-
-
 def test_deploy_ctrl_c_holds_the_pose(server: FakeRobotProcess, runs, tmp_path) -> None:
     client = FrankaClient(server.url)
     out = tmp_path / "sigint.jsonl"
@@ -129,51 +180,3 @@ def test_deploy_ctrl_c_holds_the_pose(server: FakeRobotProcess, runs, tmp_path) 
     st = client.status()
     np.testing.assert_allclose(st["target"][:3], client.get_state().pose[:3], atol=2e-3)  # holding
     assert {k: st["requests"].get(k, 0) for k in n_grip} == n_grip  # gripper untouched
-
-
-@pytest.mark.parametrize("url", ["ftp://x", "http://127.0.0.1:99999/", "http://:5000/", "127.0.0.1:5000"])
-def test_deploy_refuses_a_bad_robot_url_in_one_line(url: str, tmp_path, capsys) -> None:
-    rc = main_deploy(["--checkpoint", str(tmp_path / "missing"), "--robot", url, "--episodes", "1"])
-    err = capsys.readouterr().err
-    assert rc == 2
-    assert err.count("\n") == 1 and err.startswith(f"deploy: error: --robot {url!r} is invalid (")
-    assert err.rstrip().endswith(f"allowed: {URL_FORM}")
-
-
-def test_deploy_checks_the_robot_url_before_loading_the_policy() -> None:
-    code = ("import sys; from symmgrid_mjx.hardware.deploy import main_deploy; "
-            "rc = main_deploy(['--checkpoint', 'x', '--robot', 'http://127.0.0.1:99999/', '--episodes', '1']); "
-            "print(rc, sorted(m for m in ('symmgrid_mjx.policy', 'symmgrid_mjx.checkpoint', 'flax', 'orbax') "
-            "if m in sys.modules))")
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=ENV)
-    assert r.stdout.split() == ["2", "[]"], r.stderr
-    # The user's command: one line on stderr, exit 2, no traceback.
-    r = subprocess.run([sys.executable, "-m", "symmgrid_mjx", "deploy", "--checkpoint", "x", "--robot", "ftp://x",
-                        "--episodes", "1"], capture_output=True, text=True, timeout=120, env=ENV)
-    assert r.returncode == 2 and r.stdout == ""
-    assert r.stderr.count("\n") == 1 and r.stderr.startswith("deploy: error: --robot 'ftp://x' is invalid")
-
-
-@pytest.mark.slow
-def test_deploy_cycles_forward_and_backward_on_relocation(runs, tmp_path) -> None:
-    """A reset-free checkpoint: each episode on its direction's tray with that direction's policy, the other
-    direction after a success (a classifier that always says success); --direction refused for one policy."""
-    srv = start_server("--task", "object_relocation", "--image-size", "32")
-    try:
-        run = save_tiny_policy(tmp_path / "reloc", task="object_relocation", cameras=("wrist_1", "front"),
-                               image_size=32, action_dim=7, directions=True)
-        clf = save_constant_classifier(tmp_path / "clf", "object_relocation", 32, ("front",), success=True)
-        out = tmp_path / "cycle" / "deploy.jsonl"
-        r = _deploy("--checkpoint", str(run), "--robot", srv.url, "--episodes", "3", "--max-steps", "3",
-                    "--classifier", str(clf), "--out", str(out))
-        assert r.returncode == 0, r.stderr
-        recs = [json.loads(x) for x in out.read_text().splitlines()]
-        assert [x["direction"] for x in recs] == ["forward", "backward", "forward"]
-        assert all(x["success"] and x["steps"] == 1 for x in recs)
-        eps = [np.load(out.parent / x["file"]) for x in recs]
-        assert eps[0]["reset_pose"][1] > eps[1]["reset_pose"][1] + 0.1  # tray 0's reset y, then tray 1's
-    finally:
-        srv.stop()
-    r = _deploy("--checkpoint", str(runs["good"]), "--robot", "http://127.0.0.1:9/", "--episodes", "1",
-                "--direction", "forward")
-    assert r.returncode == 2 and "holds one policy" in r.stderr and len(r.stderr.strip().splitlines()) == 1

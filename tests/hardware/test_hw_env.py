@@ -23,6 +23,8 @@ from symmgrid_mjx.robot import serl
 TASK = serl.PEG_INSERT
 
 
+# The tests with a server of their own (or none) come first: the module's server (started by its first user)
+# simulates in real time, about half a core even while idle, so it is not kept running through them.
 @pytest.fixture(scope="module")
 def server():
     srv = start_server("--debug", "--image-size", "32")  # mjx.render on CPU: small frames keep the fetch short
@@ -42,6 +44,50 @@ def env(server):
 def _batch(x, b: int) -> jnp.ndarray:
     x = jnp.asarray(x, jnp.float32)
     return jnp.broadcast_to(x, (b,) + x.shape)
+
+
+def test_server_not_running_at_start() -> None:
+    t0 = time.monotonic()
+    with pytest.raises(RobotError, match=r"/getstate: connection refused .*attempts"):
+        RealFrankaEnv(FrankaClient(f"http://127.0.0.1:{free_port()}/", timeout=0.5), "peg_insert")
+    assert time.monotonic() - t0 < 5
+
+
+@pytest.mark.slow  # starts (and kills) a server of its own
+def test_server_killed_mid_episode() -> None:
+    srv = start_server()
+    try:
+        e = RealFrankaEnv(FrankaClient(srv.url, timeout=2.0, retries=1), "peg_insert")
+        e.reset(seed=0)
+        e.step(np.zeros(6))
+        srv.kill()
+        t0 = time.monotonic()
+        with pytest.raises(RobotError, match=r"/clearerr: connection refused"):  # SERL's step: clearerr first
+            e.step(np.zeros(6))
+        with pytest.raises(RobotError, match=r"/getstate: connection refused"):
+            e.hold()
+        assert time.monotonic() - t0 < 3
+    finally:
+        srv.stop()
+
+
+def test_gripper_reading_is_the_configured_grippers_and_a_mismatch_is_refused() -> None:
+    """A Robotiq server (`--gripper robotiq`) reports gPO 0..255: the env configured for it passes the raw
+    value into `gripper_pose` as SERL's FrankaEnv does; the Franka-hand default refuses it in one line."""
+    import dataclasses
+
+    srv = start_server("--gripper", "robotiq")
+    try:
+        client = FrankaClient(srv.url, timeout=5.0)
+        with pytest.raises(ValueError, match=r"^gripper reading 191.0 is outside the franka gripper's range"):
+            RealFrankaEnv(client, "peg_insert")
+        e = RealFrankaEnv(client, "peg_insert", params=dataclasses.replace(TASK, gripper="robotiq"),
+                          randomize_reset=False, sleep=FastSleep())
+        obs, _ = e.reset(seed=0)
+        assert obs["state"][serl.STATE_SLICES["gripper_pose"]] == pytest.approx([191.0])  # on the 2 cm peg
+        e.close()
+    finally:
+        assert srv.stop() == 0
 
 
 def test_observation_and_action_spec_match_the_sim(env: RealFrankaEnv) -> None:
@@ -246,51 +292,6 @@ def test_relocation_binary_gripper_semantics(server: FakeRobotProcess) -> None:
     assert log[i + 1]["t"] - log[i]["t"] >= 0.4  # SERL sleeps after the gripper command
     assert not i2["overrun"] and i2["step_s"] > 0.4  # a gripper wait is not an overrun
     client.joint_reset()
-
-
-def test_server_not_running_at_start() -> None:
-    t0 = time.monotonic()
-    with pytest.raises(RobotError, match=r"/getstate: connection refused .*attempts"):
-        RealFrankaEnv(FrankaClient(f"http://127.0.0.1:{free_port()}/", timeout=0.5), "peg_insert")
-    assert time.monotonic() - t0 < 5
-
-
-@pytest.mark.slow  # starts (and kills) a server of its own
-def test_server_killed_mid_episode() -> None:
-    srv = start_server()
-    try:
-        e = RealFrankaEnv(FrankaClient(srv.url, timeout=2.0, retries=1), "peg_insert")
-        e.reset(seed=0)
-        e.step(np.zeros(6))
-        srv.kill()
-        t0 = time.monotonic()
-        with pytest.raises(RobotError, match=r"/clearerr: connection refused"):  # SERL's step: clearerr first
-            e.step(np.zeros(6))
-        with pytest.raises(RobotError, match=r"/getstate: connection refused"):
-            e.hold()
-        assert time.monotonic() - t0 < 3
-    finally:
-        srv.stop()
-
-
-
-def test_gripper_reading_is_the_configured_grippers_and_a_mismatch_is_refused() -> None:
-    """A Robotiq server (`--gripper robotiq`) reports gPO 0..255: the env configured for it passes the raw
-    value into `gripper_pose` as SERL's FrankaEnv does; the Franka-hand default refuses it in one line."""
-    import dataclasses
-
-    srv = start_server("--gripper", "robotiq")
-    try:
-        client = FrankaClient(srv.url, timeout=5.0)
-        with pytest.raises(ValueError, match=r"^gripper reading 191.0 is outside the franka gripper's range"):
-            RealFrankaEnv(client, "peg_insert")
-        e = RealFrankaEnv(client, "peg_insert", params=dataclasses.replace(TASK, gripper="robotiq"),
-                          randomize_reset=False, sleep=FastSleep())
-        obs, _ = e.reset(seed=0)
-        assert obs["state"][serl.STATE_SLICES["gripper_pose"]] == pytest.approx([191.0])  # on the 2 cm peg
-        e.close()
-    finally:
-        assert srv.stop() == 0
 
 
 def test_reward_fn_sees_the_observation_the_step_returns(server) -> None:

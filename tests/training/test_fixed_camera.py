@@ -31,7 +31,8 @@ RES = 32
 FRONT = {"env.task": "peg_insert", "env.cameras": ("wrist_1", "front"), "env.image_size": RES, "env.impl": "c",
          "run.num_worlds": 2, "run.batch_size": 8, "run.updates_per_iter": 4, "run.iters_per_call": 1,
          "run.online_capacity": 64, "run.demo_capacity": 16, "run.eval_episodes": 2, "run.num_demos": 1,
-         "symmetry.K": 3, "symmetry.width": 0.3}
+         "symmetry.K": 3, "symmetry.width": 0.3,
+         "agent.network.hidden_dims": (64, 64), "agent.network.conv_features": (16, 16, 16, 16)}  # smaller: cheaper
 # Table points between the front camera and the robot and peg board (no marker hidden), >= 5 px inside at 64^2.
 VISIBLE = np.array([[x, y] for x in (0.68, 0.75) for y in (-0.15, -0.05, 0.05, 0.15)])
 
