@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 from pathlib import Path
@@ -25,6 +26,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import header, utc_date  # noqa: E402
 
+from symmgrid_mjx.study import analysis as an  # noqa: E402
 from symmgrid_mjx.training.config import TrainConfig  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -146,23 +148,23 @@ def _config(ap: argparse.ArgumentParser, fields: dict) -> TrainConfig:
 
 def _k_entry(ev: dict[int, dict[str, np.ndarray]], args: argparse.Namespace, span: float) -> dict:
     """Per-seed figures (steps/wall-clock to threshold, nAUC over [0, span], final success) and the mean."""
-    from symmgrid_mjx.training import metrics as mt
-
     per_seed = []
     for seed, c in sorted(ev.items()):
         keep = c["steps"] <= span
         per_seed.append({
             "seed": seed,
-            "steps_to_90": mt.steps_to_threshold(c["steps"][keep], c["success"][keep], args.threshold),
-            "wallclock_to_90_s": mt.time_to_threshold(c["wall"][keep], c["success"][keep], args.threshold),
-            "nauc": mt.nauc(c["steps"], c["success"], 0, span),
+            "steps_to_90": an.steps_to_threshold(c["steps"][keep], c["success"][keep], args.threshold),
+            # the first x reaching the threshold, x = wall-clock here (the same eval point as steps_to_90)
+            "wallclock_to_90_s": an.steps_to_threshold(c["wall"][keep], c["success"][keep], args.threshold),
+            "nauc": an.nauc_standard(c["steps"], c["success"], 0, span),
             "final_eval_success": float(c["success"][keep][-1]),
             "curve": {"env_steps": c["steps"].tolist(), "wall_s": c["wall"].tolist(),
                       "eval_success": c["success"].tolist()},
             **({"clock_at_last_eval_s": c["clock"]} if "clock" in c else {}),
         })
-    m, sem = mt.mean_sem([p["nauc"] for p in per_seed])
-    return {"seeds": per_seed, "nauc_mean": float(m), "nauc_sem": float(sem), "nauc_span_env_steps": span}
+    m, sem = an.mean_sem(p["nauc"] for p in per_seed)
+    sem = sem if len(per_seed) > 1 else math.nan  # one seed: SEM undefined, NaN as the study JSONs have it
+    return {"seeds": per_seed, "nauc_mean": m, "nauc_sem": sem, "nauc_span_env_steps": span}
 
 
 def from_metrics(pairs: list[str], args: argparse.Namespace, out: Path) -> None:
@@ -265,17 +267,15 @@ def _plot(curves: dict, args: argparse.Namespace, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from symmgrid_mjx.training import metrics as mt
-
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
     for i, (K, ev) in enumerate(sorted(curves.items())):
         for ax, key, label in ((axes[0], "steps", "env steps"), (axes[1], "wall", "wall-clock (s)")):
             xs = [c[key] for c in ev.values()]
             ys = [c["success"] for c in ev.values()]
             grid = np.linspace(max(x[0] for x in xs), min(x[-1] for x in xs), 50)
-            m, sem = mt.curves_mean_sem(xs, ys, grid)
+            m, sem = an.curves_mean_sem(xs, ys, grid)
             ax.plot(grid, m, color=f"C{i}", label=f"K={K}" + (" (SERL)" if K == 1 else f", W={args.width}"))
-            ax.fill_between(grid, m - np.nan_to_num(sem), m + np.nan_to_num(sem), color=f"C{i}", alpha=0.25)
+            ax.fill_between(grid, m - sem, m + sem, color=f"C{i}", alpha=0.25)
             ax.set_xlabel(label)
             ax.set_ylabel("eval success (mean +- SEM)")
             ax.set_ylim(-0.02, 1.02)

@@ -1,6 +1,7 @@
 """Analysis of the K x width pre-study: the run data model (`RunCurve`), both nAUC forms, steps and
-robot-equivalent minutes to a success threshold, the bootstrap CI of the nAUC ratio, one summary row per
-(K, W), the paper's numbers for a side-by-side, and the CSV/JSON/markdown tables. NumPy only.
+robot-equivalent minutes to a success threshold, mean and SEM over seeds (of values, and of curves on a
+grid), the bootstrap CI of the nAUC ratio, one summary row per (K, W), the paper's numbers for a side-by-side,
+and the CSV/JSON/markdown tables. NumPy only.
 
 A reset-free task (object relocation: a forward and a backward policy per run) adds, where its runs have
 them, per-direction eval curves and the training-success curve; its rows then gain the final eval success
@@ -13,7 +14,7 @@ Conventions:
 - nAUC, paper form (for comparing with the paper's ratios only): the authors' script's trapezoid of the
   seed-mean curve over learner steps divided by x_end * max(y).
 - Learner steps = critic updates / critic_actor_ratio (one per actor update, SERL's `update_steps`).
-- SEM = std(ddof=1) / sqrt(n); 0.0 for n = 1; None for n = 0.
+- SEM = std(ddof=1) / sqrt(n); 0.0 for n = 1; None for n = 0 (NaN in arrays).
 - A threshold is reached at the first eval point with success >= threshold (no interpolation); a
   training-success threshold at the first train row whose running success (last 50 episodes) >= it.
 """
@@ -348,6 +349,29 @@ def mean_sem(values: Iterable[float | None]) -> tuple[float | None, float | None
         raise ValueError(f"mean_sem: got a non-finite value {v[~np.isfinite(v)][0]}; allowed: finite values")
     sem = 0.0 if v.size == 1 else float(np.std(v, ddof=1) / math.sqrt(v.size))
     return float(np.mean(v)), sem
+
+
+def curves_mean_sem(xs: Sequence[ArrayLike], ys: Sequence[ArrayLike], grid: ArrayLike
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Each seed's curve interpolated linearly onto `grid` (NaN outside its own x range), then per grid point
+    the mean and SEM over the seeds that cover it (SEM bands): SEM 0.0 where one seed does, mean and SEM NaN
+    where none does."""
+    if len(xs) == 0 or len(xs) != len(ys):
+        raise ValueError(f"curves_mean_sem: got {len(xs)} x and {len(ys)} y arrays; "
+                         "allowed: >= 1 of each, equal counts")
+    g = _array(grid, "curves_mean_sem grid")
+    rows = []
+    for x, y in zip(xs, ys, strict=True):
+        x, y = _xy(x, y, "curves_mean_sem", min_points=1)
+        rows.append(np.where((g >= x[0]) & (g <= x[-1]), np.interp(g, x, y), np.nan))
+    v = np.stack(rows)
+    ok = ~np.isnan(v)
+    n = ok.sum(axis=0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = np.where(ok, v, 0.0).sum(axis=0) / n
+        var = (np.where(ok, v - mean, 0.0) ** 2).sum(axis=0) / (n - 1)
+    sem = np.where(n >= 2, np.sqrt(var) / np.sqrt(np.maximum(n, 1)), np.where(n == 1, 0.0, np.nan))
+    return mean, sem
 
 
 def bootstrap_ratio_ci(a: ArrayLike, b: ArrayLike, n_boot: int = 10_000, level: float = 0.95,

@@ -1,6 +1,6 @@
 """The pre-study's analysis on hand-computed curves: both nAUC forms, threshold crossing and robot
-minutes, the bootstrap ratio CI, summary rows of a 2 K x 2 W x 3 seed set, the paper side-by-side, tables
-and errors."""
+minutes, mean and SEM (of values and of curves on a grid), the bootstrap ratio CI, summary rows of a
+2 K x 2 W x 3 seed set, the paper side-by-side, tables and errors."""
 
 from __future__ import annotations
 
@@ -48,6 +48,7 @@ def test_steps_to_threshold_and_robot_minutes() -> None:
     assert an.steps_to_threshold(x, y) == 2000.0  # >= counts, no interpolation
     assert an.steps_to_threshold(x, y, threshold=0.95) == 3000.0
     assert an.steps_to_threshold(x, [0.0, 0.5, 0.89, 0.8]) is None
+    assert an.steps_to_threshold([0.0, 1.5, 3.0, 4.5], [0.0, 0.6, 0.95, 0.8], 0.6) == 1.5  # any x: wall-clock s
     assert an.SERL_RESET_S == pytest.approx(0.5 + 1.0 + 0.5 + 1.5)
     # 6000 env steps at 10 Hz = 10 min; 40 episodes x 3.5 s = 140 s
     assert an.robot_minutes(6000, 40) == pytest.approx(10.0 + 140 / 60)
@@ -69,6 +70,22 @@ def test_steps_to_threshold_and_robot_minutes() -> None:
     rows = an.summarize(idle)
     assert [r["nauc_paper"] for r in rows] == [None, None] and rows[1]["nauc_paper_ratio"] is None
     assert rows[1]["nauc_ratio"] == pytest.approx(1.0)
+
+
+def test_mean_sem() -> None:
+    mean, sem = an.mean_sem([1.0, 2.0, 3.0, 6.0])
+    assert mean == 3.0 and sem == pytest.approx(math.sqrt(14 / 3) / 2)  # std ddof=1 = sqrt(14/3), n = 4
+    assert an.mean_sem([1.0, None, 3.0]) == (2.0, pytest.approx(1.0))  # None (never reached) is left out
+    assert an.mean_sem([0.7]) == (0.7, 0.0)
+    assert an.mean_sem([None]) == (None, None)
+
+
+def test_curves_mean_sem_interpolates_on_grid() -> None:
+    mean, sem = an.curves_mean_sem([[0, 10], [0, 20]], [[0.0, 1.0], [0.0, 1.0]], [0, 10, 20, 30])
+    np.testing.assert_allclose(mean[:3], [0.0, 0.75, 1.0])  # at 10: seed 0 at 1.0, seed 1 at 0.5
+    # at 10: std ddof=1 (0.5 / sqrt 2) / sqrt 2 = 0.25; at 20 only seed 1 covers it: SEM 0.0
+    np.testing.assert_allclose(sem[:3], [0.0, 0.25, 0.0])
+    assert math.isnan(mean[3]) and math.isnan(sem[3])  # no seed covers 30
 
 
 def test_bootstrap_ratio_ci() -> None:
@@ -335,8 +352,12 @@ def test_tables(tmp_path) -> None:
     (lambda: an.nauc_standard([0, 2, 1], [0.5, 0.5, 0.5]), "x decreases at index 2"),
     (lambda: an.nauc_standard([0, 1], [0.5, 1.5]), r"1.5 is outside \[0, 1\]"),
     (lambda: an.nauc_standard([0, 1], [0.5, 0.5], 0, 2), r"span \[0, 2\] is invalid"),
+    (lambda: an.nauc_standard([0, 1], [0.5, 0.5], 1, 1), r"span \[1, 1\] is invalid"),
     (lambda: an.nauc_paper([-1, 0], [0.5, 0.5]), "x_end=0; allowed: x_end > 0"),
     (lambda: an.steps_to_threshold([0, 1], [0.5, 0.5], threshold=0), "threshold=0 is invalid"),
+    (lambda: an.mean_sem([0.5, math.nan]), "non-finite value nan"),
+    (lambda: an.curves_mean_sem([[0, 1]], [], [0.5]), "got 1 x and 0 y arrays"),
+    (lambda: an.curves_mean_sem([[0, 1]], [[0.5, 1.5]], [0.5]), r"1.5 is outside \[0, 1\]"),
     (lambda: an.bootstrap_ratio_ci([], [0.5]), "non-empty 1-D"),
     (lambda: an.bootstrap_ratio_ci([0.5], [0.0, 0.0]), r"mean\(b\) = 0"),
     (lambda: an.bootstrap_ratio_ci([0.5], [0.5], level=1.0), "level=1.0 is invalid"),
