@@ -114,8 +114,9 @@ def make_setup(cfg: TrainConfig) -> Setup:
     online = replay.ReplaySpec.create(layout, cfg.symmetry, run.num_worlds, capacity, shapes, action_dim,
                                       max_transitions=cfg.max_transitions())
     demo = replay.ReplaySpec.create(layout, cfg.symmetry, 1, run.demo_capacity, shapes, action_dim)
-    # As TrainConfig decides it, now that the device count is known (see training.config).
-    lowering = "patches" if per_dev > 1 else "xla"
+    # TrainConfig's choice (see training.config), redone now that the device count and the env's policies (vmapped
+    # rows too, as seeds are) are known.
+    lowering = "patches" if per_dev * env.num_policies > 1 else "xla"
     agent_cfg = dataclasses.replace(cfg.agent, network=dataclasses.replace(cfg.agent.network, conv_lowering=lowering))
     return Setup(cfg, env, batched, online, demo, agent_cfg, tuple(cameras), per_dev, eval_batched, eval_worlds,
                  env.num_policies)
