@@ -2,6 +2,7 @@
 
   python benchmarks/prestudy.py --study-dir runs/prestudy_peg -- --K 1,3,9,27 --width 0.1,0.175,0.3 --seeds 5
   python benchmarks/prestudy.py --study-dir runs/prestudy_peg --resume     # a study cut short: go on
+  python benchmarks/prestudy.py --study-dir runs/prestudy_peg --report     # or record its finished programs
 Writes benchmarks/results/<name>_<device-tag>.json (name: prestudy_<task> unless --name): device, regime,
 runs, env_steps, wallclock_s (compile included, summed over resumed sessions), per (K, W) the per-seed nAUC
 (both forms), the summary rows and the comparison with the paper; the study directory keeps the curves,
@@ -55,12 +56,15 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--study-dir", required=True)
     p.add_argument("--resume", action="store_true", help="continue the study in --study-dir")
+    p.add_argument("--report", action="store_true",
+                   help="record the finished programs of the study in --study-dir as they are (no training)")
     p.add_argument("--device-tag", default=None, help="suffix of the JSON name (default: cpu, h100, h200, ...)")
     p.add_argument("--name", default=None, help="the JSON's name before the tag (default prestudy_<task>)")
     a = p.parse_args(ours)
     from symmgrid_mjx import cli
 
-    full = (["study", "--resume", a.study_dir] if a.resume else ["study", "--study-dir", a.study_dir, *study_argv])
+    full = (["study", "--report", a.study_dir] if a.report else ["study", "--resume", a.study_dir] if a.resume
+            else ["study", "--study-dir", a.study_dir, *study_argv])
     rc = cli.main(full)
     if rc:
         return rc

@@ -236,7 +236,9 @@ def prestudy(d: Doc) -> Rows:
                          f"ratio {num(c.get('paper_ratio'))}",
                          f"ours {num(c.get('ours_K1'))} / {num(ours[0] if ours else None)}",
                          f"ratio {num(c.get('ours_ratio'))}", c.get("ours_note") or "-", "-", "-"])
-    rows.append(["wall-clock", "-", "-", f"{d.get('runs')} runs", f"{num(d.get('wallclock_s'))} s (compile included)",
+    planned = d.get("runs_planned", d.get("runs"))
+    runs = f"{d.get('runs')} runs" + ("" if planned == d.get("runs") else f" of {planned} planned (cut short)")
+    rows.append(["wall-clock", "-", "-", runs, f"{num(d.get('wallclock_s'))} s (compile included)",
                  "-", "-", "-", "-", "-", "-"])
     return rows
 

@@ -222,6 +222,18 @@ def cmd_study(args: argparse.Namespace) -> None:
     from symmgrid_mjx.study import StudyConfig, load_study, run_study, train_config
     from symmgrid_mjx.training import config as tc
 
+    if args.report:  # a study cut short (or finished): the results of its finished programs, no training
+        if args.resume or args.K or args.width or args.seeds or tc.overrides_from_args(args):
+            raise CliError(f"--report {args.report!r} only reads the study; allowed with it: nothing else")
+        from symmgrid_mjx.study import report
+
+        try:
+            load_study(args.report)
+        except ValueError as e:
+            raise CliError(str(e).replace("--resume", "--report")) from None
+        res = report.write_results(args.report)
+        print(f"{res['runs']} of {res['runs_planned']} runs finished; results in {args.report}", flush=True)
+        return
     _quiet_warp()
     if args.num_processes > 1:  # before anything starts a JAX backend
         if not args.coordinator or not 0 <= args.process_id < args.num_processes:
@@ -365,6 +377,8 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--threshold", type=float, default=0.9, help="success rate for steps-to-threshold")
     st.add_argument("--study-dir", default=None, help="default studies/<task>_<regime> (a free name)")
     st.add_argument("--resume", default=None, metavar="STUDY_DIR", help="continue a killed study")
+    st.add_argument("--report", default=None, metavar="STUDY_DIR",
+                    help="write the results of a study's finished programs (table, JSON, plots), training nothing")
     st.add_argument("--progress", default=True, action=argparse.BooleanOptionalAction, help="show the progress bar")
     st.add_argument("--compile-cache", default="auto", metavar="DIR|auto|off",
                     help=f"JAX persistent compilation cache (auto: {DEFAULT_COMPILE_CACHE} on CPU, off on GPU)")

@@ -72,6 +72,10 @@ def test_a_killed_study_resumes_without_redoing_finished_programs(tiny_study, tm
         (d / name).unlink()
     with pytest.raises(ValueError, match="already holds a study"):
         run_study(STUDY, base, d, progress=False, log=lambda s: None)
+    assert cli.main(["study", "--report", str(d)]) == 0  # what is finished so far, training nothing
+    partial = json.loads((d / "results.json").read_text())
+    assert (partial["runs"], partial["runs_planned"]) == (3, 6) and (d / "table.md").is_file()
+    assert [c["success"] for c in partial["curves"]] == [c["success"] for c in result["curves"][:3]]
     # The resumed study builds its Trainer for p001; it gets the first study's compiled one (the programs differ
     # only in K, W and seed, which are data; runner.run refuses a trainer of another config), saving a compile.
     # That a fresh compile gives the same results is the two-process test's (two new processes).
@@ -93,6 +97,8 @@ def test_a_killed_study_resumes_without_redoing_finished_programs(tiny_study, tm
     (["--K", "a"], "--K='a' is invalid"),
     (["--task", "nope"], "nope"),
     (["--resume", "/nonexistent/study"], "is invalid; allowed: a study directory"),
+    (["--report", "/nonexistent/study"], "--report '/nonexistent/study' is invalid; allowed: a study directory"),
+    (["--report", "/nonexistent/study", "--K", "1"], "allowed with it: nothing else"),
 ])
 def test_study_cli_errors_are_one_line_exit_2(argv, match, capsys):
     assert cli.main(["study", *argv]) == 2
