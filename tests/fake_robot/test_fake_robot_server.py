@@ -131,7 +131,10 @@ def test_gripper_routes_move_the_fingers(client: FrankaClient, server: FakeRobot
     assert abs(client.get_gripper() - g0) < 1e-3  # the Franka hand's server does nothing on these
 
 
-def test_update_param_maps_serl_names(client: FrankaClient, server: FakeRobotProcess) -> None:
+def test_update_param_maps_serl_names(server: FakeRobotProcess) -> None:
+    # Each new parameter set compiles the fake robot's controller before it answers: seconds alone, over the
+    # client's 10 s floor on a loaded 2-core machine (CI), so this client waits longer.
+    client = FrankaClient(server.url, token=TOKEN, timeout=60.0)
     client.update_param(ctl.PRECISION)
     params = client.status()["params"]
     assert params["translational_stiffness"] == 3000 and params["rotational_Ki"] == pytest.approx(0.1)
