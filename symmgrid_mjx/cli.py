@@ -228,9 +228,9 @@ def cmd_study(args: argparse.Namespace) -> None:
         from symmgrid_mjx.study import report
 
         try:
-            load_study(args.report)
+            load_study(args.report, flag="--report")
         except ValueError as e:
-            raise CliError(str(e).replace("--resume", "--report")) from None
+            raise CliError(str(e)) from None
         res = report.write_results(args.report)
         print(f"{res['runs']} of {res['runs_planned']} runs finished; results in {args.report}", flush=True)
         return

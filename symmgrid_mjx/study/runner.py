@@ -91,10 +91,11 @@ def _write_json(path: Path, obj: Any) -> None:
     atomic_write(path, lambda tmp: Path(tmp).write_text(json.dumps(obj, indent=2, sort_keys=True)))
 
 
-def load_study(study_dir: str | Path) -> tuple[StudyConfig, TrainConfig, dict[str, Any]]:
+def load_study(study_dir: str | Path, flag: str = "--resume") -> tuple[StudyConfig, TrainConfig, dict[str, Any]]:
+    """The study in `study_dir`; a ValueError naming `flag` (the option that gave the directory) if it holds none."""
     path = Path(study_dir) / STUDY_FILE
     if not path.is_file():
-        raise ValueError(f"--resume {str(study_dir)!r} is invalid; allowed: a study directory (one with {STUDY_FILE})")
+        raise ValueError(f"{flag} {str(study_dir)!r} is invalid; allowed: a study directory (one with {STUDY_FILE})")
     d = json.loads(path.read_text())
     return StudyConfig.from_dict(d["study"]), TrainConfig.from_dict(d["train"]), d
 
