@@ -2,7 +2,8 @@
 
 Modes (same agent, same batched DrQ augmentation):
   update    one jitted, donated `rlpd.update` call = U critic + U/ratio actor/temp updates (lax.scan; on
-            XLA:CPU straight-line, `rlpd.cpu_unrolls`; each row records which as `update_loop`)
+            XLA:CPU straight-line where lax.conv is in it, `rlpd.cpu_unrolls`; each row records which as
+            `update_loop`)
   naive     one jitted update per Python call (U critic calls, then 1 actor call): the baseline
   sampling  (when `symmgrid_mjx.buffer` imports) `update`, and the call also draws the U 50/50 batches
             from on-device replay with K x K symmetric sampling (K = --K, 27)
@@ -10,7 +11,8 @@ Modes (same agent, same batched DrQ augmentation):
             each its own buffer and K (cycling through --grid-K) as data, the demo buffer shared, patch
             matmul convs (the trainer's lowering for vmapped runs); updates_per_s is the aggregate over
             the R runs. Its same-run baseline is the `sampling` row (one agent).
-Rows vary the dtype, the conv trunk, the conv lowering (what the trainer picks from the seeds per device)
+Rows vary the dtype, the conv trunk, the conv lowering (`training.programs.conv_lowering`: patches on a CPU
+and for vmapped seeds)
 and `--agent` override sets (the empty set is the baseline). Compile time is measured separately (lower +
 compile); steady state is timed over whole calls after a warm-up, ending with block_until_ready. Needs only
 jax, flax, optax and numpy (no mujoco/brax).
@@ -41,7 +43,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-from _common import atomic_write_json  # noqa: E402
+from _common import atomic_write_json, device_name  # noqa: E402
 
 from symmgrid_mjx.agents import (  # noqa: E402
     AgentConfig,
@@ -294,7 +296,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--dtypes", default="float32,bfloat16")
     p.add_argument("--conv-lowering", default="xla",
                    help=f"comma list of {', '.join(LOWERINGS)} (NetworkConfig.conv_lowering: the trainer uses "
-                        "patches for seeds vmapped together; same function)")
+                        "patches on a CPU and for seeds vmapped together; same function)")
     p.add_argument("--trunks", default="default", help=f"comma list of conv-trunk variants: {', '.join(TRUNKS)}")
     p.add_argument("--agent", default="",
                    help="'|'-separated override sets, one row set each, e.g. '|critic_actor_ratio=2;"
@@ -406,7 +408,7 @@ def _write_payload(a: argparse.Namespace, argv: list[str] | None, tag: str, quic
                    rows: list[dict[str, Any]]) -> None:
     payload = {
         "benchmark": "learner_throughput",
-        "device": f"{dev.platform}:{dev.device_kind}",
+        "device": device_name(),
         "device_tag": tag,
         "num_devices": jax.device_count(),
         "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),

@@ -1,9 +1,10 @@
 """Where the time of one RLPD update goes: a jax.profiler trace of scanned update calls, summarised.
 
 Traces `--calls` jitted calls of `update` (U critic + U/ratio actor updates; lax.scan, straight-line on
-XLA:CPU) with the perfetto trace enabled, then reads the trace's JSON (trace.json.gz) and groups the device events (GPU
-kernels on GPU; XLA ops on CPU) by name. Writes benchmarks/results/profile_update_<tag>.json with the
-wall time per critic update, the summed event time per update, and the top events with their share.
+XLA:CPU with lax.conv) with the perfetto trace enabled, then reads the trace's JSON (trace.json.gz) and groups
+the device events (GPU kernels on GPU; XLA ops on CPU) by name. Writes
+benchmarks/results/profile_update_<tag>.json with the wall time per critic update, the summed event time per
+update, and the top events with their share.
 Needs only jax, flax, optax and numpy.
 
   python benchmarks/profile_update.py --res 128 --dtype bfloat16 --device-tag h200

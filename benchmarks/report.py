@@ -137,6 +137,11 @@ def buffer_turnover(d: Doc) -> Rows:
     return rows
 
 
+def _lowering(r: Doc) -> str:
+    """The conv lowering, and "unrolled" where the update loop was written out (XLA:CPU with lax.conv)."""
+    return str(r.get("conv_lowering", "-")) + (" unrolled" if r.get("update_loop") == "unroll" else "")
+
+
 def learner_throughput(d: Doc) -> Rows:
     groups: dict[tuple, Doc] = {}
     for r in d.get("rows", []):  # the baseline: the row marked so, else the first of its (res, dtype, batch, U)
@@ -146,11 +151,11 @@ def learner_throughput(d: Doc) -> Rows:
     rows = []
     for r in d.get("rows", []):
         b = groups[(r.get("resolution"), r.get("dtype"), r.get("batch"), r.get("utd"))]
-        label = ", ".join(str(b[k]) for k in ("trunk", "mode", "conv_lowering") if k in b)
+        label = ", ".join([str(b[k]) for k in ("trunk", "mode") if k in b] + [_lowering(b)])
         cell = ("baseline" if b is r else
                 f"{times(r['updates_per_s'] / b['updates_per_s'], label)} ({num(b['updates_per_s'])})")
         rows.append([f"{r.get('resolution')}^2", r.get("dtype"), r.get("batch"), r.get("utd"), r.get("trunk", "-"),
-                     r.get("mode"), r.get("conv_lowering", "-"), num(r.get("updates_per_s")), cell])
+                     r.get("mode"), _lowering(r), num(r.get("updates_per_s")), cell])
     return rows
 
 

@@ -73,9 +73,10 @@ class NetworkConfig:
     std_min: float = 1e-5
     std_max: float = 5.0
     compute_dtype: str = "float32"  # convs and matmuls; params and LayerNorms stay fp32
-    # Set by the trainer from how many seeds share a device; not a user option (same function, same params).
+    # Set by the trainer (`training.programs.conv_lowering`); not a user option (same function, same params).
     # "xla": lax.conv. "patches": the compact trunk's convs (the ResNet's 7x7 stem) as patch extraction + one
-    # matmul (PatchConv), which vmapped over seeds becomes batched GEMMs instead of grouped convs.
+    # matmul (PatchConv): vmapped over seeds, batched GEMMs instead of grouped convs; on XLA:CPU, matmuls that
+    # run as fast inside a scanned loop as outside one (a lax.conv weight gradient runs ~20x slower there).
     conv_lowering: str = "xla"
 
     def __post_init__(self) -> None:

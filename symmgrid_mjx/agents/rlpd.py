@@ -331,9 +331,12 @@ def update(agent: RLPDAgent, batches: Batch) -> tuple[RLPDAgent, Info]:
 
 
 def cpu_unrolls(config: AgentConfig) -> bool:
-    """Whether `scan_loop` writes its loop out straight-line: on XLA:CPU for an agent with convs (image
-    keys), where a conv weight gradient inside a while loop runs ~20x slower than outside one."""
-    return bool(config.network.image_keys) and jax.default_backend() == "cpu"
+    """Whether `scan_loop` writes its loop out straight-line: on XLA:CPU for an agent with lax.conv layers
+    (image keys, and the "xla" lowering or the ResNet's blocks), where a conv weight gradient inside a while
+    loop runs ~20x slower than outside one. PatchConv's matmuls scan at full speed (the trainer's CPU choice)."""
+    net = config.network
+    has_lax_conv = net.conv_lowering == "xla" or net.encoder == "resnet10"
+    return bool(net.image_keys) and has_lax_conv and jax.default_backend() == "cpu"
 
 
 def scan_loop(body: Callable[[Any, Any], tuple[Any, Any]], carry: Any, xs: Any, length: int,

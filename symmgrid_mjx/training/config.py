@@ -146,11 +146,8 @@ class TrainConfig:
         exo = tuple((c, tuple(fixed_camera_homography(self.env.task, c, self.env.image_size,
                                                       self.symmetry.homography).ravel()))
                     for c in cams if not c.startswith(serl.EGOCENTRIC_PREFIX))
-        # Seeds vmapped on one device turn lax.conv into grouped convs; patch matmuls are faster there, lax.conv
-        # alone (the same function). `training.programs.make_setup` decides again once devices=0 is resolved.
-        per_device = self.run.num_seeds // max(self.run.devices, 1)
-        net = dataclasses.replace(self.agent.network, action_dim=params.action_dim, image_keys=tuple(cams),
-                                  conv_lowering="patches" if per_device > 1 else "xla")
+        # (The conv lowering depends on the devices: `training.programs.make_setup` sets it.)
+        net = dataclasses.replace(self.agent.network, action_dim=params.action_dim, image_keys=tuple(cams))
         object.__setattr__(self, "agent", dataclasses.replace(self.agent, network=net))
         sym = dataclasses.replace(self.symmetry, box_low=tuple(params.box_low[:2]), box_high=tuple(params.box_high[:2]),
                                   box_frame="base", exo_homographies=exo)

@@ -87,6 +87,14 @@ def local_devices(cfg: TrainConfig) -> list:
     return devs[:n]
 
 
+def conv_lowering(platform: str, rows: int) -> str:
+    """The encoders' conv lowering (`NetworkConfig.conv_lowering`; the same function either way) for `rows`
+    agents vmapped on one device (seeds x policies): "patches" on a CPU (the updates then scan instead of
+    being written out, `rlpd.cpu_unrolls`: a smaller program, no slower) and where rows are vmapped (lax.conv
+    would become grouped convs); else "xla"."""
+    return "patches" if platform == "cpu" or rows > 1 else "xla"
+
+
 def make_setup(cfg: TrainConfig) -> Setup:
     """Build the envs, buffer specs and agent config of a run (compiles the MuJoCo model; no jit yet)."""
     run, cameras = cfg.run, cfg.env.camera_names
@@ -114,9 +122,7 @@ def make_setup(cfg: TrainConfig) -> Setup:
     online = replay.ReplaySpec.create(layout, cfg.symmetry, run.num_worlds, capacity, shapes, action_dim,
                                       max_transitions=cfg.max_transitions())
     demo = replay.ReplaySpec.create(layout, cfg.symmetry, 1, run.demo_capacity, shapes, action_dim)
-    # TrainConfig's choice (see training.config), redone now that the device count and the env's policies (vmapped
-    # rows too, as seeds are) are known.
-    lowering = "patches" if per_dev * env.num_policies > 1 else "xla"
+    lowering = conv_lowering(devices[0].platform, per_dev * env.num_policies)
     agent_cfg = dataclasses.replace(cfg.agent, network=dataclasses.replace(cfg.agent.network, conv_lowering=lowering))
     return Setup(cfg, env, batched, online, demo, agent_cfg, tuple(cameras), per_dev, eval_batched, eval_worlds,
                  env.num_policies)

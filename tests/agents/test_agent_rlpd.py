@@ -55,6 +55,9 @@ def test_loops_unroll_on_cpu_only_with_convs() -> None:
     assert jax.default_backend() == "cpu"
     pixels, state = tiny_config(), tiny_config(image_keys=())
     assert rlpd.cpu_unrolls(pixels) and not rlpd.cpu_unrolls(state)
+    # PatchConv's matmuls scan (the trainer's CPU lowering); the ResNet keeps lax.conv in its blocks.
+    assert not rlpd.cpu_unrolls(tiny_config(conv_lowering="patches"))
+    assert rlpd.cpu_unrolls(tiny_config(conv_lowering="patches", encoder="resnet10"))
 
     def body(c, x):
         return c * 2.0 + x, c

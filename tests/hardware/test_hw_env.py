@@ -98,12 +98,11 @@ def test_observation_and_action_spec_match_the_sim(env: RealFrankaEnv) -> None:
     pol.check_spec_compatible(spec, env.spec_dict())
     assert env.spec_dict() == env_spec_dict("peg_insert")
     # RelativeFrame: the pose measured at reset is the origin; the reset target was randomised in the box.
-    # SERL's reset does not wait for the arm to settle: the measured pose is near the target, not on it.
+    # (How far the arm still is from it depends on the host's load: test_hw_reset bounds it.)
     assert np.abs(obs["state"][serl.STATE_SLICES["tcp_pose"]]).max() < 1e-5
     tgt = serl.quat_to_euler_xyz(jnp.asarray(info["reset_target_pose"][3:]))
     assert abs(info["reset_target_pose"][0] - TASK.reset_pose[0]) <= TASK.random_xy
     assert abs(float(tgt[2]) - TASK.reset_pose[5]) <= TASK.random_rz + 1e-6
-    assert np.linalg.norm(info["reset_pose"][:3] - info["reset_target_pose"][:3]) < 0.05
     for _ in range(3):  # pushing against the safety box's top: the command stays in the box
         obs, r, term, trunc, info = env.step(np.array([0.0, 0.0, -1.0, 0.0, 0.0, 0.0]))
         assert info["commanded_pose"][2] <= TASK.box_high[2] + 1e-6 and r == 0.0 and not (term or trunc)

@@ -141,7 +141,7 @@ def test_seeds_vmapped_together_equal_seeds_run_alone(tiny_run, multi_seed_train
     both = multi_seed_trainer
     assert both.setup.cfg.with_overrides({"run.num_seeds": 1, "run.run_dir": cfg.run.run_dir}) == cfg
     lowering = (both.setup.agent_cfg.network.conv_lowering, alone.setup.agent_cfg.network.conv_lowering)
-    assert lowering == ("patches", "xla")
+    assert lowering == ("patches", "patches")  # on a CPU, one seed too (training.programs.conv_lowering)
     one = one_transition()
 
     def drive(trainer, seeds):  # `alone` reuses the run's precompiled programs (a plain jit call would recompile)
@@ -157,7 +157,7 @@ def test_seeds_vmapped_together_equal_seeds_run_alone(tiny_run, multi_seed_train
         solo = drive(alone, [i])
         np.testing.assert_allclose(together.env.obs["state"][i * n:(i + 1) * n], solo.env.obs["state"], atol=1e-4)
         for a, b in zip(jax.tree.leaves(together.agent.critic), jax.tree.leaves(solo.agent.critic), strict=True):
-            np.testing.assert_allclose(a[i], b[0], atol=5e-4, rtol=1e-3)  # patches vs lax.conv rounding
+            np.testing.assert_allclose(a[i], b[0], atol=5e-4, rtol=1e-3)  # batched vs single GEMM rounding
     assert not np.allclose(together.env.obs["state"][:n], together.env.obs["state"][n:2 * n])
 
 
@@ -189,6 +189,12 @@ def _trained_agents(trainer, run_dir):
     ts = trainer.initial_state()
     target = {"agent": ts.agent, "rng": ts.rng, "env_steps": ts.env_steps, "updates": ts.updates}
     return ckpt.restore_checkpoint(run_dir, target)[0]["agent"]
+
+
+@pytest.mark.parametrize("platform, rows, lowering", [("cpu", 1, "patches"), ("cpu", 4, "patches"),
+                                                      ("gpu", 1, "xla"), ("gpu", 2, "patches")])
+def test_conv_lowering_is_patches_on_a_cpu_and_for_vmapped_rows(platform, rows, lowering):
+    assert programs.conv_lowering(platform, rows) == lowering
 
 
 def test_early_exit_eval_equals_a_full_horizon_rollout(tiny_run):
