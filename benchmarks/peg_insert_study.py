@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import header, utc_date  # noqa: E402
+from _common import git_commit, header, utc_date  # noqa: E402
 
 from symmgrid_mjx.study import analysis as an  # noqa: E402
 from symmgrid_mjx.training.config import TrainConfig  # noqa: E402
@@ -173,8 +173,8 @@ def from_metrics(pairs: list[str], args: argparse.Namespace, out: Path) -> None:
     every seed of every K reached."""
     args.title_note = f"{args.device_name or ''}, from the runs' metrics; shown to {args.env_steps} env steps"
     doc: dict = {"benchmark": f"{args.task}_study", "command": " ".join(["python", *sys.argv]),
-                 "device": args.device_name, "date": utc_date(), "settings": {"threshold": args.threshold,
-                                                                              "env_steps": args.env_steps},
+                 "device": args.device_name, "date": utc_date(), "git_commit": git_commit(),
+                 "settings": {"threshold": args.threshold, "env_steps": args.env_steps},
                  "K": {}, "source": "the runs' metrics.jsonl", "run_configs": {}}
     for pair in pairs:
         config = Path(pair.split("=", 1)[1]).with_name("config.json")

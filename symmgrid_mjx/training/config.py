@@ -255,7 +255,7 @@ PROFILES: dict[str, dict[str, Any]] = {
             "run.env_steps": 60_000, "run.iters_per_call": 8, "run.checkpoint_every": 16384,
             "agent.network.conv_trunk": "patch4"},
     # 2 CPU cores: the time goes to critic updates (4 per step of 8 worlds); three seeds first reached 0.8 eval
-    # success at 9-15k env steps and were at 1.0 from 18k on.
+    # success at 9-15k env steps; seed 0 first reached 0.9 at 15-16k (8 eval episodes, so a late 3/8 happens).
     "cpu": {"run.num_worlds": 8, "env.image_size": 32, "run.batch_size": 64, "run.updates_per_iter": 4,
             "run.online_capacity": 20_000, "run.eval_episodes": 8, "run.eval_every": 1000, "run.env_steps": 20_000,
             "run.iters_per_call": 1, "run.checkpoint_every": 4000, "env.impl": "c"},
