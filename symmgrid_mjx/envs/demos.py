@@ -116,7 +116,7 @@ def collect_demos(
     seed: int = 0,
     num_worlds: int = 8,
     noise: float = 0.05,
-    max_rounds: int = 20,
+    max_rounds: int | None = None,
     progress: bool = True,
     batched: BatchedEnv | None = None,
     rollout: Callable[[jax.Array], dict[str, Any]] | None = None,
@@ -130,7 +130,8 @@ def collect_demos(
     authors' record_demo.py:59 records 30 forward and 30 backward), and `stats["task_ids"]` gives each kept
     episode's. `batched`: reuse a built env (its worlds and config win over `num_worlds`/`config`);
     `rollout`: an already compiled `key -> expert_rollout(batched, key, noise)` (the trainer's, compiled in
-    the background)."""
+    the background). `max_rounds` (default: enough for 4x the episodes needed, and at least 20) bounds the
+    rounds before a RuntimeError."""
     rec = get_task(config.task)
     n_eps = rec.params.num_demos if num_episodes is None else num_episodes
     if not isinstance(n_eps, int) or n_eps < 1:
@@ -143,11 +144,15 @@ def collect_demos(
     task_ids: list[int] = []
     attempts = successes = steps = rounds = 0
     bar = _bar(n_eps * groups, progress, "demos")
-    while len(done_eps) < n_eps * groups and rounds < max_rounds:
+    need = n_eps * groups
+    limit = max_rounds
+    while len(done_eps) < need and (limit is None or rounds < limit):
         r = rollout(jax.random.fold_in(jax.random.PRNGKey(seed), rounds))
         eps, succ = rollout_episodes(r)
         ids = np.asarray(r["task_id"]).tolist() if "task_id" in r else [0] * len(eps)
         rounds += 1
+        if limit is None:  # the worlds per round are known once one has run
+            limit = max(20, -(-4 * need // len(eps)))
         attempts += len(eps)
         successes += sum(succ)
         steps += max(len(e["actions"]) for e in eps)

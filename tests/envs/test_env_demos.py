@@ -97,3 +97,16 @@ def test_killed_write_leaves_no_file_and_bad_files_are_refused(collected, tmp_pa
         dm.load_demos(tmp_path / "other.npz")
     with pytest.raises(FileNotFoundError, match="not found"):
         dm.load_demos(tmp_path / "missing.npz")
+
+
+def test_the_round_limit_scales_with_the_episodes_needed(peg_batched, rollout):
+    """Few worlds per round still collect many demos (61 from 3 recorded worlds needs over 20 rounds); an expert
+    that never succeeds stops after enough rounds for 4x the episodes needed, with a one-line error."""
+    r = jax.device_get(rollout(jax.random.PRNGKey(1)))
+    ok = int(np.asarray(r["success"])[np.asarray(r["ends"]), np.arange(3)].sum())
+    assert ok >= 1
+    eps, stats = dm.collect_demos(peg_batched.env.config, 61, rollout=lambda k: r, progress=False)
+    assert len(eps) == 61 and stats["rounds"] == -(-61 // ok) > 20
+    never = {**r, "success": np.zeros_like(r["success"])}
+    with pytest.raises(RuntimeError, match=r"0 of 61 successful demos in 82 rounds of 3 episodes"):
+        dm.collect_demos(peg_batched.env.config, 61, rollout=lambda k: never, progress=False)
