@@ -178,6 +178,7 @@ def cmd_train(args: argparse.Namespace) -> None:
 
     import jax
 
+    from symmgrid_mjx.envs import get_task
     from symmgrid_mjx.training import logs, runner
 
     _quiet_warp()
@@ -193,7 +194,8 @@ def cmd_train(args: argparse.Namespace) -> None:
               f"images, batch {r.batch_size}, {r.updates_per_iter} critic updates per step of all worlds, "
               f"{r.env_steps} env steps, eval {r.eval_episodes} episodes every {r.eval_every}; run dir {r.run_dir}",
               flush=True)
-    logger = logs.RunLogger(r.run_dir, r.env_steps, e.camera_names)
+    logger = logs.RunLogger(r.run_dir, r.env_steps, e.camera_names,
+                            peaks=get_task(e.task).task_cls.PEAK_METRICS)
     try:
         summary = runner.run(cfg, resume=bool(args.resume), progress_fn=logger)
     finally:

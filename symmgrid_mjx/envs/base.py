@@ -174,6 +174,9 @@ class Task:
     # Reset-free (SERL's bin relocation): an ended episode's world restarts with the objects where they are
     # (`carry_objects`), on `Env.next_task_id`'s tray; one policy per tray (`num_policies`) learns its direction.
     reset_free: bool = False
+    # Per-step indicators in {0, 1} (`peaks`) that move before the sparse success does; evaluation records each
+    # one's maximum over the episode (`eval_<name>`: the share of episodes that reached it).
+    PEAK_METRICS: tuple[str, ...] = ()
 
     def __init__(self, m: mujoco.MjModel, params: serl.TaskParams) -> None:
         self.params = params
@@ -207,6 +210,10 @@ class Task:
         """() m: how far the TCP is from where success needs it (default: SERL's target position), a
         progress measure that moves before the sparse success does (the env's `goal_distance` metric)."""
         return jnp.linalg.norm(tcp_pose7[:3] - jnp.asarray(self.params.target_pose[:3], jnp.float32))
+
+    def peaks(self, d: mjx.Data, info: dict[str, Any]) -> dict[str, jnp.ndarray]:
+        """{name: () float32 in {0, 1}} for each name of `PEAK_METRICS` (the env's metrics of the same names)."""
+        return {}
 
     def goal_angle(self, d: mjx.Data, tcp_pose7: jnp.ndarray, info: dict[str, Any]) -> jnp.ndarray:
         """() rad: the largest of the three angle errors SERL's pose reward thresholds at 0.2 rad
@@ -503,7 +510,8 @@ class Env(BraxEnv):
         info.update(self.task.privileged(d))
         metrics = {"success": jnp.where(fresh, 0.0, success),
                    "goal_distance": self.task.goal_distance(d, tcp, info).astype(jnp.float32),
-                   "goal_angle": self.task.goal_angle(d, tcp, info).astype(jnp.float32)}
+                   "goal_angle": self.task.goal_angle(d, tcp, info).astype(jnp.float32),
+                   **{k: v.astype(jnp.float32) for k, v in self.task.peaks(d, info).items()}}
         return d, obs, reward, done, dict(info, metrics=metrics)
 
     def _state(self, d: mjx.Data, info: dict[str, Any], metrics: dict[str, Any] | None = None) -> State:

@@ -97,9 +97,10 @@ class TensorBoardLog:
             w.close()
 
 
-def plot_curves(run_dir: Path, rows: Sequence[dict[str, Any]]) -> None:
+def plot_curves(run_dir: Path, rows: Sequence[dict[str, Any]], peaks: Sequence[str] = ()) -> None:
     """`learning_curve.png`: success against env steps and wall-clock (each direction too, where the run has
-    two policies), final goal distance and angle."""
+    two policies, and the share of eval episodes that reached each of the task's `peaks`), final goal distance
+    and angle."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -131,6 +132,9 @@ def plot_curves(run_dir: Path, rows: Sequence[dict[str, Any]]) -> None:
                     if f"eval_success_{way}" in ev[0]:
                         ax.plot([r[xkey] for r in ev], [r[f"eval_success_{way}"] for r in ev], style, color=c,
                                 alpha=0.7, ms=4, label=f"eval {way} s{sd}")
+                for j, name in enumerate(peaks):
+                    ax.plot([r[xkey] for r in ev], [r.get(f"eval_{name}", np.nan) for r in ev], "s-.", color=c,
+                            alpha=0.5 / (j + 1), ms=3, label=f"eval {name} s{sd}")
         ax.set_xlabel(xlabel)
         ax.set_ylabel("success rate")
         ax.set_ylim(-0.02, 1.02)
@@ -162,8 +166,9 @@ class RunLogger:
     line per evaluation. `close()` flushes everything (call it in a `finally`)."""
 
     def __init__(self, run_dir: str | Path, total_steps: int, cameras: Sequence[str] = (), progress: bool = True,
-                 log: Callable[[str], None] = print, tensorboard: bool = True) -> None:
+                 log: Callable[[str], None] = print, tensorboard: bool = True, peaks: Sequence[str] = ()) -> None:
         self.run_dir = Path(run_dir)
+        self.peaks = tuple(peaks)  # the task's `PEAK_METRICS`
         self.total_steps, self.cameras, self.progress, self.log = total_steps, tuple(cameras), progress, log
         self.tensorboard = tensorboard
         self.metrics: MetricsLog | None = None  # opened at the first event: a run whose setup fails writes nothing
@@ -197,7 +202,7 @@ class RunLogger:
         self.metrics.flush()
         if self.tb is not None:
             self.tb.flush()
-        plot_curves(self.run_dir, self.metrics.rows)
+        plot_curves(self.run_dir, self.metrics.rows, self.peaks)
         if p.frames is not None:
             write_eval_gif(self.run_dir, p.frames, self.cameras)
         sr = np.array([r["eval_success"] for r in p.rows], np.float64)
@@ -206,6 +211,8 @@ class RunLogger:
         self.bar.set_postfix(eval=f"{sr.mean():.2f}")
         ways = [k.removeprefix("eval_success_") for k in p.rows[0] if k.startswith("eval_success_")]
         by_way = "".join(f", {w} {[round(r[f'eval_success_{w}'], 2) for r in p.rows]}" for w in ways)
+        by_way += "".join(f", {k} {[round(r[f'eval_{k}'], 2) for r in p.rows]}" for k in self.peaks
+                          if f"eval_{k}" in p.rows[0])
         self.log(f"eval @ {p.env_steps} env steps, {p.rows[0]['wall_s']:.0f} s: success {np.round(sr, 2).tolist()}"
                  f"{by_way}, final goal distance {cm} cm, angle {deg} deg ({p.rows[0]['eval_episodes']} episodes "
                  "per seed" + (" and direction)" if ways else ")"))

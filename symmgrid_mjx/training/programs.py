@@ -350,11 +350,11 @@ EVAL_METRICS = ("success", "goal_distance", "goal_angle")  # env metrics eval re
 def eval_round(setup: Setup, agents: rlpd.RLPDAgent, keys: jax.Array, policy: jax.Array):
     """One episode per world of the eval env (N = `eval_worlds` per seed) with the deterministic policy
     (the very `policy_apply` deploy uses) of row `policy` (a traced int: a reset-free task's direction,
-    every world starting on that tray; 0 otherwise). Returns ({name: (S, N)}, frames): `episode_len` and, as each
-    episode ended, the env metrics of `EVAL_METRICS` (success in {0, 1}; the TCP's distance (m) and
-    angle error (rad) to the goal), and the frames of the first local seed's world 0 (zeros after its
-    episode ends). A `while_loop` that stops once every world's episode has ended, so a policy that
-    succeeds early makes evaluation cheap."""
+    every world starting on that tray; 0 otherwise). Returns ({name: (S, N)}, frames): `episode_len`, as each
+    episode ended the env metrics of `EVAL_METRICS` (success in {0, 1}; the TCP's distance (m) and
+    angle error (rad) to the goal), each of the task's `PEAK_METRICS` at its episode maximum, and the frames
+    of the first local seed's world 0 (zeros after its episode ends). A `while_loop` that stops once every
+    world's episode has ended, so a policy that succeeds early makes evaluation cheap."""
     s, n, env = keys.shape[0], setup.eval_worlds, setup.eval_batched
     horizon = setup.env.params.max_episode_steps
     agents = jax.tree.map(lambda x: jnp.take(x, policy, axis=1), by_policy(agents, setup.policies))
@@ -363,6 +363,7 @@ def eval_round(setup: Setup, agents: rlpd.RLPDAgent, keys: jax.Array, policy: ja
     trays = jnp.full((s * n,), policy, jnp.int32) if setup.policies > 1 else None
     s0 = env.reset_worlds(world_keys(setup, ks[:, 0], n), trays)
     frames0 = {c: jnp.zeros((horizon,) + s0.obs[c].shape[1:], s0.obs[c].dtype) for c in setup.cameras}
+    peaks = setup.env.task.PEAK_METRICS
 
     def cond(carry):
         t, _, finished, _, _, _ = carry
@@ -373,13 +374,14 @@ def eval_round(setup: Setup, agents: rlpd.RLPDAgent, keys: jax.Array, policy: ja
         a = jax.vmap(lambda ag, o: pol.policy_apply(ag, o, deterministic=True))(agents, by_seed(st.obs, s))
         st = env.step_worlds(st, flat_worlds(a), world_keys(setup, step_keys[t], n))
         ends = (st.done > 0) & ~finished
-        ended = {k: jnp.where(ends, st.metrics[k].astype(jnp.float32), v) for k, v in ended.items()}
+        ended = {k: jnp.where(ends, st.metrics[k].astype(jnp.float32), v) if k in EVAL_METRICS
+                 else jnp.where(finished, v, jnp.maximum(v, st.metrics[k])) for k, v in ended.items()}
         length = jnp.where(finished, length, length + 1)
         frames = {c: frames[c].at[t].set(jnp.where(finished[0], 0, st.obs[c][0])) for c in setup.cameras}
         return t + 1, st, finished | ends, ended, length, frames
 
     init = (jnp.zeros((), jnp.int32), s0, jnp.zeros(s * n, bool),
-            {k: jnp.zeros(s * n, jnp.float32) for k in EVAL_METRICS}, jnp.zeros(s * n, jnp.int32), frames0)
+            {k: jnp.zeros(s * n, jnp.float32) for k in EVAL_METRICS + peaks}, jnp.zeros(s * n, jnp.int32), frames0)
     _, _, _, ended, length, frames = jax.lax.while_loop(cond, body, init)
     stats = {"episode_len": length, **ended}
     return ({k: v.reshape(s, n) for k, v in stats.items()}, jax.tree.map(lambda x: x[None], frames))

@@ -40,7 +40,8 @@ SCHEDULE_FIELDS = ("run.run_dir", "run.env_steps", "run.eval_every", "run.eval_e
 def evaluate(trainer: Trainer, agents: Any, key: jax.Array, episodes: int, record: bool = False,
              cfg: TrainConfig | None = None):
     """Per run, the means over exactly `episodes` deterministic episodes of `eval_round`'s stats
-    ({name: (S,)}: success rate, episode length, final goal distance (m) and angle (rad)), and the
+    ({name: (S,)}: success rate, episode length, final goal distance (m) and angle (rad), the share of episodes
+    that reached each of the task's `PEAK_METRICS`), and the
     frames of run 0, world 0 when `record`. The episodes' starts depend on the run's seed alone, so runs
     that share a seed are evaluated on the same starts. With P > 1 policies (a reset-free task's
     directions) each policy is evaluated on `episodes` episodes from its own tray: `{name}_{direction}`

@@ -43,10 +43,10 @@ def reset_state(fns):
 
 def _run_expert(fns, s, key, steps=80):
     """The expert until every world succeeded: (state then, first success step (WORLDS,), rewards (T, WORLDS),
-    toggles (T, WORLDS), successes (T, WORLDS)); the state is the one where all succeed (success persists:
-    the ball stays put)."""
+    toggles (T, WORLDS), successes (T, WORLDS), ball_lifted (T, WORLDS)); the state is the one where all
+    succeed (success persists: the ball stays put)."""
     _, step, _, expert = fns
-    first, rewards, toggles, successes = np.full(WORLDS, -1), [], [], []
+    first, rewards, toggles, successes, lifted = np.full(WORLDS, -1), [], [], [], []
     for t in range(steps):
         key, k = jax.random.split(key)
         s = step(s, expert(s.info, jax.random.split(k, WORLDS)))
@@ -54,20 +54,21 @@ def _run_expert(fns, s, key, steps=80):
         toggles.append(np.asarray(s.info["gripper_toggled"]))
         succ = np.asarray(s.metrics["success"]) > 0
         successes.append(succ)
+        lifted.append(np.asarray(s.metrics["ball_lifted"]))
         assert np.all(np.asarray(s.done)[succ] == 1.0)
         first[(first < 0) & succ] = t
         if np.all(first >= 0):
             break
-    return s, first, np.stack(rewards), np.stack(toggles), np.stack(successes)
+    return s, first, np.stack(rewards), np.stack(toggles), np.stack(successes), np.stack(lifted)
 
 
 @pytest.fixture(scope="module")
 def expert_runs(fns, reset_state):
     """Forward/backward expert episodes, then reset-free starts from their successes and the next episodes."""
-    s1, first1, r1, g1, ok1 = _run_expert(fns, jax.tree.map(jnp.copy, reset_state), jax.random.PRNGKey(3))
+    s1, first1, r1, g1, ok1, up1 = _run_expert(fns, jax.tree.map(jnp.copy, reset_state), jax.random.PRNGKey(3))
     s2 = fns[2](jax.random.split(jax.random.PRNGKey(4), WORLDS), s1)
     s3, first3, *_ = _run_expert(fns, s2, jax.random.PRNGKey(5))
-    return {"end": s1, "first": first1, "rewards": r1, "toggles": g1, "successes": ok1, "reset_free": s2,
+    return {"end": s1, "first": first1, "rewards": r1, "toggles": g1, "successes": ok1, "lifted": up1, "reset_free": s2,
             "end2": s3, "first2": first3}
 
 
@@ -185,6 +186,17 @@ def test_expert_relocates_both_ways_with_one_penalty_per_toggle(fns, expert_runs
         assert rewards[: first[w] + 1, w].sum() == pytest.approx(1.0 - 2 * TASK.gripper_penalty, abs=1e-5)
     end = expert_runs["end"]
     assert np.asarray(end.metrics["goal_distance"]).max() < 0.02
+
+
+def test_ball_lifted_marks_the_carry_between_the_trays(reset_state, expert_runs):
+    """The progress metric evaluation records at its episode maximum: 0 with the ball resting in a tray (at
+    the reset, at the success), 1 for some step of every expert episode before its success."""
+    assert orl.ObjectRelocationTask.PEAK_METRICS == ("ball_lifted",)
+    assert np.all(np.asarray(reset_state.metrics["ball_lifted"]) == 0.0)
+    first, lifted = expert_runs["first"], expert_runs["lifted"]
+    for w in range(WORLDS):
+        assert lifted[: first[w], w].max() == 1.0 and lifted[first[w], w] == 0.0, lifted[:, w]
+    assert set(np.unique(lifted)) <= {0.0, 1.0}
 
 
 def test_reset_free_start_keeps_the_ball_and_flips_the_direction_after_success(env, fns, reset_state, expert_runs):

@@ -87,5 +87,8 @@ def test_each_direction_is_evaluated_from_its_own_tray(trainer, collected):
         assert ev[name].shape == (SEEDS,)
         np.testing.assert_allclose(ev[name], (ev[f"{name}_forward"] + ev[f"{name}_backward"]) / 2, rtol=1e-6)
     assert np.all(ev["episode_len"] == 100)  # an untrained policy does not succeed
+    for way in ("forward", "backward"):  # the task's progress metric, its share of episodes
+        assert ev[f"ball_lifted_{way}"].shape == (SEEDS,) and np.all((ev[f"ball_lifted_{way}"] >= 0)
+                                                                    & (ev[f"ball_lifted_{way}"] <= 1))
     # The same policy from the other tray: the goal is the other tray, so the final distances differ.
     assert not np.allclose(ev["goal_distance_forward"], ev["goal_distance_backward"])

@@ -44,6 +44,7 @@ class ObjectRelocationTask(Task):
     scene = "object_relocation"
     tool = None
     reset_free = True
+    PEAK_METRICS = ("ball_lifted",)
     homography_plane_z = FLOOR_Z  # the front camera's warp is exact on the trays' floor, where the ball rests
 
     def __init__(self, m: mujoco.MjModel, params: serl.TaskParams) -> None:
@@ -143,6 +144,10 @@ class ObjectRelocationTask(Task):
             "tray_centres": jnp.asarray(self.tray_centres),  # (NUM_TRAYS, 3): the floors' centres
             "finger_gap": self.finger_gap(d),
         }
+
+    def peaks(self, d: mjx.Data, info: dict[str, Any]) -> dict[str, jnp.ndarray]:
+        """`ball_lifted`: the ball's bottom above the trays' walls, which only a grasp gets it to."""
+        return {"ball_lifted": d.xpos[self.ball_body][2] - BALL_RADIUS > FLOOR_Z + WALL_HEIGHT}
 
     def goal_distance(self, d: mjx.Data, tcp_pose7: jnp.ndarray, info: dict[str, Any]) -> jnp.ndarray:
         """() m: from the ball's centre to where it rests at the goal tray's centre."""
