@@ -143,9 +143,8 @@ def collect_demos(
     done_eps: list[Episode] = []
     task_ids: list[int] = []
     attempts = successes = steps = rounds = 0
-    bar = _bar(n_eps * groups, progress, "demos")
-    need = n_eps * groups
-    limit = max_rounds
+    need, limit = n_eps * groups, max_rounds
+    bar = _bar(need, progress, "demos")
     while len(done_eps) < need and (limit is None or rounds < limit):
         r = rollout(jax.random.fold_in(jax.random.PRNGKey(seed), rounds))
         eps, succ = rollout_episodes(r)
@@ -162,9 +161,9 @@ def collect_demos(
                 task_ids.append(k)
                 bar.update(1)
     bar.close()
-    if len(done_eps) < n_eps * groups:
+    if len(done_eps) < need:
         per = f" per tray ({[task_ids.count(k) for k in range(groups)]})" if groups > 1 else ""
-        raise RuntimeError(f"expert produced {len(done_eps)} of {n_eps * groups} successful demos{per} in {rounds} "
+        raise RuntimeError(f"expert produced {len(done_eps)} of {need} successful demos{per} in {rounds} "
                            f"rounds of {len(eps)} episodes")
     stats = {"attempts": attempts, "successes": successes, "env_steps": steps, "rounds": rounds,
              "num_worlds": len(eps)}

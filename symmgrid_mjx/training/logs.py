@@ -132,9 +132,9 @@ def plot_curves(run_dir: Path, rows: Sequence[dict[str, Any]], peaks: Sequence[s
                     if f"eval_success_{way}" in ev[0]:
                         ax.plot([r[xkey] for r in ev], [r[f"eval_success_{way}"] for r in ev], style, color=c,
                                 alpha=0.7, ms=4, label=f"eval {way} s{sd}")
-                for j, name in enumerate(peaks):
+                for name in peaks:
                     ax.plot([r[xkey] for r in ev], [r.get(f"eval_{name}", np.nan) for r in ev], "s-.", color=c,
-                            alpha=0.5 / (j + 1), ms=3, label=f"eval {name} s{sd}")
+                            alpha=0.5, ms=3, label=f"eval {name} s{sd}")
         ax.set_xlabel(xlabel)
         ax.set_ylabel("success rate")
         ax.set_ylim(-0.02, 1.02)

@@ -41,11 +41,11 @@ def evaluate(trainer: Trainer, agents: Any, key: jax.Array, episodes: int, recor
              cfg: TrainConfig | None = None):
     """Per run, the means over exactly `episodes` deterministic episodes of `eval_round`'s stats
     ({name: (S,)}: success rate, episode length, final goal distance (m) and angle (rad), the share of episodes
-    that reached each of the task's `PEAK_METRICS`), and the
-    frames of run 0, world 0 when `record`. The episodes' starts depend on the run's seed alone, so runs
-    that share a seed are evaluated on the same starts. With P > 1 policies (a reset-free task's
-    directions) each policy is evaluated on `episodes` episodes from its own tray: `{name}_{direction}`
-    per policy (`serl.DIRECTIONS`), and `{name}` their mean; the frames are policy 0's."""
+    that reached each of the task's `PEAK_METRICS`), and the frames of run 0, world 0 when `record`. The
+    episodes' starts depend on the run's seed alone, so runs that share a seed are evaluated on the same
+    starts. With P > 1 policies (a reset-free task's directions) each policy is evaluated on `episodes`
+    episodes from its own tray: `{name}_{direction}` per policy (`serl.DIRECTIONS`), and `{name}` their mean;
+    the frames are policy 0's."""
     seeds = jnp.asarray([sd for _, _, sd in (cfg or trainer.setup.cfg).rows()], jnp.uint32)
     frames, per_policy = None, []
     for p in range(trainer.setup.policies):
