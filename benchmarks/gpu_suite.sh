@@ -36,7 +36,7 @@ for mode in "$@"; do
         --image-size 64 --env-steps 16384 --eval-every 2048 --device-tag "$TAG" ;;
     prestudy)  # the K x W pre-study in the robot's regime: 4 K x 3 W x 5 seeds (K = 1 once per seed: 50 runs) to
                # 10,000 env steps, in 5 programs of 10 runs (one agent already fills an H100: 10 vmapped runs give
-               # 605 critic updates/s summed, 50 give 630); about 37 min on an H100 (docs/PRESTUDY.md, Cost);
+               # 605 critic updates/s summed, 50 give 630); about 38 min on an H100 (docs/PRESTUDY.md, Cost);
                # resumable: rerun the same line, finished programs are kept
       if [ -f runs/prestudy_peg/study.json ]; then
         python benchmarks/prestudy.py --study-dir runs/prestudy_peg --resume --device-tag "$TAG"

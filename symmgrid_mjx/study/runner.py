@@ -3,15 +3,17 @@
 A study directory holds `study.json` (the `StudyConfig`, the training config every program shares and the
 accumulated wall-clock), `demos.npz` (collected once, shared by every program), `programs/pNNN/` (one
 ordinary run directory per program: config.json, metrics.jsonl, the final checkpoint) and, once a program
-has finished, its `done.json`. A killed study resumes with `--resume DIR`: finished programs are kept, an
-unfinished one restarts from scratch (each run is seeded, so it comes out as it would have). Every program
-reuses the first one's compiled `Trainer` (K, W and seed are data). When all are done, `results.json`,
-`results.csv`, `table.md`, `heatmap.png` and `curves.png` are written from the programs' metrics.
+has finished, its `done.json` (wall-clock, runs, device, finish time). A killed study resumes with
+`--resume DIR`: finished programs are kept, an unfinished one restarts from scratch (each run is seeded, so
+it comes out as it would have). Every program reuses the first one's compiled `Trainer` (K, W and seed are
+data). When all are done, `results.json`, `results.csv`, `table.md`, `heatmap.png` and `curves.png` are
+written from the programs' metrics.
 Host-side; the jitted programs are `training.programs`'.
 """
 
 from __future__ import annotations
 
+import datetime
 import json
 import shutil
 import time
@@ -158,6 +160,7 @@ def run_study(study: StudyConfig, base: TrainConfig, study_dir: str | Path, *, r
                 atomic_write(study_dir / "demos.npz", lambda tmp, src=pdir / "demos.npz": shutil.copyfile(src, tmp))
             _write_json(pdir / "done.json", {"wall_s": time.perf_counter() - tp, "runs": programs[i],
                                              "real_runs": study.real_runs(i), "process": pid,
+                                             "device": _device_name(), "finished": _utc_now(),
                                              "trace_counts": dict(trainer.trace_counts),
                                              "startup": summary.get("startup", {})})
             if pid == 0:
@@ -181,6 +184,20 @@ def run_study(study: StudyConfig, base: TrainConfig, study_dir: str | Path, *, r
     if nproc > 1:
         _barrier("symmgrid_mjx_study_results", 3600)  # every process leaves together
     return result
+
+
+def _device_name() -> str:
+    """The device the program trained on, as the results record it ("NVIDIA H100 80GB HBM3", "cpu (2 cores)")."""
+    import os
+
+    import jax
+
+    d = jax.local_devices()[0]
+    return d.device_kind if d.platform != "cpu" else f"cpu ({os.cpu_count()} cores)"
+
+
+def _utc_now() -> str:
+    return datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
 
 
 def _program_dir(study_dir: Path, i: int) -> Path:

@@ -155,10 +155,19 @@ def test_the_benchmark_record_renders_in_results_md(tiny_study, tmp_path):
     sys.path.insert(0, str(root / "benchmarks"))
     import prestudy
 
-    d, _, _, _ = tiny_study
+    src, _, _, _ = tiny_study
+    d = tmp_path / "study"
+    shutil.copytree(src, d)
+    for i, day in enumerate(("2026-01-02T03:04:05+00:00", "2026-01-03T03:04:05+00:00")):
+        p = d / "programs" / f"p{i:03d}" / "done.json"
+        done = json.loads(p.read_text())
+        assert done["device"].startswith("cpu (") and done["finished"][:2] == "20"  # what the runner recorded
+        p.write_text(json.dumps({**done, "device": "NVIDIA H100 80GB HBM3", "finished": day}))  # trained elsewhere
     out = prestudy.record(d, "cpu", ["--K", "1,3"], out=tmp_path / "results" / "prestudy_peg_reach_cpu.json")
     doc = json.loads(out.read_text())
     assert {"device", "regime", "runs", "env_steps", "wallclock_s"} <= set(doc) and doc["runs"] == 6
+    assert doc["device"] == "NVIDIA H100 80GB HBM3" and doc["date"] == "2026-01-03"  # not this machine's
+    assert doc["command"] == f"python benchmarks/prestudy.py --study-dir {d} --device-tag cpu -- --K 1,3"
     assert all(len(g["nauc"]) == 2 for g in doc["grid"])  # per (K, W): the per-seed nAUC
     md = tmp_path / "RESULTS.md"
     r = subprocess.run([sys.executable, str(root / "benchmarks" / "report.py"), "--results", str(out.parent),
