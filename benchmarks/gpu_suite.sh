@@ -31,9 +31,15 @@ for mode in "$@"; do
         --grid-runs 10,50 --device-tag "$TAG" ;;
     buffer)  # K = 27 symmetric sampling on the device against host NumPy + cv2.remap
       python benchmarks/buffer_throughput.py --iters 50 --capacity 20000 --device-tag "$TAG" ;;
-    study)  # peg insertion from pixels, K = 1 (SERL) against K = 27, 3 seeds each, to 16,384 env steps
-      python benchmarks/peg_insert_study.py --K-values 1,27 --seeds 3 --num-worlds 32 --updates-per-iter 16 \
-        --image-size 64 --env-steps 16384 --eval-every 2048 --device-tag "$TAG" ;;
+    study)  # peg insertion in the throughput regime (32 worlds, 64^2, 16 critic updates per step of all worlds):
+            # K = 1 (SERL) against K = 27, 3 seeds, one program to 16,384 env steps (resumable)
+      if [ -f runs/peg_study/study.json ]; then
+        python benchmarks/prestudy.py --study-dir runs/peg_study --resume --name peg_insert_study --device-tag "$TAG"
+      else
+        python benchmarks/prestudy.py --study-dir runs/peg_study --name peg_insert_study --device-tag "$TAG" -- \
+          --K 1,27 --width 0.3 --seeds 3 --regime throughput --num-worlds 32 --updates-per-iter 16 --image-size 64 \
+          --env-steps 16384 --eval-every 2048
+      fi ;;
     prestudy)  # the K x W pre-study in the robot's regime: 4 K x 3 W x 5 seeds (K = 1 once per seed: 50 runs) to
                # 10,000 env steps, in 5 programs of 10 runs (one agent already fills an H100: 10 vmapped runs give
                # 605 critic updates/s summed, 50 give 630); about 38 min on an H100 (docs/PRESTUDY.md, Cost);

@@ -197,22 +197,6 @@ def train_breakdown(d: Doc) -> Rows:
             for r in rows]
 
 
-def peg_insert_study(d: Doc) -> Rows:
-    rows, ks = [], d.get("K", {})
-    for k in sorted(ks, key=int):
-        e = ks[k]
-        for s in e.get("seeds", []):
-            steps = s.get("steps_to_90")
-            rows.append([k, s.get("seed"), s.get("device", d.get("device")),
-                         "not reached" if steps is None else num(steps),
-                         num(s.get("wallclock_to_90_s")), num(s.get("nauc")), num(s.get("final_eval_success")), "-"])
-        b = ks.get("1")
-        base = "baseline" if k == "1" or b is None else (
-            f"K=1: {b['nauc_mean']:.3f} +- {b['nauc_sem']:.3f}; ratio {e['nauc_mean'] / b['nauc_mean']:.2f}")
-        rows.append([k, "mean +- SEM", "-", "-", "-", f"{e['nauc_mean']:.3f} +- {e['nauc_sem']:.3f}", "-", base])
-    return rows
-
-
 def _pm(r: Doc, key: str) -> str:
     m, e = r.get(f"{key}_mean"), r.get(f"{key}_sem")
     return "-" if m is None else f"{num(float(m))} +- {num(float(e or 0.0))}"
@@ -245,6 +229,26 @@ def prestudy(d: Doc) -> Rows:
     runs = f"{d.get('runs')} runs" + ("" if planned == d.get("runs") else f" of {planned} planned (cut short)")
     rows.append(["wall-clock", "-", "-", runs, f"{num(d.get('wallclock_s'))} s (compile included)",
                  "-", "-", "-", "-", "-", "-"])
+    return rows
+
+
+def train_run(d: Doc) -> Rows:
+    """One row per (K, W) of `train` runs; the baseline is K = 1's nAUC where a K = 1 run is given, else the
+    untrained policy (each run's first eval, at 0 env steps)."""
+    rows = []
+    first = [c["success"][0] for c in d.get("curves", []) if c.get("success")]
+    profile = sorted({(c.get("run") or {}).get("profile") for c in d.get("run_configs", {}).values()} - {None})
+    for r in d.get("grid", []):
+        pm = (lambda key, r=r: num(r.get(f"{key}_mean"))) if r.get("n_seeds") == 1 else (lambda key, r=r: _pm(r, key))
+        base = ("baseline" if r["K"] == 1 else
+                f"nAUC ratio vs K=1 {num(r.get('nauc_ratio'))} [{num(r.get('nauc_ratio_lo'))}, "
+                f"{num(r.get('nauc_ratio_hi'))}]" if r.get("nauc_ratio") is not None else
+                f"untrained policy (eval at 0 env steps): {num(max(first)) if first else '-'}")
+        rows.append([f"{d.get('task')}, {'/'.join(profile) or '-'} profile", r["K"], r["width"], r.get("n_seeds"),
+                     f"{pm('steps_to_threshold')} ({r.get('n_reached', 0)}/{r.get('n_seeds')})",
+                     pm("wallclock_to_threshold_s"), pm("robot_minutes_to_threshold"), pm("nauc_standard"),
+                     pm("final_success"),
+                     num(max(d.get("run_wall_s", {}).values(), default=None)), base])
     return rows
 
 
@@ -351,11 +355,11 @@ KINDS: dict[str, tuple[str, str, str, Callable[[Doc], Rows]]] = {
     "train_breakdown": ("Where a training call's time goes", "The real Trainer call: whole (train), without updates "
                         "(collect), updates alone, one eval round.", "seeds;worlds x image;train ms/call;"
                         "collect ms/call;updates ms/call;ms per seed-update;eval round s", train_breakdown),
-    "peg_insert_study": ("Peg insertion from pixels: K = 1 against K = 27", "Eval success of the deterministic "
-                         "policy (50 episodes per eval on GPUs, 8 in the CPU profile); wall-clock includes "
-                         "compile; nAUC over the span the JSON records.",
-                         "K;seed;seed's device;env steps to 90%;wall-clock to 90% s;nAUC;final eval success",
-                         peg_insert_study),
+    "train_run": ("`train` runs (the README's main command)", "Eval success of the deterministic policy (8 "
+                  "episodes per eval in the CPU profile); wall-clock from the run's start, compile included; robot "
+                  "minutes = env steps / 10 Hz + 3.5 s per reset; nAUC standard form over the run's span.",
+                  "task, profile;K;W m;seeds;env steps to 90% (reached);wall-clock s to 90%;robot min to 90%;"
+                  "nAUC;final eval success;run wall-clock s", train_run),
     "prestudy": ("K x width pre-study (`python -m symmgrid_mjx study`)", "Eval success of the deterministic policy, "
                  "50 episodes per eval (robot regime: every 500 learner steps; throughput: every 1,024 env steps); "
                  "mean +- SEM over seeds; robot minutes = env steps / 10 Hz + "

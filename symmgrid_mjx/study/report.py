@@ -35,27 +35,49 @@ def load_curves(study_dir: str | Path, train_curves: bool = False) -> list[analy
         if not done.is_file():
             continue
         meta = json.loads(done.read_text())
-        rows = [json.loads(x) for x in (pdir / "metrics.jsonl").read_text().splitlines() if x.strip()]
-        ev = [r for r in rows if "eval_success" in r]
-        tr = [r for r in rows if "train_success" in r and "eval_success" not in r] if train_curves else []
+        rows = _metrics_rows(pdir)
         for i, (k, w, sd) in enumerate(meta["runs"][: meta["real_runs"]]):
-            mine = sorted((r for r in ev if r.get("run") == i), key=lambda r: r["env_steps"])
-            train = sorted((r for r in tr if r.get("run") == i), key=lambda r: r["env_steps"])
-            dirs = [x for x in serl.DIRECTIONS if mine and all(f"eval_success_{x}" in r for r in mine)]
-            out.append(analysis.RunCurve(
-                K=int(k), width=float(w), seed=int(sd),
-                env_steps=np.array([r["env_steps"] for r in mine], np.float64),
-                learner_steps=np.array([r["updates"] / ratio for r in mine], np.float64),
-                success=np.array([r["eval_success"] for r in mine], np.float64),
-                episodes=np.array([r["episodes"] for r in mine], np.float64),
-                wall_s=np.array([r["wall_s"] for r in mine], np.float64),
-                direction_success={x: np.array([r[f"eval_success_{x}"] for r in mine], np.float64)
-                                   for x in dirs} or None,
-                **({} if not train else {
-                    "train_env_steps": np.array([r["env_steps"] for r in train], np.float64),
-                    "train_success": np.array([r["train_success"] for r in train], np.float64),
-                    "train_episodes": np.array([r["episodes"] for r in train], np.float64)})))
+            out.append(_curve([r for r in rows if r.get("run") == i], int(k), float(w), int(sd), ratio, train_curves))
     return out
+
+
+def train_run_curves(run_dir: str | Path, train_curves: bool = False) -> list[analysis.RunCurve]:
+    """A `train` run's evaluation curve per seed (its config's K and W), as `load_curves` gives a study's:
+    the README's CPU figure is one."""
+    run_dir = Path(run_dir)
+    if not (run_dir / "config.json").is_file() or not (run_dir / "metrics.jsonl").is_file():
+        raise ValueError(f"run directory {str(run_dir)!r} is invalid; allowed: a train run's directory (one with "
+                         "config.json and metrics.jsonl)")
+    cfg = TrainConfig.from_dict(json.loads((run_dir / "config.json").read_text()))
+    rows = _metrics_rows(run_dir)
+    seeds = sorted({int(r.get("seed", 0)) for r in rows if "eval_success" in r})
+    return [_curve([r for r in rows if int(r.get("seed", 0)) == s], cfg.symmetry.K, cfg.symmetry.width, s,
+                   cfg.agent.critic_actor_ratio, train_curves) for s in seeds]
+
+
+def _metrics_rows(run_dir: Path) -> list[dict[str, Any]]:
+    return [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines() if x.strip()]
+
+
+def _curve(rows: list[dict[str, Any]], K: int, width: float, seed: int, ratio: int,
+           train_curves: bool) -> analysis.RunCurve:
+    """One run's curve from its metrics rows (eval rows; train rows where `train_curves`)."""
+    mine = sorted((r for r in rows if "eval_success" in r), key=lambda r: r["env_steps"])
+    train = sorted((r for r in rows if "train_success" in r and "eval_success" not in r),
+                   key=lambda r: r["env_steps"]) if train_curves else []
+    dirs = [x for x in serl.DIRECTIONS if mine and all(f"eval_success_{x}" in r for r in mine)]
+    return analysis.RunCurve(
+        K=K, width=width, seed=seed,
+        env_steps=np.array([r["env_steps"] for r in mine], np.float64),
+        learner_steps=np.array([r["updates"] / ratio for r in mine], np.float64),
+        success=np.array([r["eval_success"] for r in mine], np.float64),
+        episodes=np.array([r["episodes"] for r in mine], np.float64),
+        wall_s=np.array([r["wall_s"] for r in mine], np.float64),
+        direction_success={x: np.array([r[f"eval_success_{x}"] for r in mine], np.float64) for x in dirs} or None,
+        **({} if not train else {
+            "train_env_steps": np.array([r["env_steps"] for r in train], np.float64),
+            "train_success": np.array([r["train_success"] for r in train], np.float64),
+            "train_episodes": np.array([r["episodes"] for r in train], np.float64)}))
 
 
 def with_baselines(curves: list[analysis.RunCurve], widths: tuple[float, ...]) -> list[analysis.RunCurve]:

@@ -186,3 +186,46 @@ def test_relocation_without_the_paper_grid_is_unavailable_not_an_error(tmp_path)
     res = report.write_results(d)
     assert "needs rows K=1 and K=3 at W=0.175" in res["paper"]["unavailable"]
     assert all("train_steps_to_threshold_mean" in r and "final_success_forward_mean" in r for r in res["grid"])
+
+
+def _write_train_run(d: Path, K: int, seeds: tuple[int, ...]) -> Path:
+    """A `train` run's directory as training/runner.py writes it: config.json, and rows keyed by seed (no run)."""
+    d.mkdir(parents=True)
+    (d / "config.json").write_text(json.dumps(TrainConfig().with_overrides(
+        {"symmetry.K": K, "symmetry.width": 0.3}).to_dict()))
+    rows = []
+    for seed in seeds:
+        for s, y in zip(EVAL_STEPS, _forward(K, seed), strict=True):
+            rows.append({"seed": seed, "env_steps": int(s), "updates": int(2 * s), "episodes": int(s // 100),
+                         "wall_s": float(s / 10 + 1), "eval_success": float(y)})
+            rows.append({"seed": seed, "env_steps": int(s) + 1, "updates": int(2 * s), "episodes": int(s // 100),
+                         "wall_s": float(s / 10 + 2), "train_success": 0.0})
+    (d / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    return d
+
+
+def test_a_train_runs_curves_and_its_benchmark_record(tmp_path) -> None:
+    import sys
+
+    k27 = _write_train_run(tmp_path / "k27", 27, (0, 1))
+    curves = report.train_run_curves(k27)
+    assert [(c.K, c.width, c.seed) for c in curves] == [(27, 0.3, 0), (27, 0.3, 1)]
+    np.testing.assert_allclose(curves[1].success, _forward(27, 1))
+    np.testing.assert_allclose(curves[0].learner_steps, 2 * EVAL_STEPS / RATIO)
+    with pytest.raises(ValueError, match=r"^run directory .* is invalid; allowed: a train run's directory"):
+        report.train_run_curves(tmp_path)
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
+    import train_run
+
+    k1 = _write_train_run(tmp_path / "k1", 1, (0, 1))
+    out = tmp_path / "res" / "train_run_peg_insert_cpu.json"
+    assert train_run.main(["--run-dir", str(k1), "--run-dir", str(k27), "--out", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    rows = {r["K"]: r for r in doc["grid"]}
+    want = [an.steps_to_threshold(EVAL_STEPS, _forward(27, s)) for s in (0, 1)]
+    assert rows[27]["steps_to_threshold_mean"] == pytest.approx(np.mean(want))
+    naucs = {K: np.mean([an.nauc_standard(EVAL_STEPS, _forward(K, s)) for s in (0, 1)]) for K in (1, 27)}
+    assert rows[27]["nauc_ratio"] == pytest.approx(naucs[27] / naucs[1])
+    assert doc["run_wall_s"][str(k27)] == pytest.approx(EVAL_STEPS[-1] / 10 + 1)
+    assert (out.parent / doc["figures"][0]).is_file()
