@@ -1,15 +1,15 @@
 #!/usr/bin/env bash
 # The GPU benchmarks, from any directory on a machine with one NVIDIA GPU:
-#   bash benchmarks/gpu_suite.sh [env|learner|buffer|study|prestudy|classifier|cable|relocation ...] (default: all)
+#   bash benchmarks/gpu_suite.sh [env|learner|buffer|study|prestudy|ablations|classifier|cable|relocation ...] (default: all)
 # Each mode writes benchmarks/results/<benchmark>_<gpu>.json (e.g. env_throughput_h100.json; the study also
 # its _curves.png, and its run dirs under runs/); then RESULTS.md is regenerated from every JSON there.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-[ $# -gt 0 ] || set -- env learner buffer study prestudy classifier cable relocation
+[ $# -gt 0 ] || set -- env learner buffer study prestudy ablations classifier cable relocation
 for mode in "$@"; do
   case $mode in
-    env|learner|buffer|study|prestudy|classifier|cable|relocation) ;;
-    *) echo "unknown mode $mode; allowed: env, learner, buffer, study, prestudy, classifier, cable, relocation" >&2
+    env|learner|buffer|study|prestudy|ablations|classifier|cable|relocation) ;;
+    *) echo "unknown mode $mode; allowed: env, learner, buffer, study, prestudy, ablations, classifier, cable, relocation" >&2
        exit 2 ;;
   esac
 done
@@ -50,6 +50,20 @@ for mode in "$@"; do
         python benchmarks/prestudy.py --study-dir runs/prestudy_peg --device-tag "$TAG" -- \
           --K 1,3,9,27 --width 0.1,0.175,0.3 --seeds 5 --parallel-runs 10
       fi ;;
+    ablations)  # what could move the pre-study's answer: K = 1 against K = 27 (W = 0.3), 3 seeds, robot regime, one
+                # setting changed each: the buffer's capacity in real transitions (the regime's 3.6M virtual entries
+                # hold 4,938 real at K = 27), and 8 critic updates per 30 env steps (0.27 per transition, not 1.87);
+                # one program of 6 runs each (resumable)
+      for ab in "capacity_real --capacity-unit real" "utd_low --updates-per-iter 8"; do
+        read -r name flags <<< "$ab"
+        if [ -f runs/prestudy_peg_$name/study.json ]; then
+          python benchmarks/prestudy.py --study-dir runs/prestudy_peg_$name --resume --name prestudy_peg_$name \
+            --device-tag "$TAG"
+        else
+          python benchmarks/prestudy.py --study-dir runs/prestudy_peg_$name --name prestudy_peg_$name \
+            --device-tag "$TAG" -- --K 1,27 --width 0.3 --seeds 3 $flags
+        fi
+      done ;;
     classifier)  # the peg reward classifier (collect, train, precision/recall on 1,000 fresh episodes), then K = 27
                  # trained with it against the privileged reward, 2 seeds each, 0.5 critic updates per env step
                  # (the GPU profile's 0.25 left both short of 90% at 20k env steps)
