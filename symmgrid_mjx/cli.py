@@ -194,8 +194,9 @@ def cmd_train(args: argparse.Namespace) -> None:
               f"images, batch {r.batch_size}, {r.updates_per_iter} critic updates per step of all worlds, "
               f"{r.env_steps} env steps, eval {r.eval_episodes} episodes every {r.eval_every}; run dir {r.run_dir}",
               flush=True)
-    logger = logs.RunLogger(r.run_dir, r.env_steps, e.camera_names,
-                            peaks=get_task(e.task).task_cls.PEAK_METRICS)
+    task_cls = get_task(e.task).task_cls
+    logger = logs.RunLogger(r.run_dir, r.env_steps, e.camera_names, peaks=task_cls.PEAK_METRICS,
+                            goal_angle=task_cls.GOAL_ANGLE)
     try:
         summary = runner.run(cfg, resume=bool(args.resume), progress_fn=logger)
     finally:

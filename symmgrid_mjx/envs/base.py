@@ -177,6 +177,9 @@ class Task:
     # Per-step indicators in {0, 1} (`peaks`) that move before the sparse success does; evaluation records each
     # one's maximum over the episode (`eval_<name>`: the share of episodes that reached it).
     PEAK_METRICS: tuple[str, ...] = ()
+    # Whether the success has an orientation condition (`goal_angle` says how far off it ended); without one the
+    # angle metric is still recorded (0) but eval's log line and learning_curve.png leave it out.
+    GOAL_ANGLE: bool = True
 
     def __init__(self, m: mujoco.MjModel, params: serl.TaskParams) -> None:
         self.params = params

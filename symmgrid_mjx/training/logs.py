@@ -97,19 +97,22 @@ class TensorBoardLog:
             w.close()
 
 
-def plot_curves(run_dir: Path, rows: Sequence[dict[str, Any]], peaks: Sequence[str] = ()) -> None:
+def plot_curves(run_dir: Path, rows: Sequence[dict[str, Any]], peaks: Sequence[str] = (),
+                goal_angle: bool = True) -> None:
     """`learning_curve.png`: success against env steps and wall-clock (each direction too, where the run has
     two policies, and the share of eval episodes that reached each of the task's `peaks`), final goal distance
-    and angle."""
+    and, where the task's success has an orientation condition (`goal_angle`), angle."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 4, figsize=(18, 3.6))
+    fig, axes = plt.subplots(1, 4 if goal_angle else 3, figsize=(18 if goal_angle else 13.5, 3.6))
     seeds = sorted({r.get("seed", 0) for r in rows})
-    for ax, key, scale, ylabel in ((axes[2], "eval_goal_distance", 100.0, "final goal distance (cm)"),
-                                   (axes[3], "eval_goal_angle", 180.0 / np.pi, "final goal angle (deg)")):
+    panels = [(axes[2], "eval_goal_distance", 100.0, "final goal distance (cm)")]
+    if goal_angle:
+        panels.append((axes[3], "eval_goal_angle", 180.0 / np.pi, "final goal angle (deg)"))
+    for ax, key, scale, ylabel in panels:
         for i, sd in enumerate(seeds):
             ev = [r for r in rows if key in r and r.get("seed", 0) == sd]
             ax.plot([r["env_steps"] for r in ev], [scale * r[key] for r in ev], "o-", color=f"C{i % 10}",
@@ -166,9 +169,11 @@ class RunLogger:
     line per evaluation. `close()` flushes everything (call it in a `finally`)."""
 
     def __init__(self, run_dir: str | Path, total_steps: int, cameras: Sequence[str] = (), progress: bool = True,
-                 log: Callable[[str], None] = print, tensorboard: bool = True, peaks: Sequence[str] = ()) -> None:
+                 log: Callable[[str], None] = print, tensorboard: bool = True, peaks: Sequence[str] = (),
+                 goal_angle: bool = True) -> None:
         self.run_dir = Path(run_dir)
         self.peaks = tuple(peaks)  # the task's `PEAK_METRICS`
+        self.goal_angle = goal_angle  # the task's `GOAL_ANGLE`
         self.total_steps, self.cameras, self.progress, self.log = total_steps, tuple(cameras), progress, log
         self.tensorboard = tensorboard
         self.metrics: MetricsLog | None = None  # opened at the first event: a run whose setup fails writes nothing
@@ -202,19 +207,20 @@ class RunLogger:
         self.metrics.flush()
         if self.tb is not None:
             self.tb.flush()
-        plot_curves(self.run_dir, self.metrics.rows, self.peaks)
+        plot_curves(self.run_dir, self.metrics.rows, self.peaks, self.goal_angle)
         if p.frames is not None:
             write_eval_gif(self.run_dir, p.frames, self.cameras)
         sr = np.array([r["eval_success"] for r in p.rows], np.float64)
         cm = [round(100 * r["eval_goal_distance"], 1) for r in p.rows]
-        deg = [round(float(np.degrees(r["eval_goal_angle"])), 1) for r in p.rows]
+        deg = [round(float(np.degrees(r["eval_goal_angle"])), 1) for r in p.rows] if self.goal_angle else None
         self.bar.set_postfix(eval=f"{sr.mean():.2f}")
         ways = [k.removeprefix("eval_success_") for k in p.rows[0] if k.startswith("eval_success_")]
         by_way = "".join(f", {w} {[round(r[f'eval_success_{w}'], 2) for r in p.rows]}" for w in ways)
         by_way += "".join(f", {k} {[round(r[f'eval_{k}'], 2) for r in p.rows]}" for k in self.peaks
                           if f"eval_{k}" in p.rows[0])
         self.log(f"eval @ {p.env_steps} env steps, {p.rows[0]['wall_s']:.0f} s: success {np.round(sr, 2).tolist()}"
-                 f"{by_way}, final goal distance {cm} cm, angle {deg} deg ({p.rows[0]['eval_episodes']} episodes "
+                 f"{by_way}, final goal distance {cm} cm{'' if deg is None else f', angle {deg} deg'} "
+                 f"({p.rows[0]['eval_episodes']} episodes "
                  "per seed" + (" and direction)" if ways else ")"))
 
     def close(self) -> None:

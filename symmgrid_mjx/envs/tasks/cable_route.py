@@ -52,6 +52,7 @@ _TARGET_TOL = (0.001, 0.01)  # m, rad: how well params.target_pose must put the 
 class CableRouteTask(Task):
     scene = "cable_route"
     tool = "cable_route_tool"
+    GOAL_ANGLE = False  # the success is the rope seated, whatever the TCP's orientation
 
     def __init__(self, m: mujoco.MjModel, params: serl.TaskParams) -> None:
         super().__init__(m, params)
