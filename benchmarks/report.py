@@ -197,9 +197,10 @@ def train_breakdown(d: Doc) -> Rows:
             for r in rows]
 
 
-def _pm(r: Doc, key: str) -> str:
+def _pm(r: Doc, key: str, sem: bool = True) -> str:
+    """The row's mean of `key`, with its SEM unless `sem` is False (one seed)."""
     m, e = r.get(f"{key}_mean"), r.get(f"{key}_sem")
-    return "-" if m is None else f"{num(float(m))} +- {num(float(e or 0.0))}"
+    return "-" if m is None else f"{num(float(m))} +- {num(float(e or 0.0))}" if sem else num(float(m))
 
 
 def prestudy(d: Doc) -> Rows:
@@ -239,15 +240,15 @@ def train_run(d: Doc) -> Rows:
     first = [c["success"][0] for c in d.get("curves", []) if c.get("success")]
     profile = sorted({(c.get("run") or {}).get("profile") for c in d.get("run_configs", {}).values()} - {None})
     for r in d.get("grid", []):
-        pm = (lambda key, r=r: num(r.get(f"{key}_mean"))) if r.get("n_seeds") == 1 else (lambda key, r=r: _pm(r, key))
+        sem = r.get("n_seeds") != 1
         base = ("baseline" if r["K"] == 1 else
                 f"nAUC ratio vs K=1 {num(r.get('nauc_ratio'))} [{num(r.get('nauc_ratio_lo'))}, "
                 f"{num(r.get('nauc_ratio_hi'))}]" if r.get("nauc_ratio") is not None else
                 f"untrained policy (eval at 0 env steps): {num(max(first)) if first else '-'}")
         rows.append([f"{d.get('task')}, {'/'.join(profile) or '-'} profile", r["K"], r["width"], r.get("n_seeds"),
-                     f"{pm('steps_to_threshold')} ({r.get('n_reached', 0)}/{r.get('n_seeds')})",
-                     pm("wallclock_to_threshold_s"), pm("robot_minutes_to_threshold"), pm("nauc_standard"),
-                     pm("final_success"),
+                     f"{_pm(r, 'steps_to_threshold', sem)} ({r.get('n_reached', 0)}/{r.get('n_seeds')})",
+                     *(_pm(r, k, sem) for k in ("wallclock_to_threshold_s", "robot_minutes_to_threshold",
+                                                "nauc_standard", "final_success")),
                      num(max(d.get("run_wall_s", {}).values(), default=None)), base])
     return rows
 
