@@ -89,10 +89,12 @@ class ReplaySpec:
         3.6M with K = 27 -> 4938; see `real_capacity`). Real capacity is rounded up to a multiple of
         num_worlds. episode_length_hint: the shortest mean episode length for which every lane holds
         its full L transitions (frame slots F = L + ceil(L / hint) + 1; shorter episodes stay correct).
-        max_transitions: the most transitions (all worlds) the run will ever insert; caps the
-        allocation at L <= ceil(max_transitions / N) and F <= 2 ceil(max_transitions / N), which
-        changes no stored or sampled value. For runs of different capacities in one allocation,
-        create with the largest and pass each run's to `init`."""
+        max_transitions: the most transitions (all worlds) the run will ever insert, T per world; caps
+        the allocation at L <= T and F at what those L need by the same rule (and never above the 2T
+        frames T inserts can write): for episodes of >= hint steps on average, the condition the full
+        buffer's F assumes, no stored or sampled value changes; shorter ones only evict the run's oldest
+        transitions sooner. For runs of different capacities in one allocation, create with the largest
+        and pass each run's to `init`."""
         for name, v in (("num_worlds", num_worlds), ("capacity", capacity), ("action_dim", action_dim),
                         ("episode_length_hint", episode_length_hint)):
             _check_positive(name, v)
@@ -101,10 +103,10 @@ class ReplaySpec:
         lane = math.ceil(real_capacity(capacity, capacity_unit, symmetry.K) / num_worlds)
         frames = lane + math.ceil(lane / episode_length_hint) + 1
         if max_transitions is not None:
-            # T inserts write at most 2T frames (the cursor moves <= 2 per insert): with lane <= T and
-            # F <= 2T no transition or frame the run writes is ever evicted that the full buffer keeps.
+            # T inserts write at most 2T frames (the cursor moves <= 2 per insert, once more per episode end)
             steps = math.ceil(max_transitions / num_worlds)
-            lane, frames = min(lane, steps), min(frames, 2 * steps)
+            lane = min(lane, steps)
+            frames = min(frames, lane + math.ceil(lane / episode_length_hint) + 1, 2 * steps)
         keys = set(image_shapes)
         if keys != set(layout.image_keys):
             raise ValueError(f"image keys {sorted(keys)} are invalid; allowed: {sorted(layout.image_keys)}")

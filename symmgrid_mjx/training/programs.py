@@ -387,6 +387,27 @@ def eval_round(setup: Setup, agents: rlpd.RLPDAgent, keys: jax.Array, policy: ja
     return ({k: v.reshape(s, n) for k, v in stats.items()}, jax.tree.map(lambda x: x[None], frames))
 
 
+def check_memory(compiled: Any, what: str, device: Any) -> None:
+    """A one-line ValueError where the compiled program needs more of `device`'s memory than JAX may use
+    (`memory_stats()["bytes_limit"]`), before it runs into an out-of-memory error mid-run; a device that
+    reports no limit (the CPU) passes. Need: arguments + outputs not aliased to them (the donated state) +
+    temporaries, per device."""
+    limit = (device.memory_stats() or {}).get("bytes_limit")
+    mem = compiled.memory_analysis()
+    if not limit or mem is None:
+        return
+    args, temp = mem.argument_size_in_bytes, mem.temp_size_in_bytes
+    need = args + mem.output_size_in_bytes - mem.alias_size_in_bytes + temp
+    if need > limit:
+        def gib(b: int) -> str:
+            return f"{b / 2**30:.1f} GiB" if b >= 2**29 else f"{b / 2**20:.0f} MiB"
+
+        raise ValueError(f"the {what} program needs {gib(need)} on {device.device_kind} ({gib(args)} of state, "
+                         f"{gib(temp)} temporary), more than the {gib(limit)} JAX may use; allowed: fewer runs a "
+                         "program (study --parallel-runs), fewer worlds or env steps, smaller images, or a device "
+                         "with more memory")
+
+
 class Trainer:
     """Compiled functions for one Setup, each traced once; the run axis is sharded over local devices
     (shard_map) when `num_devices` > 1, so every device runs whole runs with their worlds (the shared demo
@@ -453,7 +474,7 @@ class Trainer:
             if len(self.devices) > 1:
                 raise ValueError("precompile() needs the real TrainState when the seed axis is sharded")
             lo = self.init.lower(self._rows())
-            self._compiled["init"] = pool.submit(lo.compile)
+            self._compiled["init"] = pool.submit(self._compile, lo, "init")
             ts = lo.out_info
         lowerers = {  # tracing stays on this thread
             "demos": (lambda: self.demo_rollout.lower(jax.random.PRNGKey(0))) if demos and self.demo_rollout else None,
@@ -462,10 +483,16 @@ class Trainer:
             True: lambda: self.train.lower(ts),
         }
         order = (True, False, "eval", "demos") if many else ("eval", "demos", False, True)
+        names = {"demos": "demo rollout", "eval": "eval", False: "collect", True: "train"}
         for k in order:
             if lowerers[k] is not None:
-                self._compiled[k] = pool.submit(lowerers[k]().compile)
+                self._compiled[k] = pool.submit(self._compile, lowerers[k](), names[k])
         pool.shutdown(wait=False)
+
+    def _compile(self, lowered: Any, what: str) -> Any:
+        compiled = lowered.compile()
+        check_memory(compiled, what, self.devices[0])
+        return compiled
 
     def insert_demos(self, demo: replay.ReplayState, episodes: list[dict[str, Any]],
                      task_ids: list[int] | None = None) -> replay.ReplayState:

@@ -31,11 +31,12 @@ class Stream:
     state[0] = obs id, state[1] = next-obs id (entries the symmetry leaves alone); images stamp the id
     (wrist_1: id, front: id + 1_000_000 so the cameras differ)."""
 
-    def __init__(self, n, seed=0, max_len=5, action_dim=6):
+    def __init__(self, n, seed=0, max_len=5, action_dim=6, min_len=1):
         self.n, self.rng, self.max_len, self.action_dim = n, np.random.default_rng(seed), max_len, action_dim
+        self.min_len = min_len
         self.next_id = 1
         self.cur = self._new(n)
-        self.left = self.rng.integers(1, max_len + 1, n)
+        self.left = self.rng.integers(min_len, max_len + 1, n)
 
     def _new(self, k):
         ids = np.arange(self.next_id, self.next_id + k)
@@ -66,7 +67,7 @@ class Stream:
         reset_ids = self._new(int(done.sum()))  # auto-reset: a fresh obs, never the final one
         self.cur = np.where(done, 0, nxt)
         self.cur[done] = reset_ids
-        self.left[done] = self.rng.integers(1, self.max_len + 1, int(done.sum()))
+        self.left[done] = self.rng.integers(self.min_len, self.max_len + 1, int(done.sum()))
         return tr
 
 

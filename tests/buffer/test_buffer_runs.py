@@ -68,20 +68,21 @@ def test_full_limit_run_equals_the_plain_buffer_and_init_clips():
             init(spec, bad)
 
 
-@pytest.mark.parametrize("max_len", [1, 3, 40])
-def test_max_transitions_shrinks_storage_and_changes_no_sample(max_len):
+@pytest.mark.parametrize(("min_len", "max_len", "hint", "frames"), [(1, 1, 1, 30), (1, 3, 1, 30), (5, 40, 5, 19)])
+def test_max_transitions_shrinks_storage_and_changes_no_sample(min_len, max_len, hint, frames):
     """A run of 15 inserts over 4 worlds stores the same transitions and frames, and samples the same
-    batches, in an allocation capped at 60 transitions as in one of 400; episodes of length 1 move the
-    frame cursor by 2 per insert, the worst case for the frame ring."""
-    kw = dict(episode_length_hint=5)
+    batches, in an allocation capped at 60 transitions as in one of 400, for episodes of >= hint steps
+    (hint 1: episodes of length 1 move the frame cursor by 2 per insert, the worst case for the frame
+    ring, and the cap is the 2T frames 15 inserts can write); with hint 5 the cap is 15 + 3 + 1 frames."""
+    kw = dict(episode_length_hint=hint)
     full = ReplaySpec.create(LAYOUT, cfg(27), 4, 400, SHAPES, 6, **kw)
     capped = ReplaySpec.create(LAYOUT, cfg(27), 4, 400, SHAPES, 6, max_transitions=60, **kw)
-    assert (full.lane_capacity, full.frame_capacity) == (100, 121)
-    assert (capped.lane_capacity, capped.frame_capacity) == (15, 30)
+    assert (full.lane_capacity, full.frame_capacity) == (100, 100 + -(-100 // hint) + 1)
+    assert (capped.lane_capacity, capped.frame_capacity) == (15, frames)
     assert ReplaySpec.create(LAYOUT, cfg(27), 4, 400, SHAPES, 6, max_transitions=10**6, **kw) == full
     fa, fb = make_buffer(full), make_buffer(capped)
     a, b = fa.init(), fb.init()
-    stream = Stream(4, seed=max_len, max_len=max_len)
+    stream = Stream(4, seed=max_len, max_len=max_len, min_len=min_len)
     for _ in range(15):
         tr = stream.step()
         a, b = fa.insert(a, tr), fb.insert(b, tr)
