@@ -101,12 +101,10 @@ class ReplaySpec:
         if max_transitions is not None:
             _check_positive("max_transitions", max_transitions)
         lane = math.ceil(real_capacity(capacity, capacity_unit, symmetry.K) / num_worlds)
-        frames = lane + math.ceil(lane / episode_length_hint) + 1
-        if max_transitions is not None:
-            # T inserts write at most 2T frames (the cursor moves <= 2 per insert, once more per episode end)
-            steps = math.ceil(max_transitions / num_worlds)
-            lane = min(lane, steps)
-            frames = min(frames, lane + math.ceil(lane / episode_length_hint) + 1, 2 * steps)
+        steps = math.inf if max_transitions is None else math.ceil(max_transitions / num_worlds)
+        lane = min(lane, steps)
+        # T inserts write at most 2T frames (the cursor moves <= 2 per insert, once more per episode end)
+        frames = min(lane + math.ceil(lane / episode_length_hint) + 1, 2 * steps)
         keys = set(image_shapes)
         if keys != set(layout.image_keys):
             raise ValueError(f"image keys {sorted(keys)} are invalid; allowed: {sorted(layout.image_keys)}")
