@@ -249,8 +249,8 @@ def seed_updates(setup: Setup, agents: rlpd.RLPDAgent, online: replay.ReplayStat
     sampled just before it, so the sampled images in memory are one round's, not the whole iteration's: 56
     updates of 20 runs at 128^2 would otherwise hold 65 GB). With P > 1, a policy whose online buffer holds
     fewer than `learning_starts` transitions is left as it is (its direction may not have come up yet).
-    Returns the agents, which rows updated (S * P,) bool and the update info averaged over rounds and
-    policies ({name: (S,)})."""
+    Returns the agents, which rows updated (S * P,) bool and the update info of the policies that updated
+    (`updated_mean`: a policy left as it is reports an update it discarded)."""
     p, ratio = setup.policies, setup.agent_cfg.critic_actor_ratio
     rounds = setup.cfg.run.updates_per_iter // ratio
     on = by_policy(online, p)
@@ -272,7 +272,14 @@ def seed_updates(setup: Setup, agents: rlpd.RLPDAgent, online: replay.ReplayStat
         return jax.tree.map(keep, new, ag), info
 
     agents, info = rlpd.scan_loop(one_round, by_policy(agents, p), round_keys, rounds, setup.agent_cfg)
-    return flat_policies(agents), ready.reshape(-1), jax.tree.map(lambda v: jnp.mean(v, axis=(0, 2)), info)
+    return flat_policies(agents), ready.reshape(-1), updated_mean(info, ready)
+
+
+def updated_mean(info: dict[str, jax.Array], ready: jax.Array) -> dict[str, jax.Array]:
+    """{name: (S,)}: each (rounds, S, P) update info averaged over rounds and the policies `ready` (S, P) marks as
+    updated, or over all P in a run where none is."""
+    w = jnp.where(jnp.any(ready, 1, keepdims=True), ready, True).astype(jnp.float32)
+    return jax.tree.map(lambda v: jnp.sum(jnp.mean(v, 0) * w, 1) / jnp.sum(w, 1), info)
 
 
 def collect_step(setup: Setup, ts: TrainState, learn: bool) -> tuple[TrainState, dict[str, Any]]:

@@ -80,6 +80,13 @@ def test_a_policy_learns_only_once_its_own_buffer_is_ready(trainer, collected):
     assert np.asarray(ts.updates).tolist() == [240, 240, 240, 0]
 
 
+def test_update_info_is_that_of_the_policies_that_updated():
+    info = {"q": jnp.asarray([[[1.0, 50.0], [2.0, 4.0], [7.0, 9.0]], [[3.0, 70.0], [4.0, 6.0], [7.0, 9.0]]])}
+    ready = jnp.asarray([[True, False], [True, True], [False, False]])  # (S=3, P=2); info (rounds=2, S, P)
+    # run 0: its forward policy only; run 1: both; run 2 (nothing updated): both
+    assert np.allclose(programs.updated_mean(info, ready)["q"], [2.0, 4.0, 8.0])
+
+
 def test_each_direction_is_evaluated_from_its_own_tray(trainer, collected):
     ts, _, _ = collected
     ev, _ = runner.evaluate(trainer, ts.agent, jax.random.PRNGKey(0), WORLDS)
