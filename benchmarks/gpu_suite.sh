@@ -72,10 +72,8 @@ for mode in "$@"; do
       python benchmarks/classifier_training.py --classifier runs/clf_peg128/classifier --K 27 --seeds 2 \
         --env-steps 40000 --out-dir runs/clf_training_peg --device-tag "$TAG" -- --updates-per-iter 32 ;;
     cable)  # cable routing from pixels: K = 1 against K = 27 (W = 0.3), 3 seeds each, 128^2, 0.5 critic updates per
-            # env step (at the profile's 0.25 neither K reached 90% in 30k env steps), in 2 programs of 3 runs (one
-            # program of 6 needed 112 GiB; 3 runs took 29 s a 6,144 env steps on an H100 once compiled); then its reward
-            # classifier on 1,000 fresh episodes, from 4,000 frames a class and 6,000 steps (1,000 and 2,000 gave
-            # precision 0.936, 4,000 and 6,000 0.971 on an H100: its false positives are near misses)
+            # env step, in 2 programs of 3 runs (6 in one need ~112 GiB); about 11 min on an H100 (resumable); then
+            # its reward classifier on 1,000 fresh episodes, from 4,000 frames a class and 6,000 steps
       if [ -f runs/cable_study/study.json ]; then
         python benchmarks/prestudy.py --study-dir runs/cable_study --resume --name cable_route_study --device-tag "$TAG"
       else
