@@ -393,14 +393,15 @@ def init_params(
 # Encoder weights on disk (for the ResNet-10 variant; any flax params tree works).
 
 
-def _flatten(tree: Mapping[str, Any], prefix: str = "") -> dict[str, np.ndarray]:
-    out: dict[str, np.ndarray] = {}
+def _flatten(tree: Mapping[str, Any], prefix: str = "", as_numpy: bool = True) -> dict[str, Any]:
+    """{"a/b/c": leaf}; leaves as NumPy arrays, or as they are (`as_numpy=False`: traced arrays under jit)."""
+    out: dict[str, Any] = {}
     for k, v in tree.items():
         key = f"{prefix}/{k}" if prefix else str(k)
         if isinstance(v, Mapping):
-            out.update(_flatten(v, key))
+            out.update(_flatten(v, key, as_numpy))
         else:
-            out[key] = np.asarray(v)
+            out[key] = np.asarray(v) if as_numpy else v
     return out
 
 
@@ -439,6 +440,26 @@ def load_params(path: str | os.PathLike) -> dict[str, Any]:
         with open(path, "rb") as f:
             return serialization.msgpack_restore(f.read())
     raise ValueError(f"weights file {path!r}: extension must be .npz or .msgpack")
+
+
+def replace_camera_encoders(encoder_params: Params, cameras: Mapping[str, Params]) -> Params:
+    """`encoder_params` (an `ObservationEncoder`'s) with each camera's subtree `image_<camera>` replaced by
+    `cameras`'s (pretrained weights, cast to the current dtypes); ValueError (one line) naming the first leaf
+    whose name or shape differs. Works under jit (shapes are static)."""
+    enc = {**encoder_params, "params": dict(encoder_params["params"])}
+    for name, new in cameras.items():
+        cur = enc["params"].get(name)
+        if cur is None:
+            raise ValueError(f"pretrained encoder {name!r} is invalid; allowed: the run's cameras "
+                             f"{sorted(k for k in enc['params'] if k.startswith('image_'))}")
+        cur_flat, new_flat = _flatten(cur, as_numpy=False), _flatten(new, as_numpy=False)
+        for leaf in sorted(set(cur_flat) | set(new_flat)):
+            a, b = cur_flat.get(leaf), new_flat.get(leaf)
+            if a is None or b is None or jnp.shape(a) != jnp.shape(b):
+                raise ValueError(f"pretrained encoder {name}/{leaf}: shape {None if b is None else jnp.shape(b)} "
+                                 f"is invalid; allowed: {None if a is None else jnp.shape(a)} (the run's network)")
+        enc["params"][name] = jax.tree.map(lambda a, b: jnp.asarray(b, a.dtype), cur, _unflatten(new_flat))
+    return enc
 
 
 def load_trunk_weights(

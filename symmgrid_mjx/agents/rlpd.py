@@ -161,16 +161,19 @@ def select_observations(observations: Mapping[str, Any], config: AgentConfig) ->
     return {k: jnp.asarray(observations[k]) for k in keys}
 
 
-def init_agent(config: AgentConfig, observations: Mapping[str, Any], rng: jax.Array) -> RLPDAgent:
+def init_agent(config: AgentConfig, observations: Mapping[str, Any], rng: jax.Array,
+               cameras: Mapping[str, nets.Params] | None = None) -> RLPDAgent:
     """A fresh agent from an example observation batch (leading batch axis; extra keys ignored). Pure and
-    jittable (config static); vmap it over keys for several seeds."""
+    jittable (config static); vmap it over keys for several seeds. `cameras`: pretrained camera encoders
+    ({"image_<camera>": params}, `networks.replace_camera_encoders`) in place of the random ones."""
     obs = select_observations(observations, config)
     for k in config.network.image_keys:
         if obs[k].ndim != 4:
             raise ValueError(f"observation {k!r} must be (B, H, W, C); got shape {tuple(obs[k].shape)}")
     rng, k_init = jax.random.split(rng)
     p = nets.init_params(config.network, k_init, obs, config.num_critics)
-    critic = {"encoder": p["encoder"], "heads": p["heads"]}
+    encoder = p["encoder"] if cameras is None else nets.replace_camera_encoders(p["encoder"], cameras)
+    critic = {"encoder": encoder, "heads": p["heads"]}
     temp = jnp.asarray(_inv_softplus(config.init_temperature), jnp.float32)
     return RLPDAgent(
         critic=critic,

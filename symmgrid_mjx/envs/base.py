@@ -180,6 +180,9 @@ class Task:
     # Whether the success has an orientation condition (`goal_angle` says how far off it ended); without one the
     # angle metric is still recorded (0) but eval's log line and learning_curve.png leave it out.
     GOAL_ANGLE: bool = True
+    # Privileged points (keys of `privileged`, base-frame xyz) a pretrained camera encoder learns to locate, in the
+    # base frame and relative to the TCP (`training.encoder`); with none it learns the TCP's position alone.
+    ENCODER_POINTS: tuple[str, ...] = ()
 
     def __init__(self, m: mujoco.MjModel, params: serl.TaskParams) -> None:
         self.params = params

@@ -80,6 +80,11 @@ class RunConfig:
     # `classifier train` wrote, in `classifier`) applied on the device inside the env step, as SERL's on the robot.
     reward: str = "privileged"
     classifier: str = ""
+    # The camera encoders' initial weights (SERL loads ImageNet ResNet-10 weights and freezes them; we cannot
+    # download them): "" random, "pretrain" pretrained in the simulation on the task's state (`training.encoder`;
+    # cached under runs/encoders, reused by every run with the same task, image size, cameras and network), or a
+    # folder a pretraining wrote. `agent.network.freeze_trunk` says whether the critic may still change the trunk.
+    encoder_weights: str = ""
     # The bootstrap mask: "serl" = 1 - done, the time limit included, as SERL's actors store it (franka_env.py
     # `step`: done = path length >= max or reward; async_*_drq.py: masks = 1.0 - done); "bootstrap_timeouts" =
     # 1 - terminated (a time-limit end keeps bootstrapping, the textbook form). Demos are stored alike.
@@ -105,6 +110,8 @@ class RunConfig:
         if (self.reward == "classifier") != bool(self.classifier):
             raise ValueError(f"reward={self.reward!r} with classifier={self.classifier!r} is invalid; allowed: "
                              "--reward classifier --classifier DIR, or neither")
+        if not isinstance(self.encoder_weights, str):
+            raise bad("encoder_weights", "'', 'pretrain' or an encoder folder")
         if self.masks not in MASKS:
             raise bad("masks", ", ".join(MASKS))
         if self.capacity_unit not in CAPACITY_UNITS:
@@ -265,7 +272,9 @@ PROFILES: dict[str, dict[str, Any]] = {
 # Per-task defaults, under the profiles: the SymmGrid paper's best grid where it differs from peg's K = 27, W = 0.3
 # (object relocation: K = 3 at W = 0.175, its Table/Fig. of the K x W sweep; K = 27 and W = 0.3 were worse).
 TASK_DEFAULTS: dict[str, dict[str, Any]] = {
-    "object_relocation": {"symmetry.K": 3, "symmetry.width": 0.175},
+    # SERL's frozen pretrained encoder: relocation is the task whose success hangs on an object only the cameras see.
+    "object_relocation": {"symmetry.K": 3, "symmetry.width": 0.175, "run.encoder_weights": "pretrain",
+                          "agent.network.freeze_trunk": True},
 }
 
 

@@ -41,6 +41,7 @@ from symmgrid_mjx.buffer import replay
 from symmgrid_mjx.envs import BatchedEnv, make_env
 from symmgrid_mjx.envs import demos as dm
 from symmgrid_mjx.symmetry import GridParams, TransitionLayout
+from symmgrid_mjx.training import encoder
 from symmgrid_mjx.training.config import TrainConfig
 
 
@@ -59,6 +60,9 @@ class Setup:
     eval_batched: BatchedEnv  # `eval_worlds` worlds per seed (the training env itself where they agree)
     eval_worlds: int
     policies: int  # P: policies per run (one per direction of a reset-free task, else 1)
+    # Pretrained camera encoders every agent starts from (`run.encoder_weights`; host arrays), and their folder.
+    cameras_init: dict[str, Any] | None = None
+    encoder_dir: str = ""
 
 
 class TrainState(struct.PyTreeNode):
@@ -124,8 +128,10 @@ def make_setup(cfg: TrainConfig) -> Setup:
     demo = replay.ReplaySpec.create(layout, cfg.symmetry, 1, run.demo_capacity, shapes, action_dim)
     lowering = conv_lowering(devices[0].platform, per_dev * env.num_policies)
     agent_cfg = dataclasses.replace(cfg.agent, network=dataclasses.replace(cfg.agent.network, conv_lowering=lowering))
+    cameras_init, encoder_dir = encoder.initial_encoder(cfg.run.encoder_weights, batched, agent_cfg.network,
+                                                        cfg.agent.augment_pad)
     return Setup(cfg, env, batched, online, demo, agent_cfg, tuple(cameras), per_dev, eval_batched, eval_worlds,
-                 env.num_policies)
+                 env.num_policies, cameras_init, encoder_dir)
 
 
 def transition_layout(cfg: TrainConfig) -> TransitionLayout:
@@ -220,8 +226,8 @@ def init_state(setup: Setup, rows: Rows) -> TrainState:
     trays = jnp.arange(n_all, dtype=jnp.int32) % p if p > 1 else None
     env_state = setup.batched.reset_worlds(world_keys(setup, k_env), trays)
     obs = by_seed(env_state.obs, seeds.shape[0])
-    agent = jax.vmap(lambda o, k: jax.vmap(lambda kk: rlpd.init_agent(setup.agent_cfg, o, kk))(policy_keys(k, p)))(
-        obs, k_agent)
+    init = lambda o, kk: rlpd.init_agent(setup.agent_cfg, o, kk, setup.cameras_init)  # noqa: E731
+    agent = jax.vmap(lambda o, k: jax.vmap(lambda kk: init(o, kk))(policy_keys(k, p)))(obs, k_agent)
     online = jax.vmap(lambda c: replay.init(setup.online_spec, c))(jnp.repeat(rows.capacity, p))
     zeros = jnp.zeros(seeds.shape, jnp.int32)
     return TrainState(

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import time
 from functools import partial
 from pathlib import Path
@@ -132,6 +133,8 @@ def run(cfg: TrainConfig, *, resume: bool = False, progress_fn: ProgressFn | Non
     P = setup.policies  # noqa: N806 - the docs' name for the policies per run
     run_dir.mkdir(parents=True, exist_ok=True)
     _write_config(run_dir, cfg)  # setup succeeded: from here on the directory holds this run
+    if setup.encoder_dir:  # which pretrained encoder the agents started from, and how well it reads the state
+        shutil.copyfile(Path(setup.encoder_dir) / "encoder.json", run_dir / "encoder.json")
     startup: dict[str, float] = {}
 
     def lap(name: str) -> None:

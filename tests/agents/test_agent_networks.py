@@ -131,3 +131,20 @@ def test_patch4_trunk_keeps_the_default_map_size() -> None:
     assert trunk(patch)["spatial"]["kernel"].shape == trunk(base)["spatial"]["kernel"].shape == (2, 2, 8, 8)
     assert trunk(patch)["trunk"]["conv0"]["kernel"].shape == (4, 4, 3, 8)
     assert trunk(base)["trunk"]["conv0"]["kernel"].shape == (3, 3, 3, 8)
+
+
+def test_pretrained_camera_encoders_replace_only_their_cameras() -> None:
+    cur, new = INIT(4), INIT(5)
+    out = nets.replace_camera_encoders(cur, {"image_wrist_1": new["params"]["image_wrist_1"]})
+    for a, b in zip(jax.tree.leaves(out["params"]["image_wrist_1"]), jax.tree.leaves(new["params"]["image_wrist_1"]),
+                    strict=True):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(out["params"]["proprio"]["kernel"], cur["params"]["proprio"]["kernel"])
+    np.testing.assert_array_equal(cur["params"]["image_wrist_1"]["norm"]["scale"],
+                                  INIT(4)["params"]["image_wrist_1"]["norm"]["scale"])  # the input is not mutated
+    wide = jax.tree.map(np.copy, new["params"]["image_wrist_1"])
+    wide["bottleneck"]["kernel"] = np.zeros((3, 17), np.float32)
+    with pytest.raises(ValueError, match="bottleneck/kernel: shape"):
+        nets.replace_camera_encoders(cur, {"image_wrist_1": wide})
+    with pytest.raises(ValueError, match="'image_front' is invalid"):
+        nets.replace_camera_encoders(cur, {"image_front": wide})

@@ -186,6 +186,27 @@ def test_actor_update_leaves_encoder_alone_and_critic_update_trains_it() -> None
         np.testing.assert_allclose(tgt, want, rtol=1e-5, atol=1e-7)
 
 
+def test_agent_starts_from_pretrained_cameras_and_a_frozen_trunk_stays() -> None:
+    """`init_agent(..., cameras)` puts the pretrained camera encoders in the critic (and its target); with
+    freeze_trunk a critic update moves the layers above the trunk but not the trunk."""
+    donor = tiny_agent(seed=1).critic["encoder"]["params"]
+    cams = {k: v for k, v in donor.items() if k.startswith("image_")}
+    cfg = tiny_config(freeze_trunk=True)
+    agent = init_agent(cfg, make_batch(0)["observations"], jax.random.PRNGKey(0), cams)
+    for k in cams:
+        for tree in (agent.critic, agent.target_critic):
+            for a, b in zip(jax.tree.leaves(tree["encoder"]["params"][k]), jax.tree.leaves(cams[k]), strict=True):
+                np.testing.assert_array_equal(a, b)
+    own = tiny_agent(seed=0).critic["encoder"]["params"]["proprio"]["kernel"]
+    np.testing.assert_array_equal(agent.critic["encoder"]["params"]["proprio"]["kernel"], own)  # the rest: its own
+    after, _ = UPDATE_CRITIC(agent, make_batch(3))
+    for k in cams:
+        before_k, after_k = agent.critic["encoder"]["params"][k], after.critic["encoder"]["params"][k]
+        for a, b in zip(jax.tree.leaves(before_k["trunk"]), jax.tree.leaves(after_k["trunk"]), strict=True):
+            np.testing.assert_array_equal(a, b)
+        assert not np.array_equal(before_k["spatial"]["kernel"], after_k["spatial"]["kernel"])
+
+
 def test_ensemble_params_are_stacked_and_distinct() -> None:
     agent = tiny_agent()
     kernels = agent.critic["heads"]["params"]["mlp"]["dense0"]["kernel"]

@@ -30,9 +30,12 @@ def test_profiles_fill_defaults_and_flags_win():
     assert resolve_profile({"run.profile": "none"}, "gpu") == TrainConfig().with_overrides({"run.profile": "none"})
     with pytest.raises(ValueError, match="config field 'run.nope' is invalid"):
         TrainConfig().with_overrides({"run.nope": 1})
-    # The task's defaults sit under the profile and the flags: relocation's are the paper's best grid.
+    # The task's defaults sit under the profile and the flags: relocation's are the paper's best grid and SERL's
+    # frozen pretrained encoder (ours pretrained in the simulation).
     reloc = resolve_profile({"env.task": "object_relocation", "env.cameras": ()}, "cpu")
     assert (reloc.symmetry.K, reloc.symmetry.width) == (3, 0.175) and (cpu.symmetry.K, cpu.symmetry.width) == (27, 0.3)
+    assert (reloc.run.encoder_weights, reloc.agent.network.freeze_trunk) == ("pretrain", True)
+    assert (cpu.run.encoder_weights, cpu.agent.network.freeze_trunk) == ("", False)
     assert resolve_profile({"env.task": "object_relocation", "env.cameras": (), "symmetry.K": 9}, "cpu").symmetry.K == 9
 
 

@@ -46,6 +46,7 @@ class ObjectRelocationTask(Task):
     reset_free = True
     PEAK_METRICS = ("ball_lifted",)
     GOAL_ANGLE = False
+    ENCODER_POINTS = ("ball_pos",)
     homography_plane_z = FLOOR_Z  # the front camera's warp is exact on the trays' floor, where the ball rests
 
     def __init__(self, m: mujoco.MjModel, params: serl.TaskParams) -> None:

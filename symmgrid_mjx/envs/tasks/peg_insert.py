@@ -24,6 +24,7 @@ HOLE_DEPTH = 0.025
 class PegInsertTask(Task):
     scene = "peg_insert"
     tool = "peg_insert_tool"
+    ENCODER_POINTS = ("hole_bottom",)
 
     def __init__(self, m: mujoco.MjModel, params: serl.TaskParams) -> None:
         super().__init__(m, params)
