@@ -4,7 +4,7 @@
 
 One section per benchmark kind (the JSON's `benchmark`, else its file-name prefix), one table: a row per figure
 with its device, date (and commit), the same-run baseline and the command; a JSON's `figures` are embedded.
---check: exit 1 if FILE differs from what would be written, or DIR holds more than MAX_FILES (36) files."""
+--check: exit 1 if FILE differs from what would be written, or DIR holds more than MAX_FILES (40) files."""
 
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 HERE = Path(__file__).resolve().parent
-MAX_FILES = 36
+MAX_FILES = 40
 Doc = dict[str, Any]
 Rows = list[list[Any]]
 

@@ -8,7 +8,8 @@ its own linear head, so every camera's features carry what that camera shows. Fr
 expert under per-world action noise (the classifier's levels, from demos to near-uniform actions), with
 termination off, so they cover grasps, carries, near misses and wandering.
 
-- `collect`: jitted steps of a `BatchedEnv` (the run's own, so no second render context), host arrays out.
+- `collect`: one jitted scan per round of episodes of a `BatchedEnv` (the run's own, so no second render
+  context), host arrays out.
 - `pretrain`: jitted chunks of Adam steps on the device-resident frames, with the learner's DrQ random shift;
   a held-out split scored as it goes (R^2 per camera and label) behind a progress bar.
 - `save_encoder` / `load_encoder`: the folder (`params.msgpack`, then `encoder.json`, whose presence marks a
@@ -82,7 +83,8 @@ def labels_of(points: tuple[str, ...], info: Mapping[str, jax.Array]) -> jax.Arr
 def collect(batched: BatchedEnv, frames: int, seed: int = 0, progress: bool = True) -> tuple[dict[str, np.ndarray],
                                                                                              np.ndarray]:
     """`frames` labelled frames ({camera: (F, H, W, 3) uint8}, (F, D) float32) from rounds of one expert episode
-    per world of `batched` (module doc); a reset-free task starts world w on tray w % trays."""
+    per world of `batched` (module doc), each round one jitted `lax.scan` over the episode on the device; a
+    reset-free task starts world w on tray w % trays."""
     from tqdm.auto import tqdm
 
     env = batched.env
@@ -91,34 +93,34 @@ def collect(batched: BatchedEnv, frames: int, seed: int = 0, progress: bool = Tr
     noise = jnp.asarray([NOISE_LEVELS[i % len(NOISE_LEVELS)] for i in range(n)], jnp.float32)
     trays = jnp.arange(n, dtype=jnp.int32) % rec.params.num_trays if rec.params.num_trays else None
     points = rec.task_cls.ENCODER_POINTS
+    per_round = min(horizon, -(-frames // n))  # a short collection stops its episodes early
 
     def step(state, key):
         k_act, k_noise, k_env = jax.random.split(key, 3)
         a = jax.vmap(lambda info, k: rec.expert(info, k, 0.0))(state.info, jax.random.split(k_act, n))
         a = jnp.clip(a + noise[:, None] * jax.random.normal(k_noise, a.shape), -1.0, 1.0)
         state = batched.step_worlds(state.replace(done=jnp.zeros_like(state.done)), a, jax.random.split(k_env, n))
-        return state, {c: state.obs[c] for c in env.cameras}, labels_of(points, state.info)
+        return state, ({c: state.obs[c] for c in env.cameras}, labels_of(points, state.info))
 
-    step = jax.jit(step, donate_argnums=0)
-    reset = jax.jit(lambda k: batched.reset_worlds(jax.random.split(k, n), trays))
+    @jax.jit
+    def episode(key):
+        k_reset, k_steps = jax.random.split(key)
+        state = batched.reset_worlds(jax.random.split(k_reset, n), trays)
+        _, (images, labels) = jax.lax.scan(step, state, jax.random.split(k_steps, per_round))
+        return images, labels  # (T, N, ...)
+
     key = jax.random.PRNGKey(seed)
     images: dict[str, list[np.ndarray]] = {c: [] for c in env.cameras}
     labels: list[np.ndarray] = []
     got, r = 0, 0
     bar = tqdm(total=frames, desc="encoder frames", disable=not progress, leave=False)
     while got < frames:
-        k_reset, k_steps = jax.random.split(jax.random.fold_in(key, r))
-        state = reset(k_reset)
-        for t in range(horizon):
-            state, im, lab = step(state, jax.random.fold_in(k_steps, t))
-            im, lab = jax.device_get((im, lab))
-            for c in env.cameras:
-                images[c].append(np.asarray(im[c]))
-            labels.append(np.asarray(lab))
-            got += n
-            bar.update(n)
-            if got >= frames:
-                break
+        im, lab = jax.device_get(episode(jax.random.fold_in(key, r)))
+        for c in env.cameras:
+            images[c].append(np.asarray(im[c]).reshape((-1,) + im[c].shape[2:]))
+        labels.append(np.asarray(lab).reshape(-1, lab.shape[-1]))
+        got += lab.shape[0] * n
+        bar.update(min(lab.shape[0] * n, frames - got + lab.shape[0] * n))
         r += 1
     bar.close()
     return {c: np.concatenate(v)[:frames] for c, v in images.items()}, np.concatenate(labels)[:frames]

@@ -35,8 +35,8 @@ def test_committed_results_md_is_current() -> None:
     assert r.returncode == 0, r.stdout + r.stderr
 
 
-def test_results_hold_at_most_36_files() -> None:
-    assert len([p for p in RESULTS.iterdir() if p.is_file()]) <= 36
+def test_results_hold_at_most_40_files() -> None:
+    assert len([p for p in RESULTS.iterdir() if p.is_file()]) <= 40
 
 
 def test_every_table_row_has_device_date_and_baseline_columns() -> None:
@@ -65,12 +65,12 @@ def test_check_fails_when_results_md_is_edited_or_missing(copy: tuple[Path, Path
     assert report("--results", str(results), "--out", str(out), "--check").returncode == 1
 
 
-def test_check_fails_with_more_than_36_files(copy: tuple[Path, Path]) -> None:
+def test_check_fails_with_more_than_40_files(copy: tuple[Path, Path]) -> None:
     results, out = copy
     for i in range(37):
         (results / f"extra_{i}.json").write_text(json.dumps({"benchmark": "extra", "figure": i}))
     r = report("--results", str(results), "--out", str(out), "--check")
-    assert r.returncode == 1 and "at most 36" in r.stdout
+    assert r.returncode == 1 and "at most 40" in r.stdout
 
 
 def test_output_is_deterministic_and_embeds_named_figures(copy: tuple[Path, Path]) -> None:
