@@ -55,6 +55,9 @@ class AgentConfig:
     critic_actor_ratio: int = 4
     next_obs_encoder: str = "target"  # "target" (SERL) | "online" (DrQ-v2: current encoder, no grad)
     augment_pad: int = 4  # DrQ random shift; 0 disables
+    # Behaviour cloning in the actor loss: bc_weight x the squared error of the policy's mean action (tanh) to the
+    # stored action, on the batch's demo rows (`batch["demo"]`). 0: SERL's RLPD (none).
+    bc_weight: float = 0.0
 
     def __post_init__(self) -> None:
         def check(name: str, ok: bool, allowed: str) -> None:
@@ -76,6 +79,8 @@ class AgentConfig:
               "int >= 1")
         check("next_obs_encoder", self.next_obs_encoder in NEXT_OBS_ENCODERS, ", ".join(NEXT_OBS_ENCODERS))
         check("augment_pad", isinstance(self.augment_pad, int) and self.augment_pad >= 0, "int >= 0")
+        check("bc_weight", isinstance(self.bc_weight, int | float) and 0 <= self.bc_weight < math.inf,
+              "a finite number >= 0")
 
     @property
     def target_entropy_value(self) -> float:
@@ -259,13 +264,21 @@ def _actor_step(agent: RLPDAgent, batch: Batch, key_obs: jax.Array, key_act: jax
     emb = jax.lax.stop_gradient(nets.encode(net, agent.critic["encoder"], obs))  # actor: no encoder grad
     temperature = agent.temperature
 
-    def actor_loss(actor: nets.Params) -> tuple[jax.Array, jax.Array]:
+    demo = batch.get("demo")
+    if cfg.bc_weight and demo is None:
+        raise ValueError("bc_weight > 0 needs batch['demo'] (1 on demo rows); allowed: bc_weight=0 without it")
+
+    def actor_loss(actor: nets.Params) -> tuple[jax.Array, tuple[jax.Array, jax.Array]]:
         mean, std = nets.actor_dist(net, actor, emb)
         a, logp = nets.sample_tanh_gaussian(mean, std, key_act)
         q = nets.critic_heads(net, agent.critic["heads"], emb, a).mean(axis=0)  # mean over the ensemble
-        return jnp.mean(temperature * logp - q), logp
+        bc = jnp.zeros((), jnp.float32)
+        if cfg.bc_weight:
+            err = jnp.sum((jnp.tanh(mean) - batch["actions"]) ** 2, axis=-1)
+            bc = jnp.sum(demo * err) / jnp.maximum(jnp.sum(demo), 1.0)
+        return jnp.mean(temperature * logp - q) + cfg.bc_weight * bc, (logp, bc)
 
-    (a_loss, logp), a_grads = jax.value_and_grad(actor_loss, has_aux=True)(agent.actor)
+    (a_loss, (logp, bc)), a_grads = jax.value_and_grad(actor_loss, has_aux=True)(agent.actor)
     a_updates, a_opt = _actor_opt(cfg).update(a_grads, agent.actor_opt, agent.actor)
     entropy = -jax.lax.stop_gradient(logp).mean()
 
@@ -279,7 +292,7 @@ def _actor_step(agent: RLPDAgent, batch: Batch, key_obs: jax.Array, key_act: jax
         temp=optax.apply_updates(agent.temp, t_updates), temp_opt=t_opt, actor_step=agent.actor_step + 1,
     )
     info = {"actor_loss": a_loss, "entropy": entropy, "temperature": jax.nn.softplus(agent.temp),
-            "temp_loss": t_loss}
+            "temp_loss": t_loss, **({"bc_loss": bc} if cfg.bc_weight else {})}
     return agent, info
 
 
@@ -296,8 +309,9 @@ def update_actor(agent: RLPDAgent, batch: Batch) -> tuple[RLPDAgent, Info]:
 
 
 def _strip(batch: Batch) -> dict[str, Any]:
-    """Keep the keys the learner reads (extra keys such as `copy_index` are ignored)."""
-    return {k: batch[k] for k in ("observations", "actions", "rewards", "masks", "next_observations")}
+    """Keep the keys the learner reads (extra keys such as `copy_index` are ignored; `demo` where present)."""
+    keys = ("observations", "actions", "rewards", "masks", "next_observations", "demo")
+    return {k: batch[k] for k in keys if k in batch}
 
 
 def update(agent: RLPDAgent, batches: Batch) -> tuple[RLPDAgent, Info]:

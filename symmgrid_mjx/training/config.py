@@ -273,8 +273,10 @@ PROFILES: dict[str, dict[str, Any]] = {
 # (object relocation: K = 3 at W = 0.175, its Table/Fig. of the K x W sweep; K = 27 and W = 0.3 were worse).
 TASK_DEFAULTS: dict[str, dict[str, Any]] = {
     # SERL's frozen pretrained encoder: relocation is the task whose success hangs on an object only the cameras see.
+    # Not SERL's: behaviour cloning on the demo rows. Without it RLPD never lifted the ball in 10-20k env steps
+    # (CPU profile, and an H100 in the robot's regime); with it the CPU profile's eval reached 0.75 by 4k.
     "object_relocation": {"symmetry.K": 3, "symmetry.width": 0.175, "run.encoder_weights": "pretrain",
-                          "agent.network.freeze_trunk": True},
+                          "agent.network.freeze_trunk": True, "agent.bc_weight": 1.0},
 }
 
 

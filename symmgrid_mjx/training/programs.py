@@ -245,7 +245,8 @@ def _sample_updates(setup: Setup, online: replay.ReplayState, demo: replay.Repla
     on = replay.sample(setup.online_spec, online, ko, u * (b // 2), grid=grid)
     de = replay.sample(setup.demo_spec, demo, kd, u * (b // 2), grid=grid)
     split = lambda x: x.reshape((u, b // 2) + x.shape[1:])  # noqa: E731
-    return jax.tree.map(lambda x, y: jnp.concatenate([split(x), split(y)], 1), on, de)
+    batch = jax.tree.map(lambda x, y: jnp.concatenate([split(x), split(y)], 1), on, de)
+    return {**batch, "demo": jnp.broadcast_to(jnp.repeat(jnp.arange(2, dtype=jnp.float32), b // 2), (u, b))}
 
 
 def seed_updates(setup: Setup, agents: rlpd.RLPDAgent, online: replay.ReplayState, demo: replay.ReplayState,

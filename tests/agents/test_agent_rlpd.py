@@ -207,6 +207,30 @@ def test_agent_starts_from_pretrained_cameras_and_a_frozen_trunk_stays() -> None
         assert not np.array_equal(before_k["spatial"]["kernel"], after_k["spatial"]["kernel"])
 
 
+def test_bc_weight_pulls_the_mean_action_to_the_demo_rows_actions() -> None:
+    """With bc_weight > 0 the actor's mean action moves to the stored actions of the rows marked demo (and only
+    those rows count); bc_weight = 0 is SERL's loss; a BC agent without the demo marks is refused."""
+    batch = {**make_batch(5), "demo": np.r_[np.zeros(B // 2), np.ones(B // 2)].astype(np.float32)}
+    obs = select_observations(batch["observations"], tiny_config())
+
+    def demo_error(agent: RLPDAgent) -> float:
+        emb = networks.encode(agent.config.network, agent.critic["encoder"], obs)
+        mean, _ = networks.actor_dist(agent.config.network, agent.actor, emb)
+        return float(np.mean(np.sum((np.tanh(mean) - batch["actions"]) ** 2, -1)[B // 2:]))
+
+    errors = {}
+    for w in (0.0, 10.0):
+        agent = tiny_agent(bc_weight=w)
+        for _ in range(150):
+            agent, info = UPDATE_ACTOR(agent, batch)
+        errors[w] = demo_error(agent)
+        assert ("bc_loss" in info) == (w > 0)
+    start = demo_error(tiny_agent())
+    assert errors[10.0] < 0.5 * start and errors[10.0] < 0.5 * errors[0.0], (start, errors)
+    with pytest.raises(ValueError, match="needs batch\\['demo'\\]"):
+        UPDATE_ACTOR(tiny_agent(bc_weight=1.0), make_batch(5))
+
+
 def test_ensemble_params_are_stacked_and_distinct() -> None:
     agent = tiny_agent()
     kernels = agent.critic["heads"]["params"]["mlp"]["dense0"]["kernel"]
@@ -236,6 +260,7 @@ def test_bf16_compute_keeps_fp32_params_and_close_outputs() -> None:
         ("critic_lr", -1.0, "finite > 0"),
         ("critic_actor_ratio", 0, "int >= 1"),
         ("next_obs_encoder", "ema", "target, online"),
+        ("bc_weight", -1.0, "a finite number >= 0"),
         ("network", {"encoder": "conv"}, "a NetworkConfig"),
     ],
 )

@@ -31,11 +31,11 @@ def test_profiles_fill_defaults_and_flags_win():
     with pytest.raises(ValueError, match="config field 'run.nope' is invalid"):
         TrainConfig().with_overrides({"run.nope": 1})
     # The task's defaults sit under the profile and the flags: relocation's are the paper's best grid and SERL's
-    # frozen pretrained encoder (ours pretrained in the simulation).
+    # frozen pretrained encoder (ours pretrained in the simulation), plus behaviour cloning on the demos (not SERL's).
     reloc = resolve_profile({"env.task": "object_relocation", "env.cameras": ()}, "cpu")
     assert (reloc.symmetry.K, reloc.symmetry.width) == (3, 0.175) and (cpu.symmetry.K, cpu.symmetry.width) == (27, 0.3)
-    assert (reloc.run.encoder_weights, reloc.agent.network.freeze_trunk) == ("pretrain", True)
-    assert (cpu.run.encoder_weights, cpu.agent.network.freeze_trunk) == ("", False)
+    for c, want in ((reloc, ("pretrain", True, 1.0)), (cpu, ("", False, 0.0))):
+        assert (c.run.encoder_weights, c.agent.network.freeze_trunk, c.agent.bc_weight) == want
     assert resolve_profile({"env.task": "object_relocation", "env.cameras": (), "symmetry.K": 9}, "cpu").symmetry.K == 9
 
 
