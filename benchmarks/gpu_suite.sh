@@ -87,7 +87,8 @@ for mode in "$@"; do
     relocation)  # object relocation, reset-free forward/backward from the wrist and the warped front camera: K x W =
                  # {1,3,9,27} x {0.175,0.3}, 3 seeds (K = 1 once per seed: 21 runs, each two policies), the robot's
                  # regime to 10,000 env steps, in 3 programs of 7 runs, from the task's frozen encoders pretrained
-                 # in the sim (the first program pretrains them into runs/encoders/); on an H100 a program trains
+                 # in the sim (the first program pretrains them into runs/encoders/) and with its behaviour cloning
+                 # on the demos; on an H100 a program (measured before the cloning existed) trains
                  # at about 100 env steps/s (12 min; resumable: rerun the same line); then its front-camera reward
                  # classifier on 1,000 fresh episodes (6 min)
       if [ -f runs/relocation_study/study.json ]; then
