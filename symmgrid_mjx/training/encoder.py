@@ -23,7 +23,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import math
 import os
 import shutil
 import tempfile
@@ -169,8 +168,8 @@ def pretrain(net: nets.NetworkConfig, images: Mapping[str, np.ndarray], labels: 
         return sum(jnp.mean(v) for v in per.values()) / len(cams), per
 
     def chunk(carry, key, steps):
-        def one(c, k):
-            p, o = c
+        def one(state, k):
+            p, o = state
             k_idx, k_aug = jax.random.split(k)
             idx = tr[jax.random.randint(k_idx, (cfg.batch_size,), 0, tr.shape[0])]
             imgs = augment.augment_observations({c: dev[c][idx] for c in cams}, k_aug, cams, augment_pad)
@@ -313,9 +312,3 @@ def initial_encoder(weights: str, batched: BatchedEnv, net: nets.NetworkConfig, 
         if not (folder / "encoder.json").is_file():
             pretrain_folder(batched, net, folder, cfg, augment_pad, progress)
     return load_encoder(folder, task, size, net), str(folder)
-
-
-def r2_summary(folder: str | os.PathLike) -> dict[str, float]:
-    """{camera: mean held-out R^2 over the labels} of a saved encoder (for logs)."""
-    meta = json.loads((Path(folder) / "encoder.json").read_text())
-    return {c: float(np.mean(v)) if v else math.nan for c, v in meta["validation"]["val_r2"].items()}
