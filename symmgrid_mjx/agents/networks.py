@@ -468,24 +468,13 @@ def load_trunk_weights(
     """Replace the trunk params of each camera's encoder with a trunk tree loaded from `path`.
 
     The file holds one trunk's params (e.g. a ResNet-10 `ResNet10Trunk` params dict, optionally under a
-    top-level "params" key). Shapes must match; a mismatch raises ValueError naming the leaf.
+    top-level "params" key). Shapes must match (`replace_camera_encoders`): a mismatch raises ValueError
+    naming the leaf.
     """
     loaded = load_params(path)
     loaded = loaded.get("params", loaded)
-    enc = jax.tree.map(lambda x: x, encoder_params)  # shallow copy of the dict structure
     keys = image_keys if image_keys is not None else [
-        k[len("image_"):] for k in enc["params"] if k.startswith("image_")
+        k[len("image_"):] for k in encoder_params["params"] if k.startswith("image_")
     ]
-    for k in keys:
-        cur = enc["params"][f"image_{k}"]["trunk"]
-        cur_flat, new_flat = _flatten(cur), _flatten(loaded)
-        if set(cur_flat) != set(new_flat):
-            diff = sorted(set(cur_flat) ^ set(new_flat))[:3]
-            raise ValueError(f"trunk weights in {os.fspath(path)!r} do not match the encoder: keys {diff}")
-        for name, v in cur_flat.items():
-            if v.shape != new_flat[name].shape:
-                raise ValueError(f"trunk weight {name}: shape {new_flat[name].shape} != expected {v.shape}")
-        enc["params"][f"image_{k}"]["trunk"] = jax.tree.map(
-            lambda a, b: jnp.asarray(b, jnp.asarray(a).dtype), cur, _unflatten(new_flat)
-        )
-    return enc
+    cams = {f"image_{k}": {**encoder_params["params"][f"image_{k}"], "trunk": loaded} for k in keys}
+    return replace_camera_encoders(encoder_params, cams)

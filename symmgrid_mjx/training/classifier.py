@@ -41,23 +41,31 @@ def classifier_cameras(task: str) -> tuple[str, ...]:
     return ("front",) if "front" in cams else tuple(cams)
 
 
-def _noise(num_worlds: int) -> jnp.ndarray:
-    return jnp.asarray([NOISE_LEVELS[i % len(NOISE_LEVELS)] for i in range(num_worlds)], jnp.float32)
-
-
-def make_labelled_step(batched: BatchedEnv, clf: rw.Classifier | None = None):
-    """jit((state, key) -> (state, images, success, goal_distance, verdict)): see the module doc. `verdict` is
-    the classifier's success (zeros without `clf`)."""
+def noisy_expert_step(batched: BatchedEnv):
+    """Pure (state, key) -> state: every world of `batched` one step under the scripted expert plus its world's
+    action noise (`NOISE_LEVELS`, cycled over the worlds), termination off (an ended episode does not reset)."""
     rec = get_task(batched.env.config.task)
     n = batched.num_worlds
-    noise = _noise(n)
-    cams = clf.spec.cameras if clf is not None else batched.env.cameras
+    noise = jnp.asarray([NOISE_LEVELS[i % len(NOISE_LEVELS)] for i in range(n)], jnp.float32)
 
     def step(state, key):
         k_act, k_noise, k_env = jax.random.split(key, 3)
         a = jax.vmap(lambda info, k: rec.expert(info, k, 0.0))(state.info, jax.random.split(k_act, n))
         a = jnp.clip(a + noise[:, None] * jax.random.normal(k_noise, a.shape), -1.0, 1.0)
-        state = batched.step_worlds(state.replace(done=jnp.zeros_like(state.done)), a, jax.random.split(k_env, n))
+        return batched.step_worlds(state.replace(done=jnp.zeros_like(state.done)), a, jax.random.split(k_env, n))
+
+    return step
+
+
+def make_labelled_step(batched: BatchedEnv, clf: rw.Classifier | None = None):
+    """jit((state, key) -> (state, images, success, goal_distance, verdict)): see the module doc. `verdict` is
+    the classifier's success (zeros without `clf`)."""
+    n = batched.num_worlds
+    cams = clf.spec.cameras if clf is not None else batched.env.cameras
+    expert_step = noisy_expert_step(batched)
+
+    def step(state, key):
+        state = expert_step(state, key)
         images = {c: state.obs[c] for c in cams}
         verdict = rw.classifier_success(clf, images) if clf is not None else jnp.zeros(n, jnp.float32)
         return state, images, state.metrics["success"], state.metrics["goal_distance"], verdict

@@ -41,7 +41,7 @@ from symmgrid_mjx import fileio
 from symmgrid_mjx.agents import augment
 from symmgrid_mjx.agents import networks as nets
 from symmgrid_mjx.envs import BatchedEnv, get_task
-from symmgrid_mjx.training.classifier import NOISE_LEVELS
+from symmgrid_mjx.training.classifier import noisy_expert_step
 
 ENCODER_FORMAT = 1
 CACHE_DIR = Path("runs") / "encoders"
@@ -89,16 +89,13 @@ def collect(batched: BatchedEnv, frames: int, seed: int = 0, progress: bool = Tr
     env = batched.env
     rec = get_task(env.config.task)
     n, horizon = batched.num_worlds, rec.params.max_episode_steps
-    noise = jnp.asarray([NOISE_LEVELS[i % len(NOISE_LEVELS)] for i in range(n)], jnp.float32)
     trays = jnp.arange(n, dtype=jnp.int32) % rec.params.num_trays if rec.params.num_trays else None
     points = rec.task_cls.ENCODER_POINTS
     per_round = min(horizon, -(-frames // n))  # a short collection stops its episodes early
+    expert_step = noisy_expert_step(batched)
 
     def step(state, key):
-        k_act, k_noise, k_env = jax.random.split(key, 3)
-        a = jax.vmap(lambda info, k: rec.expert(info, k, 0.0))(state.info, jax.random.split(k_act, n))
-        a = jnp.clip(a + noise[:, None] * jax.random.normal(k_noise, a.shape), -1.0, 1.0)
-        state = batched.step_worlds(state.replace(done=jnp.zeros_like(state.done)), a, jax.random.split(k_env, n))
+        state = expert_step(state, key)
         return state, ({c: state.obs[c] for c in env.cameras}, labels_of(points, state.info))
 
     @jax.jit
@@ -118,8 +115,8 @@ def collect(batched: BatchedEnv, frames: int, seed: int = 0, progress: bool = Tr
         for c in env.cameras:
             images[c].append(np.asarray(im[c]).reshape((-1,) + im[c].shape[2:]))
         labels.append(np.asarray(lab).reshape(-1, lab.shape[-1]))
+        bar.update(min(lab.shape[0] * n, frames - got))
         got += lab.shape[0] * n
-        bar.update(min(lab.shape[0] * n, frames - got + lab.shape[0] * n))
         r += 1
     bar.close()
     return {c: np.concatenate(v)[:frames] for c, v in images.items()}, np.concatenate(labels)[:frames]
@@ -182,14 +179,13 @@ def pretrain(net: nets.NetworkConfig, images: Mapping[str, np.ndarray], labels: 
     chunk = jax.jit(chunk, static_argnums=2)
 
     @jax.jit
-    def held_out(p):
-        def part(i):
-            idx = jax.lax.dynamic_slice_in_dim(val, i, 256)
+    def held_out(p):  # per-label MSE; in chunks of 256 frames (a remainder under 256 is left out) past 256
+        def part(idx):
             return loss_fn(p, {c: dev[c][idx] for c in cams}, y[idx])[1]
-        starts = jnp.arange(0, n_val - 255, 256) if n_val >= 256 else None
-        if starts is None:
-            return loss_fn(p, {c: dev[c][val] for c in cams}, y[val])[1]
-        return jax.tree.map(lambda v: jnp.mean(v, 0), jax.lax.map(part, starts))
+        if n_val < 256:
+            return part(val)
+        chunks = val[: n_val // 256 * 256].reshape(-1, 256)
+        return jax.tree.map(lambda v: jnp.mean(v, 0), jax.lax.map(part, chunks))
 
     carry = (params, opt.init(params))
     bar = tqdm(total=cfg.steps, desc="encoder", disable=not progress, leave=False)
@@ -236,7 +232,7 @@ def load_encoder(folder: str | os.PathLike, task: str, image_size: int, net: net
                          "encoder.json (one a pretraining wrote)")
     meta = json.loads(meta_path.read_text())
     want = {"format": ENCODER_FORMAT, "task": task, "image_size": image_size,
-            **{f: _jsonable(getattr(net, f)) for f in SHAPE_FIELDS}}
+            **_shape_doc(net)}
     bad = [f"{k}={meta.get(k)!r} (the run's: {v!r})" for k, v in want.items() if meta.get(k) != v]
     missing = sorted(set(net.image_keys) - set(meta.get("cameras", [])))
     if missing:
@@ -248,14 +244,15 @@ def load_encoder(folder: str | os.PathLike, task: str, image_size: int, net: net
     return {f"image_{c}": jax.tree.map(np.asarray, params[f"image_{c}"]) for c in net.image_keys}
 
 
-def _jsonable(v: Any) -> Any:
-    return list(v) if isinstance(v, tuple) else v
+def _shape_doc(net: nets.NetworkConfig) -> dict[str, Any]:
+    """The `SHAPE_FIELDS` of `net`, JSON-ready (tuples as lists): what a saved encoder records and is checked by."""
+    return {f: list(v) if isinstance(v := getattr(net, f), tuple) else v for f in SHAPE_FIELDS}
 
 
 def cache_key(task: str, image_size: int, net: nets.NetworkConfig, cfg: PretrainConfig) -> str:
     """The folder name under `CACHE_DIR` for an encoder pretrained with these settings."""
     doc = {"task": task, "image_size": image_size, "cameras": list(net.image_keys), "format": ENCODER_FORMAT,
-           **{f: _jsonable(getattr(net, f)) for f in SHAPE_FIELDS}, "pretrain": dataclasses.asdict(cfg)}
+           **_shape_doc(net), "pretrain": dataclasses.asdict(cfg)}
     digest = hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:10]
     return f"{task}_{image_size}px_{digest}"
 
@@ -279,7 +276,7 @@ def pretrain_folder(batched: BatchedEnv, net: nets.NetworkConfig, out: str | os.
             params, stats = pretrain(net, images, labels, cfg, augment_pad, progress, log)
         names = [n for n, v in zip(label_names(task), varies, strict=True) if v]
         meta = {"task": task, "image_size": size, "cameras": list(net.image_keys), "labels": names,
-                **{f: _jsonable(getattr(net, f)) for f in SHAPE_FIELDS}, "pretrain": dataclasses.asdict(cfg),
+                **_shape_doc(net), "pretrain": dataclasses.asdict(cfg),
                 "num_worlds": batched.num_worlds, "collect_s": round(t_collect, 1),
                 "pretrain_s": stats["wall_s"], "validation": stats}
         save_encoder(tmp, params, meta)
